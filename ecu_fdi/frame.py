@@ -1,0 +1,54 @@
+"""Our own frame type at the boundary.
+
+Everything inside the project passes :class:`Frame`; ``can.Message`` appears only at the
+edges (bus and log I/O), through :func:`from_message` and :func:`to_message`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import can
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One classic CAN frame: timestamp (s), id, payload and flags."""
+
+    timestamp: float
+    arbitration_id: int
+    data: bytes
+    is_extended_id: bool = False
+    is_remote_frame: bool = False
+    is_error_frame: bool = False
+    channel: str | None = None
+
+    @property
+    def dlc(self) -> int:
+        return len(self.data)
+
+
+def from_message(msg: can.Message) -> Frame:
+    """Convert a python-can message into a :class:`Frame` (the receive edge)."""
+    return Frame(
+        timestamp=float(msg.timestamp),
+        arbitration_id=msg.arbitration_id,
+        data=bytes(msg.data),
+        is_extended_id=msg.is_extended_id,
+        is_remote_frame=msg.is_remote_frame,
+        is_error_frame=msg.is_error_frame,
+        channel=None if msg.channel is None else str(msg.channel),
+    )
+
+
+def to_message(frame: Frame) -> can.Message:
+    """Convert a :class:`Frame` into a python-can message (the transmit edge)."""
+    return can.Message(
+        timestamp=frame.timestamp,
+        arbitration_id=frame.arbitration_id,
+        data=frame.data,
+        is_extended_id=frame.is_extended_id,
+        is_remote_frame=frame.is_remote_frame,
+        is_error_frame=frame.is_error_frame,
+        channel=frame.channel,
+    )

@@ -22,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ecu_fdi.config import from_table, read_toml, require
+from ecu_fdi.config import load_file, require
 
 DEFAULT_CALIBRATION = Path(__file__).resolve().parent / "calibrations" / "default.toml"
 
@@ -82,17 +82,68 @@ class SensorConfig:
 
 @dataclass(frozen=True, slots=True)
 class KalmanConfig:
-    """Design of the constant-acceleration derivative filter (owned by ecu_fdi.kalman)."""
+    """Design of the constant-acceleration derivative filter (owned by ecu_fdi.kalman).
 
-    # Placeholder fields, refined by the kalman module's owner.
+    One steady-state gain serves every channel (it depends on q/r only), so every
+    residual term passes through the same LTI filter (matched delays, READING 9).
+    """
+
+    # rate-estimate bandwidth: |D[y]| / |dy/dt| = 1/sqrt(2) here (the design finds q/r for it);
+    # the steady-state CA filter peaks at ~1.6 near bandwidth/2 (damping ~0.5), equally on all terms
     bandwidth_hz: float = 8.0
+    # after a (re)initialisation a residual stays unusable this long; must cover the
+    # filter's settling time (slowest mode decayed to 1e-3: 0.46 s at 8 Hz, 200 Hz)
+    settle_s: float = 0.5
+
+    def validate(self, where: str) -> None:
+        require(0.1 <= self.bandwidth_hz <= 100.0, f"{where}.bandwidth_hz", f"expected 0.1..100 Hz, got {self.bandwidth_hz}")
+        require(0.0 < self.settle_s <= 30.0, f"{where}.settle_s", f"expected 0 < settle_s <= 30 s, got {self.settle_s}")
 
 
 @dataclass(frozen=True, slots=True)
 class RxConfig:
-    """Receive path: timeouts and the AUTOSAR E2E state machine (owned by ecu_fdi.rx)."""
+    """Receive path: timeouts and the AUTOSAR E2E state machine (owned by ecu_fdi.rx).
 
-    timeout_cycles: float = 4.0  # a message times out after this many DBC cycle times
+    The state machine fields are AUTOSAR's E2E_SMConfigType (classic, one window):
+    WindowSize, MinOkStateInit, MaxErrorStateInit, MinOkStateValid, MaxErrorStateValid,
+    MinOkStateInvalid, MaxErrorStateInvalid. Counts are per message over its last
+    ``window_size`` frame statuses; see ``ecu_fdi/rx.py`` for the semantics.
+    """
+
+    timeout_cycles: float = 4.0  # a message times out after this many DBC cycle times without a valid frame
+    first_timeout_s: float = 0.5  # a message never seen this long after the first tick times out (ComFirstTimeout); 0 = off
+    window_size: int = 8  # WindowSize: frame statuses the OK/ERROR counts look back over
+    min_ok_state_init: int = 3  # MinOkStateInit: OKs in the window for INIT -> VALID
+    max_error_state_init: int = 1  # MaxErrorStateInit: more ERRORs than this: INIT -> INVALID
+    min_ok_state_valid: int = 1  # MinOkStateValid: fewer OKs than this: VALID -> INVALID
+    max_error_state_valid: int = 2  # MaxErrorStateValid: more ERRORs than this: VALID -> INVALID
+    min_ok_state_invalid: int = 5  # MinOkStateInvalid: OKs needed for INVALID -> VALID
+    max_error_state_invalid: int = 0  # MaxErrorStateInvalid: at most this many ERRORs for INVALID -> VALID
+
+    def validate(self, where: str) -> None:
+        require(self.timeout_cycles > 1.0, f"{where}.timeout_cycles",
+                f"expected > 1 (a shorter timeout fires between two on-time frames), got {self.timeout_cycles}")
+        require(self.first_timeout_s >= 0.0, f"{where}.first_timeout_s", f"expected >= 0 s, got {self.first_timeout_s}")
+        require(1 <= self.window_size <= 64, f"{where}.window_size", f"expected 1..64, got {self.window_size}")
+        for name in ("min_ok_state_init", "max_error_state_init", "min_ok_state_valid", "max_error_state_valid",
+                     "min_ok_state_invalid", "max_error_state_invalid"):
+            require(getattr(self, name) >= 0, f"{where}.{name}", f"expected >= 0, got {getattr(self, name)}")
+        # AUTOSAR E2E_SMConfigType constraints: leaving VALID is the hardest, re-entering it the hardest to earn.
+        require(self.min_ok_state_valid >= 1, f"{where}.min_ok_state_valid",
+                f"expected >= 1, got {self.min_ok_state_valid}")
+        require(self.min_ok_state_valid <= self.min_ok_state_init <= self.min_ok_state_invalid,
+                f"{where}.min_ok_state_init",
+                "expected min_ok_state_valid <= min_ok_state_init <= min_ok_state_invalid, got "
+                f"{self.min_ok_state_valid}, {self.min_ok_state_init}, {self.min_ok_state_invalid}")
+        require(self.max_error_state_valid >= self.max_error_state_init >= self.max_error_state_invalid,
+                f"{where}.max_error_state_init",
+                "expected max_error_state_valid >= max_error_state_init >= max_error_state_invalid, got "
+                f"{self.max_error_state_valid}, {self.max_error_state_init}, {self.max_error_state_invalid}")
+        for state in ("init", "valid", "invalid"):
+            ok, err = getattr(self, f"min_ok_state_{state}"), getattr(self, f"max_error_state_{state}")
+            require(ok + err <= self.window_size, f"{where}.min_ok_state_{state}",
+                    f"expected min_ok_state_{state} + max_error_state_{state} <= window_size {self.window_size}, "
+                    f"got {ok} + {err}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,4 +175,4 @@ class Calibration:
 def load_calibration(path: str | Path | None = None) -> Calibration:
     """Load and validate a calibration TOML (default: the shipped one)."""
     path = Path(path) if path is not None else DEFAULT_CALIBRATION
-    return from_table(Calibration, read_toml(path), f"{path}:")
+    return load_file(Calibration, path)

@@ -110,8 +110,8 @@ class RxConfig:
     ``window_size`` frame statuses; see ``ecu_fdi/rx.py`` for the semantics.
     """
 
-    timeout_cycles: float = 4.0  # a message times out after this many DBC cycle times without a valid frame
-    first_timeout_s: float = 0.5  # a message never seen this long after the first tick times out (ComFirstTimeout); 0 = off
+    timeout_cycles: float = 4.0  # timeout after this many DBC cycle times without a valid frame
+    first_timeout_s: float = 0.5  # never seen this long after the first tick: timeout (ComFirstTimeout); 0 = off
     window_size: int = 8  # WindowSize: frame statuses the OK/ERROR counts look back over
     min_ok_state_init: int = 3  # MinOkStateInit: OKs in the window for INIT -> VALID
     max_error_state_init: int = 1  # MaxErrorStateInit: more ERRORs than this: INIT -> INVALID
@@ -148,16 +148,97 @@ class RxConfig:
 
 @dataclass(frozen=True, slots=True)
 class EvalConfig:
-    """Residual evaluation, isolation and identification (owned by ecu_fdi.evaluation)."""
+    """Residual evaluation, isolation and identification (owned by ecu_fdi.evaluation).
 
-    window_s: float = 0.25
+    Residual order Res1..Res7 (Res1..4 in m/s, Res5..7 in N); component order Ks1..Ks4,
+    Bs1..Bs4. ``sigma`` and ``corr_ticks`` describe the healthy residual noise; fit them
+    from nominal runs with ``ecu_fdi.evaluation.fit_noise`` (see its docstring).
+    """
+
+    # sliding windows of the residual tests (multi-window GLR: short = fast when the noise
+    # is low, long = sensitive when it is high); a row alarms when any window's test fails
+    windows_s: tuple[float, ...] = (0.2, 0.5, 1.0)
+    # false-alarm probability per tick and residual, split over the windows (Bonferroni)
+    alpha: float = 1e-5
+    # minimum relevant relative change per component (covers the nominal parameter tolerance)
+    theta_min: tuple[float, float, float, float, float, float, float, float] = (0.02,) * 8
+    # an alarm is held while the statistic and the estimate stay above this fraction of their limits
+    release_ratio: float = 0.8
+    # healthy residual noise floor (1 sigma per sample, residual units); the online estimate only raises it
+    sigma: tuple[float, float, float, float, float, float, float] = (5e-4, 5e-4, 5e-4, 5e-4, 2.0, 2.0, 2.0)
+    # noise colour: variance inflation of a regressor-weighted sum (1 = white; fit_noise measures it)
+    corr_ticks: tuple[float, float, float, float, float, float, float] = (8.0,) * 7
+    # relative uncertainty of each residual's dominant nominal term (adds (k * scale)^2 to the variance)
+    model_uncertainty: tuple[float, float, float, float, float, float, float] = (0.0,) * 7
+    # a component's regressor counts in a window only if its corner's compression speed has this RMS, m/s
+    min_speed_rms: float = 0.02
+    # two regressors of a row with a squared correlation above this: the less excited one is dropped
+    max_collinearity: float = 0.95
+    # a window is complete when at least this fraction of its ticks had a usable residual
+    min_fill: float = 0.9
+    # online robust estimate of the noise level while healthy (raises sigma, never lowers it)
+    sigma_online: bool = True
+    sigma_tau_s: float = 2.0  # its memory
+    sigma_warmup_s: float = 0.5  # tests stay not completed until it has seen this much usable data
+    huber_k: float = 3.0  # squared normalised errors are clipped at huber_k^2 times the current level
+    band_z: float = 3.0  # displayed threshold: z of the noise band and of the estimate's uncertainty
+    # identification: least squares since the test started failing, growing, then capped
+    id_window_max_s: float = 2.0
+    id_min_s: float = 0.02  # isolation waits for this much identification data
+    id_hold_s: float = 0.3  # the estimate is kept (frozen) this long after the alarm falls
+    id_prior: float = 0.3  # prior 1-sigma of a relative change (regularises unexcited dampers)
+    id_z: float = 3.0  # a joint damper estimate is significant above id_z sigma and theta_min
+    isolation_timeout_s: float = 0.5  # a conflicting signature becomes "not isolable" after this long
+
+    def validate(self, where: str) -> None:
+        require(len(self.windows_s) >= 1 and all(0.0 < w <= 30.0 for w in self.windows_s), f"{where}.windows_s",
+                f"expected 1 or more windows of 0..30 s, got {self.windows_s}")
+        require(list(self.windows_s) == sorted(set(self.windows_s)), f"{where}.windows_s",
+                f"expected strictly increasing windows, got {self.windows_s}")
+        require(0.0 < self.alpha < 0.5, f"{where}.alpha", f"expected 0 < alpha < 0.5, got {self.alpha}")
+        require(all(0.0 <= t < 1.0 for t in self.theta_min), f"{where}.theta_min", f"expected 0..1, got {self.theta_min}")
+        require(0.0 < self.release_ratio <= 1.0, f"{where}.release_ratio", f"expected 0 < r <= 1, got {self.release_ratio}")
+        require(all(s > 0.0 for s in self.sigma), f"{where}.sigma", f"expected 7 values > 0, got {self.sigma}")
+        require(all(g >= 1.0 for g in self.corr_ticks), f"{where}.corr_ticks", f"expected 7 values >= 1, got {self.corr_ticks}")
+        require(all(k >= 0.0 for k in self.model_uncertainty), f"{where}.model_uncertainty",
+                f"expected 7 values >= 0, got {self.model_uncertainty}")
+        require(self.min_speed_rms > 0.0, f"{where}.min_speed_rms", f"expected > 0 m/s, got {self.min_speed_rms}")
+        require(0.0 < self.max_collinearity < 1.0, f"{where}.max_collinearity", f"expected 0..1, got {self.max_collinearity}")
+        require(0.0 < self.min_fill <= 1.0, f"{where}.min_fill", f"expected 0 < f <= 1, got {self.min_fill}")
+        for name in ("sigma_tau_s", "huber_k", "band_z", "id_window_max_s", "id_min_s", "id_prior", "id_z"):
+            require(getattr(self, name) > 0.0, f"{where}.{name}", f"expected > 0, got {getattr(self, name)}")
+        for name in ("sigma_warmup_s", "id_hold_s", "isolation_timeout_s"):
+            require(getattr(self, name) >= 0.0, f"{where}.{name}", f"expected >= 0 s, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True, slots=True)
 class DemConfig:
-    """Dem-style debouncing and DTC status handling (owned by ecu_fdi.dem)."""
+    """Dem-style debouncing and DTC status handling (owned by ecu_fdi.dem).
 
-    confirm_ticks: int = 10
+    Debounce times are converted to tick counts once (``int(T / dt)``, at least 1): a test
+    is qualified failed after ``*_fail_s`` of consecutive failed reports and qualified
+    passed after ``*_pass_s`` of passed ones (from 0 with jump-down).
+    """
+
+    suspension_fail_s: float = 0.05  # component and not-isolable DTCs
+    suspension_pass_s: float = 0.25
+    comm_fail_s: float = 0.02  # lost communication: the receive path already waited for its timeout
+    comm_pass_s: float = 0.1
+    ecu_fail_s: float = 0.0  # overrun: a single overrun tick qualifies
+    ecu_pass_s: float = 1.0
+    jump_down: bool = True  # a passed report on a positive counter restarts it from 0 (fast healing)
+    jump_up: bool = False  # a failed report on a negative counter restarts it from 0
+    confirm_cycles: int = 1  # operation cycles with a failure before confirmedDTC
+    aging_cycles: int = 40  # passed operation cycles before a confirmed DTC ages out
+    healing_cycles: int = 3  # passed operation cycles before the warning indicator goes off
+    comm_startup_s: float = 0.5  # comm tests start when a node was once OK or after this long
+
+    def validate(self, where: str) -> None:
+        for name in ("suspension_fail_s", "suspension_pass_s", "comm_fail_s", "comm_pass_s", "ecu_fail_s",
+                     "ecu_pass_s", "comm_startup_s"):
+            require(0.0 <= getattr(self, name) <= 600.0, f"{where}.{name}", f"expected 0..600 s, got {getattr(self, name)}")
+        for name in ("confirm_cycles", "aging_cycles", "healing_cycles"):
+            require(1 <= getattr(self, name) <= 255, f"{where}.{name}", f"expected 1..255, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True, slots=True)

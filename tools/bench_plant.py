@@ -1,0 +1,142 @@
+#!/usr/bin/env python3
+"""Benchmark: real-time factor of the plant (simulated s per wall s), with frame emission on.
+
+Ours: a :class:`plant_sim.runner.PlantSession` over a 25 s scenario (default
+``scenarios/paper_fig16.toml``) at the default step (RK4, 1 ms), emitting every sensor
+frame of the DBC (noise, quantisation, E2E counter and CRC, ``Frame`` objects); with
+``--bus virtual`` each frame is also sent on a python-can virtual bus.
+
+Peer, in the same run: CommonRoad's multi-body model
+(``vehiclemodels.vehicle_dynamics_mb.vehicle_dynamics_mb``, 29 states,
+``parameters_vehicle2`` = BMW 320i, ``init_mb``) under the same classical RK4 at 1 kHz in
+a Python loop, driven through the same steering manoeuvre (as a steering rate) with a
+constant acceleration. The peer emits no frames; it gets the integrator only.
+
+numba compile (or cache-load) time is measured separately, printed, and excluded.
+Targets (issue 2 section 7): ours >= 20x real time and >= 2x the peer.
+
+    .venv/bin/python tools/bench_plant.py [--scenario PATH] [--peer-duration S] [--bus virtual] [--repeat N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SCENARIO = ROOT / "scenarios" / "paper_fig16.toml"
+
+
+def bench_ours(scenario_path: Path, bus_name: str | None, repeat: int) -> dict:
+    from plant_sim.runner import PlantSession
+    from plant_sim.scenario import load_scenario
+
+    scenario = load_scenario(scenario_path)
+    # compile / cache-load of the numba code, outside the measurement
+    t0 = time.perf_counter()
+    warm = PlantSession(scenario)
+    for _ in range(2 * warm.chunk_samples + 1):
+        warm.advance()
+    compile_s = time.perf_counter() - t0
+
+    bus = send = None
+    if bus_name:
+        import can
+
+        from ecu_fdi.frame import to_message
+
+        bus = can.Bus(interface=bus_name, channel="bench_plant", ignore_config=True)
+        send = bus.send
+    best = math.inf
+    frames = 0
+    try:
+        for _ in range(repeat):
+            session = PlantSession(scenario)
+            t0 = time.perf_counter()
+            n = 0
+            while not session.done:
+                out = session.advance()
+                n += len(out)
+                if send is not None:
+                    for frame in out:
+                        send(to_message(frame))
+            best = min(best, time.perf_counter() - t0)
+            frames = n
+    finally:
+        if bus is not None:
+            bus.shutdown()
+    return {"sim_s": scenario.duration_s, "wall_s": best, "rtf": scenario.duration_s / best, "frames": frames,
+            "compile_s": compile_s, "dt": session.dt, "name": scenario.name,
+            "steering": scenario.inputs.steering_profile}
+
+
+def bench_peer(duration: float, steering, dt: float = 1e-3) -> dict:
+    from vehiclemodels.init_mb import init_mb
+    from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
+    from vehiclemodels.vehicle_dynamics_mb import vehicle_dynamics_mb
+
+    p = parameters_vehicle2()
+    x = [float(v) for v in init_mb([0.0, 0.0, 0.0, 5.0, 0.0, 0.0, 0.0], p)]  # 5 m/s, straight
+    assert len(x) == 29, len(x)
+    # the same manoeuvre: steering rate = slope of our piecewise-linear steering profile
+    t_s = np.asarray(steering.t_s, dtype=float)
+    d_s = np.asarray(steering.delta_rad, dtype=float)
+    slopes = (np.diff(d_s) / np.diff(t_s)).tolist() if len(t_s) > 1 else []
+    t_list = t_s.tolist()
+
+    def steer_rate(t: float) -> float:
+        i = int(np.searchsorted(t_list, t, side="right")) - 1
+        return slopes[i] if 0 <= i < len(slopes) else 0.0
+
+    accel = 0.45  # m/s^2, about our drive: 2 x 95 N m / R over the vehicle's mass
+    n_steps = int(round(duration / dt))
+    h2, h6 = 0.5 * dt, dt / 6.0
+    f = vehicle_dynamics_mb
+    # The model indexes its state element by element, so plain float lists are its fastest
+    # form (about 2.4x faster than numpy arrays here): the peer gets its best case.
+    t0 = time.perf_counter()
+    for k in range(n_steps):
+        t = k * dt
+        u = [steer_rate(t + h2), accel]  # input held over the step (evaluated at its midpoint)
+        k1 = f(x, u, p)
+        k2 = f([a + h2 * b for a, b in zip(x, k1)], u, p)
+        k3 = f([a + h2 * b for a, b in zip(x, k2)], u, p)
+        k4 = f([a + dt * b for a, b in zip(x, k3)], u, p)
+        # classical RK4: x += dt/6 (k1 + 2 k2 + 2 k3 + k4)
+        x = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
+    wall = time.perf_counter() - t0
+    if not all(math.isfinite(v) for v in x):
+        raise RuntimeError("peer model diverged")
+    return {"sim_s": duration, "wall_s": wall, "rtf": duration / wall, "v_end": float(x[3])}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario for our plant (25 s default)")
+    parser.add_argument("--peer-duration", type=float, default=10.0, help="simulated seconds of the peer (default 10)")
+    parser.add_argument("--bus", choices=("virtual",), help="also send every frame on a python-can bus")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of ours; the best is reported (default 3)")
+    args = parser.parse_args(argv)
+
+    ours = bench_ours(args.scenario, args.bus, max(1, args.repeat))
+    print(f"numba compile/cache-load (excluded): {ours['compile_s']:.2f} s")
+    print(f"ours : {ours['name']}, {ours['sim_s']:g} s simulated in {ours['wall_s']:.3f} s wall, "
+          f"RK4 dt {ours['dt'] * 1e3:g} ms, {ours['frames']} frames emitted"
+          f"{' and sent on a virtual bus' if args.bus else ''}: {ours['rtf']:.1f}x real time")
+    peer = bench_peer(args.peer_duration, ours["steering"], ours["dt"])
+    print(f"peer : CommonRoad multi-body (29 states, BMW 320i), RK4 dt {ours['dt'] * 1e3:g} ms in Python, "
+          f"{peer['sim_s']:g} s simulated in {peer['wall_s']:.3f} s wall: {peer['rtf']:.1f}x real time")
+    ratio = ours["rtf"] / peer["rtf"]
+    print(f"ratio: ours / peer = {ratio:.2f}")
+    ok = ours["rtf"] >= 20.0 and ratio >= 2.0
+    print(f"targets (>= 20x real time, >= 2x the peer): {'met' if ok else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -141,16 +141,17 @@ class Protector:
         self.spec = spec
         self.counter = 0
 
-    def encode(self, signals: dict[str, float]) -> bytes:
+    def encode(self, signals: dict[str, float], strict: bool = True) -> bytes:
         """Encode ``signals`` (physical values, without counter and CRC) into a protected payload.
 
-        Raises cantools' EncodeError if a value is outside its DBC range; senders clip
-        before calling if saturation is the intended behaviour.
+        With ``strict`` (the default), raises cantools' EncodeError if a value is outside
+        its DBC range. Senders that saturate values to the DBC ranges themselves pass
+        ``strict=False`` and skip cantools' per-signal checks (about 3x cheaper).
         """
         payload = dict(signals)
         payload[CRC_SIGNAL] = 0
         payload[COUNTER_SIGNAL] = self.counter
-        data = bytearray(self.message.encode(payload, scaling=True, padding=False, strict=True))
+        data = bytearray(self.message.encode(payload, scaling=True, padding=False, strict=strict))
         data[0] = self.spec.crc(data)
         self.counter = (self.counter + 1) % COUNTER_MODULO
         return bytes(data)

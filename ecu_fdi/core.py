@@ -1,0 +1,82 @@
+"""The pure fixed-step core of the diagnoser (STYLE point 1).
+
+``DiagnoserCore.step(TickInput) -> TickOutput`` is one tick at the calibration's fixed
+rate (default 200 Hz). It does no I/O, reads no clock and starts no thread; live
+operation, offline replay and the tests all drive this same object.
+
+One tick, in order::
+
+    TickInput (latest valid samples, fresh/valid masks, node status)
+      -> ResidualGenerator   matched-delay Kalman derivatives, Res1..Res7, sensitivities S
+      -> Diagnostics         evaluation (adaptive thresholds, evidence over time),
+                             isolation (signature matrix + identification), Dem (debounce,
+                             UDS status bits), comm-loss and overrun monitors
+      -> Transmitter         FDI_Status / FDI_DTC / FDI_Residual frames, counter and CRC
+      -> TickOutput
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from cantools.database.can import Database
+
+from ecu_fdi.calibration import Calibration
+from ecu_fdi.evaluation import Diagnostics
+from ecu_fdi.residuals import ResidualGenerator
+from ecu_fdi.tick import TickInput, TickOutput
+from ecu_fdi.tx import STATE_DEGRADED, STATE_INIT, STATE_OVERRUN, STATE_RUN, Transmitter
+
+
+class DiagnoserCore:
+    """Residuals, evaluation, DTC handling and output frames, one tick at a time."""
+
+    def __init__(self, cal: Calibration, db: Database) -> None:
+        self.cal = cal
+        self.residuals = ResidualGenerator(cal)
+        self.diagnostics = Diagnostics(cal)
+        self.tx = Transmitter(db, cal.ecu.dt)
+        self.tick = 0
+        self.overruns = 0
+
+    def step(self, inp: TickInput) -> TickOutput:
+        rs = self.residuals.step(inp.values, inp.fresh, inp.valid)
+        d = self.diagnostics.step(rs.r, rs.S, rs.usable, rs.scale, inp.node_status, inp.overrun)
+        if inp.overrun:
+            self.overruns += 1
+        if inp.overrun:
+            state = STATE_OVERRUN
+        elif not rs.usable.any():
+            state = STATE_INIT if self.tick * self.cal.ecu.dt < self.cal.kalman.settle_s else STATE_DEGRADED
+        elif not rs.usable.all():
+            state = STATE_DEGRADED
+        else:
+            state = STATE_RUN
+        active = self.diagnostics.active()
+        frames = self.tx.step(
+            self.tick,
+            inp.t,
+            residuals=rs.r,
+            thresholds=d.thresholds,
+            alarms=d.alarms,
+            completed=d.completed,
+            stats=d.stat,
+            component_flags=self.diagnostics.component_flags(),
+            node_status=inp.node_status,
+            ecu_state=state,
+            overrun_count=self.overruns,
+            events=d.events,
+            active=active,
+        )
+        out = TickOutput(
+            tick=self.tick,
+            t=inp.t,
+            residuals=np.array(rs.r),
+            thresholds=np.array(d.thresholds),
+            alarms=np.array(d.alarms),
+            completed=np.array(d.completed),
+            estimates=np.array(d.estimates),
+            events=d.events,
+            frames=tuple(frames),
+        )
+        self.tick += 1
+        return out

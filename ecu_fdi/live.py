@@ -1,0 +1,116 @@
+"""The live ECU: a thin shell that owns the bus, the clock and the rate (STYLE point 2).
+
+It runs the same :class:`~ecu_fdi.ecu.Ecu` as replay, on a fixed-rate loop with absolute
+deadlines on a monotonic clock. A python-can Notifier thread only queues received
+frames, stamped with their arrival time on that clock; the loop thread owns the ECU, so
+no lock is needed. The bus is injected (tests hand it a virtual bus).
+
+Overruns: a tick that starts more than one period after its deadline counts as an
+overrun, is reported to the core (status frame, overrun DTC) and the schedule is
+re-anchored instead of bursting to catch up.
+
+Shutdown: SIGINT/SIGTERM (or ``stop()``) end the loop; the Notifier is stopped before the
+bus is shut down.
+"""
+
+from __future__ import annotations
+
+import collections
+import signal
+import threading
+import time
+from collections.abc import Callable
+
+import can
+
+from ecu_fdi.ecu import Ecu
+from ecu_fdi.frame import Frame, to_message
+from ecu_fdi.tick import TickOutput
+
+
+class _Inbox(can.Listener):
+    """Notifier-side listener: stamps and queues frames, nothing else."""
+
+    def __init__(self, clock: Callable[[], float]) -> None:
+        self.queue: collections.deque[tuple[float, can.Message]] = collections.deque()
+        self.clock = clock
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.queue.append((self.clock(), msg))
+
+    def on_error(self, exc: Exception) -> None:  # a broken bus ends the run in the loop thread
+        self.error = exc
+
+
+class LiveEcu:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        ecu: Ecu,
+        time_scale: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.bus, self.ecu = bus, ecu
+        self.time_scale = time_scale
+        self.clock, self.sleep = clock, sleep
+        self._stop = threading.Event()
+        self.ticks = 0
+        self.overruns = 0
+        self.sent = 0
+        self.send_errors = 0
+
+    def stop(self, *_: object) -> None:
+        self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGINT, self.stop)
+        signal.signal(signal.SIGTERM, self.stop)
+
+    def run(self, duration_s: float | None = None, on_tick: Callable[[TickOutput], None] | None = None) -> None:
+        """Run until stopped or until ``duration_s`` of ECU time has passed.
+
+        Deadlines sit on the absolute grid ``origin + n * period`` (no drift). ECU time is
+        ``(wall - origin) / time_scale``, for ticks and frame arrivals alike.
+        """
+        inbox = _Inbox(self.clock)
+        notifier = can.Notifier(self.bus, [inbox], timeout=0.05)
+        period = self.ecu.dt * self.time_scale  # wall seconds per tick
+        scale = self.time_scale
+        try:
+            origin = self.clock()
+            deadline = origin + period
+            while not self._stop.is_set():
+                now = self.clock()
+                if now < deadline:
+                    self.sleep(deadline - now)
+                    now = self.clock()
+                overrun = now - deadline > period
+                if overrun:
+                    self.overruns += 1
+                    # Skip the missed ticks (stay on the grid) rather than burst to catch up.
+                    deadline += int((now - deadline) // period) * period
+                t_ecu = (deadline - origin) / scale
+                while inbox.queue:
+                    arrival, msg = inbox.queue.popleft()
+                    self.ecu.on_frame(
+                        Frame((arrival - origin) / scale, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame)
+                    )
+                out = self.ecu.tick(t_ecu, overrun=overrun)
+                self.ticks += 1
+                for f in out.frames:
+                    try:
+                        self.bus.send(to_message(f))
+                        self.sent += 1
+                    except can.CanError:
+                        self.send_errors += 1  # full TX queue: the frame is lost, the ECU goes on
+                if on_tick is not None:
+                    on_tick(out)
+                if getattr(inbox, "error", None) is not None:
+                    raise inbox.error
+                if duration_s is not None and t_ecu >= duration_s:
+                    break
+                deadline += period
+        finally:
+            notifier.stop()
+            self.bus.shutdown()

@@ -58,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", help="plot residuals and thresholds (needs matplotlib)")
     p.add_argument("--skip-bad", action="store_true", help="count and report malformed lines instead of stopping")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no timeline")
+    p.add_argument("-v", "--verbose", action="store_true", help="timeline of every status-bit change (also the test-completed bits)")
     _common(p)
 
     p = sub.add_parser("run", help="run the live ECU on a CAN bus", epilog=EPILOG_RUN, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -84,12 +85,15 @@ def _load(args: argparse.Namespace):
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from ecu_fdi.ecu import Ecu
+    from ecu_fdi.errors import TraceError
     from ecu_fdi.logio import BadLine, CandumpWriter, read_trace
     from ecu_fdi.replay import replay
 
     cal, db = _load(args)
     ecu = Ecu(cal, db)
     trace = Path(args.trace)
+    if not trace.is_file():
+        raise TraceError(f"{trace}: no such trace file")
     bad: list[BadLine] = []
     frames = read_trace(trace, skip_bad=args.skip_bad, bad=bad)
     progress = None
@@ -121,8 +125,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         "ticks": res.ticks,
     }
     if not args.quiet:
-        lines = res.dtcs.timeline_lines()
-        print(f"DTC timeline ({len(lines)} status changes):" if lines else "DTC timeline: no DTC changed status")
+        lines = res.dtcs.timeline_lines(every_change=args.verbose)
+        print(f"DTC timeline ({len(lines)} changes):" if lines else "DTC timeline: no DTC failed")
         for line in lines:
             print("  " + line)
         fr = report["frames"]
@@ -156,9 +160,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     def watch(out):
         for f in out.frames:
-            n = len(dtcs.timeline)
+            n = len(dtcs.main_timeline)
             dtcs.on_frame(f)
-            if len(dtcs.timeline) > n:  # a status change: print it as it happens
+            if len(dtcs.main_timeline) > n:  # a main status change: print it as it happens
                 print("  " + dtcs.timeline_lines()[-1], flush=True)
 
     print(f"ecu-fdi: running on {args.interface}:{args.channel} at {cal.ecu.rate_hz:g} Hz (Ctrl-C stops)", file=sys.stderr, flush=True)

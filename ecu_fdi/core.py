@@ -37,13 +37,15 @@ class DiagnoserCore:
         self.tx = Transmitter(db, cal.ecu.dt)
         self.tick = 0
         self.overruns = 0
+        self._overrun_unreported = False
 
     def step(self, inp: TickInput) -> TickOutput:
         rs = self.residuals.step(inp.values, inp.fresh, inp.valid)
         d = self.diagnostics.step(rs.r, rs.S, rs.usable, rs.scale, inp.node_status, inp.overrun)
         if inp.overrun:
             self.overruns += 1
-        if inp.overrun:
+            self._overrun_unreported = True  # shown in the next status frame, whichever tick it is
+        if self._overrun_unreported:
             state = STATE_OVERRUN
         elif not rs.usable.any():
             state = STATE_INIT if self.tick * self.cal.ecu.dt < self.cal.kalman.settle_s else STATE_DEGRADED
@@ -78,5 +80,7 @@ class DiagnoserCore:
             events=d.events,
             frames=tuple(frames),
         )
+        if self.tx.status_due(self.tick):
+            self._overrun_unreported = False
         self.tick += 1
         return out

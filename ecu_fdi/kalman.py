@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
@@ -76,10 +77,10 @@ class SteadyState:
         """
         f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
         zinv = np.exp(-2j * np.pi * f * self.dt)
-        A = self.closed_loop
-        out = np.empty((f.size, 3), dtype=complex)
-        for i, zi in enumerate(zinv):
-            out[i] = np.linalg.solve(np.eye(3) - A * zi, self.K)
+        # One batched 3x3 solve per frequency: (I - A z^-1) x = K
+        lhs = np.eye(3) - self.closed_loop[None, :, :] * zinv[:, None, None]
+        rhs = np.broadcast_to(self.K.astype(complex), (f.size, 3))[..., None]
+        out = np.linalg.solve(lhs, rhs)[..., 0]
         return out.reshape(np.shape(freq_hz) + (3,))
 
     def rate_gain(self, freq_hz: np.ndarray | float) -> np.ndarray:
@@ -136,8 +137,10 @@ def steady_state(dt: float, q_over_r: float) -> SteadyState:
     return SteadyState(dt, q_over_r, F, H, B, Q, R, K, P_prior, 0.5 * (P_post + P_post.T))
 
 
+@lru_cache(maxsize=32)
 def q_over_r_for_bandwidth(dt: float, bandwidth_hz: float) -> float:
-    """The q/r whose steady-state filter has the rate bandwidth ``bandwidth_hz``."""
+    """The q/r whose steady-state filter has the rate bandwidth ``bandwidth_hz`` (cached: a
+    pure function of two numbers, and a root search over frequency responses)."""
     nyq = 0.5 / dt
     if not 0.0 < bandwidth_hz < 0.25 * nyq:
         raise ConfigError(

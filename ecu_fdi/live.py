@@ -79,8 +79,9 @@ class LiveEcu:
         scale = self.time_scale
         try:
             origin = self.clock()
-            deadline = origin + period
+            n = 1  # index of the next tick on the grid origin + n * period
             while not self._stop.is_set():
+                deadline = origin + n * period
                 now = self.clock()
                 if now < deadline:
                     self.sleep(deadline - now)
@@ -89,8 +90,8 @@ class LiveEcu:
                 if overrun:
                     self.overruns += 1
                     # Skip the missed ticks (stay on the grid) rather than burst to catch up.
-                    deadline += int((now - deadline) // period) * period
-                t_ecu = (deadline - origin) / scale
+                    n += int((now - deadline) // period)
+                t_ecu = n * self.ecu.dt  # ECU time of this tick, exact on the grid
                 while inbox.queue:
                     arrival, msg = inbox.queue.popleft()
                     self.ecu.on_frame(
@@ -108,9 +109,9 @@ class LiveEcu:
                     on_tick(out)
                 if getattr(inbox, "error", None) is not None:
                     raise inbox.error
-                if duration_s is not None and t_ecu >= duration_s:
+                if duration_s is not None and t_ecu >= duration_s - 0.5 * self.ecu.dt:
                     break
-                deadline += period
+                n += 1
         finally:
             notifier.stop()
             self.bus.shutdown()

@@ -82,6 +82,10 @@ class Transmitter:
         self._rr_dtc = 0
         self._rr_res = 0
 
+    def status_due(self, tick: int) -> bool:
+        """True if the FDI_Status frame goes out at ``tick``."""
+        return tick % self._status_every == 0
+
     def _ticks(self, message) -> int:
         period = cycle_time_s(message)
         return max(1, int(round(period / self.dt))) if period else 1

@@ -23,6 +23,7 @@ from ecu_fdi.frame import Frame
 from ecu_fdi.tx import mask_candidates
 
 TEST_FAILED, CONFIRMED = 0x01, 0x08
+_MAIN_BITS = 0x01 | 0x04 | 0x08  # testFailed, pendingDTC, confirmedDTC
 _LETTERS = "PCBU"
 
 
@@ -61,6 +62,7 @@ class DtcMonitor:
         self._last_counter: int | None = None
         self.t0 = t0  # subtracted from frame times (bus clock -> scenario time)
         self.timeline: list[DtcRecord] = []  # status changes only
+        self.main_timeline: list[DtcRecord] = []  # changes of testFailed, pending or confirmed
         self.rejected = 0  # DTC frames failing E2E (CRC)
         self._status: dict[int, int] = {}
         self._open: dict[int, Episode] = {}
@@ -88,6 +90,8 @@ class DtcMonitor:
         if prev != rec.status:
             self.timeline.append(rec)
             self._status[rec.dtc] = rec.status
+            if (prev or 0) & _MAIN_BITS != rec.status & _MAIN_BITS:
+                self.main_timeline.append(rec)
         ep = self._open.get(rec.dtc)
         failed = bool(rec.status & TEST_FAILED)
         if ep is None and failed and rec.status & CONFIRMED:
@@ -135,10 +139,12 @@ class DtcMonitor:
             if dtc_to_str(ep.dtc)[0] != "C"
         ]
 
-    def timeline_lines(self) -> list[str]:
-        """Human-readable DTC timeline: one line per status change."""
+    def timeline_lines(self, every_change: bool = False) -> list[str]:
+        """Human-readable DTC timeline: one line per change of testFailed, pending or
+        confirmed (``every_change``: per change of any status bit, e.g. the test-completed
+        bits clearing at start-up)."""
         lines = []
-        for rec in self.timeline:
+        for rec in self.timeline if every_change else self.main_timeline:
             flags = _status_text(rec.status)
             extra = ""
             if rec.candidates:

@@ -58,7 +58,7 @@ examples:
   plant-sim run scenarios/nominal.toml --interface socketcan --channel vcan0
   cantools decode dbc/fdi_vehicle.dbc < fig16.log                 # read the log back
 
-python-can's virtual interface connects buses of one process only (the lead's fdi-hil runs
+python-can's virtual interface connects buses of one process only (fdi-hil runs
 plant, ECU and bench in one process on it); to reach other processes use socketcan (vcan0).
 
 exit status: 0 done, 2 error (bad scenario, bus that cannot be opened, unwritable output),

@@ -3,7 +3,7 @@
 :class:`PlantSession` is a pure, clock-free core (STYLE example 1): it advances in
 simulated time, one sample instant of the sensor grid per :meth:`PlantSession.advance`,
 and returns the frames due there, timestamped with simulated time. It does no I/O; the
-``plant-sim`` command and the lead's HIL runner own the bus and the clock.
+``plant-sim`` command and the HIL runner (``plant_sim/hil.py``) own the bus and the clock.
 
 How it stays fast. The numba RK4 (``plant_sim.model.integrate``) runs over *chunks* of
 several sample instants at once (``chunk_samples``, 20 x 5 ms by default), and the

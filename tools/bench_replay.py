@@ -107,18 +107,19 @@ def main() -> int:
     for inp in inputs:
         core.step(inp)
     core_us = (time.perf_counter() - t0) / len(inputs) * 1e6
-    bank = core.residuals.filter if hasattr(core.residuals, "filter") else None
-    filt_us = float("nan")
-    if bank is not None:
-        import numpy as np
+    import numpy as np
 
-        z = np.zeros(bank.x.shape[1]) if hasattr(bank, "x") else None
-        mask = np.ones_like(z, dtype=bool)
-        reps = 20000
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            bank.step(z, mask)
-        filt_us = (time.perf_counter() - t0) / reps * 1e6
+    bank = core.residuals.bank  # the one Kalman bank of all residual channels
+    z = np.zeros(bank.x.shape[1])
+    u = np.zeros(bank.x.shape[1])
+    mask = np.ones_like(z, dtype=bool)
+    reps = 20000
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        bank.predict(u)
+        bank.update(z, mask)
+    filt_us = (time.perf_counter() - t0) / reps * 1e6
+    n_channels = bank.x.shape[1]
 
     fps_bare, fps_read, fps_full = n_lines / t_bare, n_lines / t_read, n_lines / t_full
     print(f"trace: {trace.name}, {n_lines:,} frames, {ticks:,} ECU ticks")
@@ -127,7 +128,7 @@ def main() -> int:
     print(f"replay all-in               : {fps_full:12,.0f} frames/s  ({fps_full / fps_bare:.2f} x LogReader; target >= 0.5)")
     print(f"                              {fps_full / 9009:12.1f} x a full 1 Mbit/s bus (9,009 frames/s; target >= 10)")
     print(f"core step (residuals, evaluation, Dem, TX): {core_us:8.1f} us/step")
-    print(f"Kalman filter step (all channels)          : {filt_us:8.2f} us/step")
+    print(f"Kalman filter step ({n_channels} channels)           : {filt_us:8.2f} us/step")
     if tmp is not None:
         tmp.cleanup()
     return 0

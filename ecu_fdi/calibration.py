@@ -158,16 +158,22 @@ class EvalConfig:
     # sliding windows of the residual tests (multi-window GLR: short = fast when the noise
     # is low, long = sensitive when it is high); a row alarms when any window's test fails
     windows_s: tuple[float, ...] = (0.2, 0.5, 1.0)
+    # the tests use every tick's sample; their verdicts are refreshed every decision_s (block processing,
+    # windows are rounded to whole blocks): 50 ms costs a fifth of per-tick decisions and ~0.03 s of latency
+    decision_s: float = 0.05
     # false-alarm probability per tick and residual, split over the windows (Bonferroni)
     alpha: float = 1e-5
     # minimum relevant relative change per component (covers the nominal parameter tolerance)
     theta_min: tuple[float, float, float, float, float, float, float, float] = (0.02,) * 8
-    # an alarm is held while the statistic and the estimate stay above this fraction of their limits
+    # an alarm is held while the statistic and the estimate stay above this fraction of their limits...
     release_ratio: float = 0.8
+    # ...unless the short window no longer fires and favours "no change" over the identified change
+    # by this log-likelihood ratio (the fault has gone; the long windows only hold old evidence)
+    release_llr: float = 4.0
     # healthy residual noise floor (1 sigma per sample, residual units); the online estimate only raises it
-    sigma: tuple[float, float, float, float, float, float, float] = (5e-4, 5e-4, 5e-4, 5e-4, 2.0, 2.0, 2.0)
+    sigma: tuple[float, float, float, float, float, float, float] = (1e-4, 1e-4, 1e-4, 1e-4, 3.0, 3.0, 3.0)
     # noise colour: variance inflation of a regressor-weighted sum (1 = white; fit_noise measures it)
-    corr_ticks: tuple[float, float, float, float, float, float, float] = (8.0,) * 7
+    corr_ticks: tuple[float, float, float, float, float, float, float] = (11.0,) * 4 + (8.0,) * 3
     # relative uncertainty of each residual's dominant nominal term (adds (k * scale)^2 to the variance)
     model_uncertainty: tuple[float, float, float, float, float, float, float] = (0.0,) * 7
     # a component's regressor counts in a window only if its corner's compression speed has this RMS, m/s
@@ -185,16 +191,31 @@ class EvalConfig:
     # identification: least squares since the test started failing, growing, then capped
     id_window_max_s: float = 2.0
     id_min_s: float = 0.02  # isolation waits for this much identification data
-    id_hold_s: float = 0.3  # the estimate is kept (frozen) this long after the alarm falls
+    id_settle_s: float = 0.15  # this long after the alarm, the identification restarts if the latest data disagree; 0 = never
+    id_misfit: float = 4.0  # ...or if its fit error exceeds the noise model's this many times (an onset transient)
+    id_hold_s: float = 1.0  # the estimate is kept (frozen) this long after the alarm falls, across alarm gaps
     id_prior: float = 0.3  # prior 1-sigma of a relative change (regularises unexcited dampers)
     id_z: float = 3.0  # a joint damper estimate is significant above id_z sigma and theta_min
-    isolation_timeout_s: float = 0.5  # a conflicting signature becomes "not isolable" after this long
+    id_consistency_alpha: float = 1e-3  # latest data inconsistent with the estimate at this level are not fed to it
+    id_stale_llr: float = 2.0  # ...nor, without a firing short window, data favouring "no change" by this log-likelihood
+    id_reanchor_s: float = 0.8  # inconsistent this long while the fault still shows: the estimate restarts
+    # isolating one damper waits while another resolvable damper has |theta| + exclude_z sigma >= theta_min
+    # (0: its estimate is not below the tolerance; -0.5: it is half a sigma beyond it; -1: a sigma beyond)
+    exclude_z: float = -0.5
+    exclude_sigma_ratio: float = 2.0  # ...and only an estimate with sigma <= this times theta_min can show it unchanged
+    # a damper counts (can block) if its identification reaches sigma <= this times theta_min within id_window_max_s
+    resolve_ratio: float = 0.75
+    isolation_timeout_s: float = 1.0  # a conflicting signature becomes "not isolable" after this long
+    # a damper may be isolated from part of its column when the joint estimate names it alone
+    isolate_partial: bool = True
 
     def validate(self, where: str) -> None:
         require(len(self.windows_s) >= 1 and all(0.0 < w <= 30.0 for w in self.windows_s), f"{where}.windows_s",
                 f"expected 1 or more windows of 0..30 s, got {self.windows_s}")
         require(list(self.windows_s) == sorted(set(self.windows_s)), f"{where}.windows_s",
                 f"expected strictly increasing windows, got {self.windows_s}")
+        require(0.0 < self.decision_s <= min(self.windows_s), f"{where}.decision_s",
+                f"expected 0 < decision_s <= the shortest window {min(self.windows_s)} s, got {self.decision_s}")
         require(0.0 < self.alpha < 0.5, f"{where}.alpha", f"expected 0 < alpha < 0.5, got {self.alpha}")
         require(all(0.0 <= t < 1.0 for t in self.theta_min), f"{where}.theta_min", f"expected 0..1, got {self.theta_min}")
         require(0.0 < self.release_ratio <= 1.0, f"{where}.release_ratio", f"expected 0 < r <= 1, got {self.release_ratio}")
@@ -205,9 +226,16 @@ class EvalConfig:
         require(self.min_speed_rms > 0.0, f"{where}.min_speed_rms", f"expected > 0 m/s, got {self.min_speed_rms}")
         require(0.0 < self.max_collinearity < 1.0, f"{where}.max_collinearity", f"expected 0..1, got {self.max_collinearity}")
         require(0.0 < self.min_fill <= 1.0, f"{where}.min_fill", f"expected 0 < f <= 1, got {self.min_fill}")
-        for name in ("sigma_tau_s", "huber_k", "band_z", "id_window_max_s", "id_min_s", "id_prior", "id_z"):
+        require(-self.id_z < self.exclude_z <= self.id_z, f"{where}.exclude_z",
+                f"expected -id_z < exclude_z <= id_z ({self.id_z}), got {self.exclude_z}")
+        require(self.resolve_ratio > 0.0, f"{where}.resolve_ratio", f"expected > 0, got {self.resolve_ratio}")
+        require(self.exclude_sigma_ratio > 0.0, f"{where}.exclude_sigma_ratio", f"expected > 0, got {self.exclude_sigma_ratio}")
+        require(0.0 < self.id_consistency_alpha < 0.5, f"{where}.id_consistency_alpha",
+                f"expected 0 < alpha < 0.5, got {self.id_consistency_alpha}")
+        for name in ("sigma_tau_s", "huber_k", "band_z", "id_window_max_s", "id_min_s", "id_prior", "id_z",
+                     "id_reanchor_s", "id_stale_llr", "release_llr", "id_misfit"):
             require(getattr(self, name) > 0.0, f"{where}.{name}", f"expected > 0, got {getattr(self, name)}")
-        for name in ("sigma_warmup_s", "id_hold_s", "isolation_timeout_s"):
+        for name in ("sigma_warmup_s", "id_hold_s", "isolation_timeout_s", "id_settle_s"):
             require(getattr(self, name) >= 0.0, f"{where}.{name}", f"expected >= 0 s, got {getattr(self, name)}")
 
 
@@ -220,18 +248,18 @@ class DemConfig:
     passed after ``*_pass_s`` of passed ones (from 0 with jump-down).
     """
 
-    suspension_fail_s: float = 0.05  # component and not-isolable DTCs
-    suspension_pass_s: float = 0.25
+    suspension_fail_s: float = 0.02  # component and not-isolable DTCs (the evaluation already decides per 50 ms block)
+    suspension_pass_s: float = 0.5  # bridges a brief gap in the alarm (the onset transient of an abrupt spring change)
     comm_fail_s: float = 0.02  # lost communication: the receive path already waited for its timeout
     comm_pass_s: float = 0.1
     ecu_fail_s: float = 0.0  # overrun: a single overrun tick qualifies
     ecu_pass_s: float = 1.0
     jump_down: bool = True  # a passed report on a positive counter restarts it from 0 (fast healing)
-    jump_up: bool = False  # a failed report on a negative counter restarts it from 0
+    jump_up: bool = True  # a failed report on a negative counter restarts it from 0 (fast confirmation)
     confirm_cycles: int = 1  # operation cycles with a failure before confirmedDTC
     aging_cycles: int = 40  # passed operation cycles before a confirmed DTC ages out
     healing_cycles: int = 3  # passed operation cycles before the warning indicator goes off
-    comm_startup_s: float = 0.5  # comm tests start when a node was once OK or after this long
+    comm_startup_s: float = 0.5  # comm tests start when a node was once OK or after this long (a node never heard of)
 
     def validate(self, where: str) -> None:
         for name in ("suspension_fail_s", "suspension_pass_s", "comm_fail_s", "comm_pass_s", "ecu_fail_s",

@@ -67,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of ECU time (default: run until SIGINT/SIGTERM)")
     p.add_argument("--time-scale", type=float, default=1.0, metavar="X", help="run X times slower than real time (for slow machines; default 1)")
     p.add_argument("--report", metavar="REPORT.json", help="write detections and frame counts as JSON at the end")
+    p.add_argument("--start-on-traffic", action="store_true", help="start the fixed-rate schedule at the first received frame (bench use: the sensors boot after the ECU)")
     _common(p)
 
     p = sub.add_parser("dtcs", help="print the DTC table")
@@ -166,7 +167,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 print("  " + dtcs.timeline_lines()[-1], flush=True)
 
     print(f"ecu-fdi: running on {args.interface}:{args.channel} at {cal.ecu.rate_hz:g} Hz (Ctrl-C stops)", file=sys.stderr, flush=True)
-    live.run(duration_s=args.duration, on_tick=watch)
+    live.run(duration_s=args.duration, on_tick=watch, start_on_traffic=args.start_on_traffic)
     fr = ecu.receiver.report()
     print(f"ticks {live.ticks}, overruns {live.overruns}, frames sent {live.sent} (send errors {live.send_errors}), received {fr['received']}, rejected {fr['rejected']}", file=sys.stderr)
     if args.report:

@@ -67,17 +67,28 @@ class LiveEcu:
         signal.signal(signal.SIGINT, self.stop)
         signal.signal(signal.SIGTERM, self.stop)
 
-    def run(self, duration_s: float | None = None, on_tick: Callable[[TickOutput], None] | None = None) -> None:
+    def run(
+        self,
+        duration_s: float | None = None,
+        on_tick: Callable[[TickOutput], None] | None = None,
+        start_on_traffic: bool = False,
+    ) -> None:
         """Run until stopped or until ``duration_s`` of ECU time has passed.
 
         Deadlines sit on the absolute grid ``origin + n * period`` (no drift). ECU time is
-        ``(wall - origin) / time_scale``, for ticks and frame arrivals alike.
+        ``(wall - origin) / time_scale``, for ticks and frame arrivals alike. With
+        ``start_on_traffic`` the origin is the arrival of the first frame.
         """
         inbox = _Inbox(self.clock)
         notifier = can.Notifier(self.bus, [inbox], timeout=0.05)
         period = self.ecu.dt * self.time_scale  # wall seconds per tick
         scale = self.time_scale
         try:
+            if start_on_traffic:
+                # Bench use: start the schedule with the first frame, so that an ECU started
+                # before its sensors does not time them out while they boot.
+                while not inbox.queue and not self._stop.is_set():
+                    self.sleep(0.001)
             origin = self.clock()
             n = 1  # index of the next tick on the grid origin + n * period
             while not self._stop.is_set():

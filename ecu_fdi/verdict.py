@@ -18,19 +18,15 @@ from dataclasses import dataclass, field
 
 from cantools.database.can import Database
 
+from ecu_fdi.dem import status_text
+from ecu_fdi.dtc import dtc_to_str
 from ecu_fdi.e2e import E2EStatus, check, e2e_spec
 from ecu_fdi.frame import Frame
+from ecu_fdi.tick import COMPONENTS
 from ecu_fdi.tx import mask_candidates
 
 TEST_FAILED, CONFIRMED = 0x01, 0x08
 _MAIN_BITS = 0x01 | 0x04 | 0x08  # testFailed, pendingDTC, confirmedDTC
-_LETTERS = "PCBU"
-
-
-def dtc_to_str(dtc: int) -> str:
-    """SAE J2012 text of a 3-byte DTC, e.g. 0x5A1092 -> 'C1A10-92'."""
-    hi = dtc >> 16
-    return f"{_LETTERS[hi >> 6]}{(hi >> 4) & 0x3}{hi & 0xF:X}{(dtc >> 8) & 0xFF:02X}-{dtc & 0xFF:02X}"
 
 
 @dataclass(slots=True)
@@ -156,16 +152,11 @@ class DtcMonitor:
 
 
 def _component_order(name: str) -> int:
-    from ecu_fdi.tick import COMPONENTS
-
     return COMPONENTS.index(name)
 
 
-_BITS = ((0x01, "TF"), (0x02, "TFTOC"), (0x04, "PDTC"), (0x08, "CDTC"), (0x10, "TNCSLC"), (0x20, "TFSLC"), (0x40, "TNCTOC"), (0x80, "WIR"))
-
-
 def _status_text(status: int) -> str:
-    return "[" + " ".join(name for bit, name in _BITS if status & bit) + "]"
+    return f"[{status_text(status)}]"
 
 
 class ResidualMonitor:

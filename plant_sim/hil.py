@@ -83,6 +83,7 @@ class HilResult:
     ticks: int
     wall_s: float
     bus_frames: int = 0
+    processes: dict | None = None  # separate-process runs: the plant's summary, the ECU's overruns
 
 
 def run_virtual(scenario, *, cal=None, db=None, noise=None, seed=None, channel="vcan0", bench_faults=False, log=None, progress=None) -> HilResult:
@@ -173,7 +174,7 @@ def run_processes(scenario_path: Path, scenario, args) -> HilResult:
     ecu_report = tmp / "ecu.json"
     py = sys.executable
     common = ["--interface", args.interface, "--channel", args.channel, "--time-scale", str(scale)]
-    ecu_cmd = [py, "-m", "ecu_fdi.cli", "run", *common, "--report", str(ecu_report)]
+    ecu_cmd = [py, "-m", "ecu_fdi.cli", "run", *common, "--report", str(ecu_report), "--start-on-traffic"]
     if args.calibration:
         ecu_cmd += ["--calibration", args.calibration]
     plant_cmd = [py, "-m", "plant_sim.cli", "run", str(scenario_path), *common]
@@ -185,6 +186,7 @@ def run_processes(scenario_path: Path, scenario, args) -> HilResult:
     started = time.perf_counter()
     ecu_proc = subprocess.Popen(ecu_cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     frames_seen = 0
+    plant_summary = ""
     try:
         # Wait until the ECU announces itself, so that it sees the plant's first frames.
         line = ecu_proc.stderr.readline()
@@ -207,8 +209,9 @@ def run_processes(scenario_path: Path, scenario, args) -> HilResult:
                     if writer:
                         writer.write(fr)
             if tail_until is None and plant_proc.poll() is not None:
+                plant_summary = plant_proc.stderr.read().strip()
                 if plant_proc.returncode != 0:
-                    raise BusError(f"plant-sim failed ({plant_proc.returncode}): {plant_proc.stderr.read().strip()}")
+                    raise BusError(f"plant-sim failed ({plant_proc.returncode}): {plant_summary}")
                 tail_until = time.monotonic() + 2.0 * scale  # let the ECU heal and report
             if tail_until is not None and time.monotonic() >= tail_until:
                 break
@@ -223,10 +226,13 @@ def run_processes(scenario_path: Path, scenario, args) -> HilResult:
         if writer:
             writer.close()
     frames = {}
+    ecu_json = {}
     if ecu_report.exists():
         ecu_json = json.loads(ecu_report.read_text())
         frames = ecu_json.get("frames", {})
-    return HilResult(dtcs, resmon, frames, 0, time.perf_counter() - started, frames_seen)
+    res = HilResult(dtcs, resmon, frames, int(ecu_json.get("ticks", 0)), time.perf_counter() - started, frames_seen)
+    res.processes = {"plant": plant_summary.splitlines()[-1:] if plant_summary else [], "ecu_overruns": ecu_json.get("overruns")}
+    return res
 
 
 def checks(injected: list[dict], detections: list[dict], other: list[dict], max_latency: float, max_clear: float, max_est: float) -> list[dict]:
@@ -317,6 +323,7 @@ def _main(args) -> int:
         "checks": checks(injected, detections, other, args.max_latency, args.max_clear, args.max_est_error),
         "frames": res.frames,
         "wall_s": round(res.wall_s, 3),
+        **({"processes": res.processes} if res.processes else {}),
     }
     ok = all(c["ok"] for c in report["checks"])
     print(f"{scenario.name}: {args.interface}, noise {noise}, seed {seed}, {scenario.duration_s:g} s simulated in {res.wall_s:.1f} s")

@@ -204,15 +204,18 @@ def run_processes(scenario_path: Path, scenario, args) -> HilResult:
                     t_ref = msg.timestamp - PLANT_FIRST_SAMPLE_S * scale
                 if t_ref is not None:
                     fr = Frame((msg.timestamp - t_ref) / scale, msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
-                    dtcs.on_frame(fr)
-                    resmon.on_frame(fr)
+                    # Judge the ECU over the scenario only: once the plant has stopped, its
+                    # sensors are silent and the ECU rightly reports lost communication.
+                    if fr.timestamp <= scenario.duration_s:
+                        dtcs.on_frame(fr)
+                        resmon.on_frame(fr)
                     if writer:
                         writer.write(fr)
             if tail_until is None and plant_proc.poll() is not None:
                 plant_summary = plant_proc.stderr.read().strip()
                 if plant_proc.returncode != 0:
                     raise BusError(f"plant-sim failed ({plant_proc.returncode}): {plant_summary}")
-                tail_until = time.monotonic() + 2.0 * scale  # let the ECU heal and report
+                tail_until = time.monotonic() + 0.5 * scale  # the last frames in flight
             if tail_until is not None and time.monotonic() >= tail_until:
                 break
     finally:

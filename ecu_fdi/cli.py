@@ -189,23 +189,25 @@ def _write_json(path: str, obj: dict) -> None:
         raise FdiError(f"{path}: cannot write report: {exc.strerror}") from None
 
 
-def run_cli(parser: argparse.ArgumentParser, handlers: dict, argv: list[str] | None) -> int:
-    """Parse, dispatch, and turn FdiError into ``error: ...`` + exit 2 (shared by our tools)."""
-    args = parser.parse_args(argv)
+def guarded(run, args: argparse.Namespace, prog: str = "") -> int:
+    """Run a command body: FdiError -> ``error: ...`` on stderr and exit 2 (the traceback
+    only with ``--debug``), Ctrl-C -> exit 130. Shared by all our command-line tools."""
     try:
-        return handlers[args.command](args) if hasattr(args, "command") else handlers[None](args)
+        return run(args)
     except FdiError as exc:
         if getattr(args, "debug", False):
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print(f"{prog + ': ' if prog else ''}interrupted", file=sys.stderr)
         return 130
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_cli(build_parser(), {"replay": cmd_replay, "run": cmd_run, "dtcs": cmd_dtcs}, argv)
+    handlers = {"replay": cmd_replay, "run": cmd_run, "dtcs": cmd_dtcs}
+    args = build_parser().parse_args(argv)
+    return guarded(handlers[args.command], args, "ecu-fdi")
 
 
 if __name__ == "__main__":

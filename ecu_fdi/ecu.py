@@ -24,7 +24,6 @@ from cantools.database.can import Database
 from ecu_fdi.calibration import Calibration, load_calibration
 from ecu_fdi.core import DiagnoserCore
 from ecu_fdi.dbc import default_database
-from ecu_fdi.frame import Frame
 from ecu_fdi.rx import Receiver
 from ecu_fdi.tick import TickOutput
 

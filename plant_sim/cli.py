@@ -15,7 +15,9 @@ import time
 
 import can
 
-from ecu_fdi.errors import BusError, FdiError, TraceError
+from ecu_fdi.bus import open_bus
+from ecu_fdi.cli import guarded
+from ecu_fdi.errors import BusError, TraceError
 from ecu_fdi.frame import from_message, to_message
 from ecu_fdi.logio import CandumpWriter
 from plant_sim.runner import PlantSession
@@ -118,14 +120,6 @@ def build_parser() -> argparse.ArgumentParser:
 # =========================================================================================
 # run
 # =========================================================================================
-def open_bus(interface: str, channel: str) -> can.BusABC:
-    """Open a python-can bus (config files and environment ignored); BusError if it cannot."""
-    try:
-        return can.Bus(interface=interface, channel=channel, ignore_config=True)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-        raise BusError(f"cannot open CAN interface {interface!r} channel {channel!r}: {exc}") from None
-
-
 def _check_writable(path: str, what: str) -> None:
     """Fail now, not after a long run, if ``path`` cannot be written."""
     try:
@@ -297,18 +291,7 @@ def _check(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        if args.command == "run":
-            return _run(args)
-        return _check(args)
-    except FdiError as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    except KeyboardInterrupt:
-        print("plant-sim: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    return guarded(_run if args.command == "run" else _check, args, "plant-sim")
 
 
 if __name__ == "__main__":

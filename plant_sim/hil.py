@@ -268,18 +268,9 @@ def checks(injected: list[dict], detections: list[dict], other: list[dict], max_
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return _main(args)
-    except FdiError as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    from ecu_fdi.cli import guarded
+
+    return guarded(_main, build_parser().parse_args(argv), "fdi-hil")
 
 
 def _main(args) -> int:

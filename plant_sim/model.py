@@ -80,9 +80,7 @@ import numpy as np
 from numba import njit
 
 from plant_sim.params import (
-    P_A,
     P_AREA,
-    P_B,
     P_BS,
     P_CX,
     P_G,

@@ -16,7 +16,6 @@ The trace is made by the plant (``--scenario``, default the paper's Fig. 16 run)
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 import time

@@ -23,17 +23,8 @@ from cantools.database.can import Database
 from ecu_fdi.calibration import Calibration
 from ecu_fdi.evaluation import Diagnostics
 from ecu_fdi.residuals import ResidualGenerator
-from ecu_fdi.tick import COMPONENTS, TickInput, TickOutput
+from ecu_fdi.tick import TickInput, TickOutput
 from ecu_fdi.tx import STATE_DEGRADED, STATE_INIT, STATE_OVERRUN, STATE_RUN, Transmitter
-
-
-CONFIRMED = 0x08
-
-
-def component_flags(active: list[tuple[int, int, float, tuple[str, ...]]]) -> tuple[bool, ...]:
-    """FDI_Status fault flags: a confirmed active DTC names the component or lists it as a candidate."""
-    named = {c for _dtc, status, _est, cands in active if status & CONFIRMED for c in cands}
-    return tuple(c in named for c in COMPONENTS)
 
 
 class DiagnoserCore:
@@ -71,7 +62,7 @@ class DiagnoserCore:
             alarms=d.alarms,
             completed=d.completed,
             stats=d.stat,
-            component_flags=component_flags(active),
+            component_flags=self.diagnostics.component_flags(active),
             node_status=inp.node_status,
             ecu_state=state,
             overrun_count=self.overruns,

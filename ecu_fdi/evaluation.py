@@ -770,10 +770,13 @@ class Diagnostics:
         """``(dtc, status, est_change, candidates)`` of the DTCs with testFailed set."""
         return self.dem.active()
 
-    def component_flags(self) -> tuple[bool, ...]:
-        """Per component: an active confirmed DTC names it or lists it as a candidate (FDI_Status)."""
+    def component_flags(self, active: list[tuple[int, int, float, tuple[str, ...]]] | None = None) -> tuple[bool, ...]:
+        """Per component: an active confirmed DTC names it or lists it as a candidate (FDI_Status).
+
+        ``active``: the list :meth:`active` returned this tick, if the caller has it already.
+        """
         flags = [False] * N_COMP
-        for dtc, status, _est, cands in self.dem.active():
+        for dtc, status, _est, cands in self.dem.active() if active is None else active:
             if status & 0x08:
                 for c in cands:
                     flags[COMPONENTS.index(c)] = True

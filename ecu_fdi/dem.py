@@ -139,7 +139,8 @@ class Dem:
         self.settled = np.full(n, -1, dtype=np.int64)  # the result that is a no-op for a slot, -1 none
         self.idle = False  # the last process() found nothing to do (same results again: nothing to do again)
         self.status_bytes = np.full(n, STATUS_AFTER_CLEAR, dtype=np.int64)
-        self.est = np.zeros(n)
+        self.est = np.zeros(n)  # NaN while a failing component DTC has no estimate yet
+        self._fresh_est: set[int] = set()  # slots given a new estimate by this process() call
         self.candidates: list[tuple[str, ...]] = [() for _ in table]
         self._failed_cycles = [0] * n  # operation cycles with a qualified failure (towards confirmation)
         self._aging = [0] * n  # consecutive completed-and-passed cycles while confirmed
@@ -173,6 +174,7 @@ class Dem:
         """Debounce this tick's reports; return the status changes."""
         if isinstance(reports, Mapping):
             reports = reports.values()
+        self._fresh_est = set()  # estimates come with the reports here
         events: list[DtcEvent] = []
         for rep in reports:
             ev = self.report(self.slot(rep.dtc), int(rep.result), rep.est_change, rep.candidates)
@@ -186,10 +188,12 @@ class Dem:
 
         ``est`` and ``candidates`` map slots to this tick's estimate and candidate set.
         """
+        self._fresh_est = set()
         if est:
             for i, v in est.items():
                 if v == v and self._component[i]:
                     self.est[i] = v
+                    self._fresh_est.add(i)
         if candidates:
             for i, c in candidates.items():
                 self.candidates[i] = c
@@ -209,8 +213,10 @@ class Dem:
                candidates: tuple[str, ...] | None = None) -> DtcEvent | None:
         """One report for slot ``i``."""
         self.idle = False
+        fresh = i in self._fresh_est
         if est_change == est_change and self._component[i]:  # not NaN: a new estimate
             self.est[i] = est_change
+            fresh = True
         if candidates is not None:
             self.candidates[i] = candidates
         if result == _NC:
@@ -227,6 +233,8 @@ class Dem:
             if c < fail_at:
                 return None
             self.settled[i] = _FAILED  # further failed reports change nothing (until the next cycle)
+            if not before & TEST_FAILED and self._component[i] and not fresh:
+                self.est[i] = math.nan  # a new failure: the last episode's estimate does not apply
             status = (before | _FAILED_SET) & ~_NOT_COMPLETED
             if not before & TEST_FAILED_THIS_OPERATION_CYCLE:  # first qualified failure of this cycle
                 self._failed_cycles[i] += 1

@@ -80,6 +80,8 @@ Cost: the verdicts are refreshed every ``decision_s`` (block processing, see
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -695,7 +697,10 @@ class Diagnostics:
         self._overrun = idx[OVERRUN.dtc]
         self._missing = np.array([idx[node_dtc(n, "missing").dtc] for n in SENSOR_NODES], dtype=np.intp)
         self._invalid = np.array([idx[node_dtc(n, "invalid").dtc] for n in SENSOR_NODES], dtype=np.intp)
-        self._comp_rows = self.evaluator.comp_rows  # (8, 7) residuals of each component
+        self._comp_rows = self.evaluator.comp_rows
+        springs = [int(c) for c in self.evaluator.spring_comp]
+        # identification group of each component: one per spring, one for the four dampers
+        self._comp_group = [springs.index(k) if k in springs else self.evaluator.n_groups - 1 for k in range(len(COMPONENTS))]  # (8, 7) residuals of each component
         self._startup = ticks(cal.dem.comm_startup_s, cal.ecu.dt) if cal.dem.comm_startup_s > 0 else 0
         self.reset()
 
@@ -732,7 +737,11 @@ class Diagnostics:
                 k = COMPONENTS.index(named)
                 slot = int(self._comp_slot[k])
                 res[slot] = _FAILED
-                est, cands = {slot: iso.est_change}, {slot: self._comp_single[k]}
+                # The estimate goes out once its identification window is past the onset
+                # transient (id_settle_s); before that the DTC carries "not available".
+                g = self._comp_group[k]
+                settled = self.evaluator.id_age[g] >= self.evaluator.id_settle
+                est, cands = {slot: iso.est_change if settled else math.nan}, {slot: self._comp_single[k]}
         # not isolable
         if iso.ambiguous:
             value = _FAILED

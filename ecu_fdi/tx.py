@@ -43,6 +43,12 @@ def mask_candidates(mask: int) -> tuple[str, ...]:
     return tuple(name for i, name in enumerate(COMPONENTS) if mask >> i & 1)
 
 
+def est_not_available(db: Database) -> float:
+    """DTC_EstChange's "not available" value: the most negative raw value, below the DBC range."""
+    sig = db.get_message_by_name("FDI_DTC").get_signal_by_name("DTC_EstChange")
+    return -(2 ** (sig.length - 1)) * sig.scale + sig.offset
+
+
 class _Saturator:
     """Clips physical values into a message's DBC signal ranges before encoding."""
 
@@ -75,6 +81,7 @@ class Transmitter:
         self._clip_dtc = _Saturator(self._dtc)
         self._clip_res = _Saturator(self._res)
         self._ids = {p: p.message.frame_id for p in (self._status, self._dtc, self._res)}
+        self.est_not_available = est_not_available(db)
         # Timers count ticks, not seconds (openpilot style).
         self._status_every = self._ticks(db.get_message_by_name("FDI_Status"))
         self._dtc_every = self._ticks(db.get_message_by_name("FDI_DTC"))
@@ -95,9 +102,9 @@ class Transmitter:
         return Frame(t, self._ids[protector], protector.encode(signals, strict=False))
 
     def dtc_frame(self, t: float, dtc: int, status: int, est_change: float, candidates: tuple[str, ...]) -> Frame:
-        signals = self._clip_dtc(
-            {"DTC": float(dtc), "DTC_Status": float(status), "DTC_EstChange": est_change, "DTC_Candidates": float(candidate_mask(candidates))}
-        )
+        signals = self._clip_dtc({"DTC": float(dtc), "DTC_Status": float(status), "DTC_EstChange": est_change, "DTC_Candidates": float(candidate_mask(candidates))})
+        if est_change != est_change:  # NaN: no estimate yet -> the DBC's "not available" value
+            signals["DTC_EstChange"] = self.est_not_available
         return self._frame(self._dtc, t, signals)
 
     def step(

@@ -23,7 +23,7 @@ from ecu_fdi.dtc import dtc_to_str
 from ecu_fdi.e2e import E2EStatus, check, e2e_spec
 from ecu_fdi.frame import Frame
 from ecu_fdi.tick import COMPONENTS
-from ecu_fdi.tx import mask_candidates
+from ecu_fdi.tx import est_not_available, mask_candidates
 
 TEST_FAILED, CONFIRMED = 0x01, 0x08
 _MAIN_BITS = 0x01 | 0x04 | 0x08  # testFailed, pendingDTC, confirmedDTC
@@ -36,7 +36,7 @@ class DtcRecord:
     t: float
     dtc: int
     status: int
-    est_change: float
+    est_change: float | None  # None: the ECU had no estimate yet ("not available")
     candidates: tuple[str, ...]
 
 
@@ -55,6 +55,7 @@ class DtcMonitor:
     def __init__(self, db: Database, t0: float = 0.0) -> None:
         self._msg = db.get_message_by_name("FDI_DTC")
         self._spec = e2e_spec(db, self._msg)
+        self._est_na = est_not_available(db)
         self._last_counter: int | None = None
         self.t0 = t0  # subtracted from frame times (bus clock -> scenario time)
         self.timeline: list[DtcRecord] = []  # status changes only
@@ -71,11 +72,12 @@ class DtcMonitor:
             self.rejected += 1
             return None
         sig = self._msg.decode(frame.data, decode_choices=False)
+        est = float(sig["DTC_EstChange"])
         rec = DtcRecord(
             frame.timestamp - self.t0,
             int(sig["DTC"]),
             int(sig["DTC_Status"]),
-            float(sig["DTC_EstChange"]),
+            None if est <= self._est_na else est,
             mask_candidates(int(sig["DTC_Candidates"])),
         )
         self._apply(rec)
@@ -98,7 +100,8 @@ class DtcMonitor:
             return
         if failed:
             ep.candidates.update(rec.candidates)
-            ep.estimated_change = rec.est_change
+            if rec.est_change is not None:
+                ep.estimated_change = rec.est_change
         else:
             ep.cleared_s = rec.t
             del self._open[rec.dtc]
@@ -146,7 +149,7 @@ class DtcMonitor:
             if rec.candidates:
                 extra = f"  {'/'.join(rec.candidates)}"
                 if dtc_to_str(rec.dtc)[0] == "C":
-                    extra += f"  est {rec.est_change * 100:+.1f} %"
+                    extra += "  est n/a" if rec.est_change is None else f"  est {rec.est_change * 100:+.1f} %"
             lines.append(f"{rec.t:9.3f} s  {dtc_to_str(rec.dtc)}  status 0x{rec.status:02X} {flags}{extra}")
         return lines
 

@@ -184,6 +184,11 @@ def test_unknown_dtc_is_an_error():
         dem.step([Report(0x123456, F)])
 
 
+def _nan_equal(events):
+    """Events as tuples with NaN estimates ("not available yet") as None, so that they compare equal."""
+    return [(e.dtc, e.status, e.previous, None if e.est_change != e.est_change else e.est_change, e.candidates) for e in events]
+
+
 def test_vectorised_process_matches_report_by_report_stepping():
     """The array fast path and the Report path give the same statuses and events (seeded random reports)."""
     rng = np.random.default_rng(7)
@@ -195,9 +200,31 @@ def test_vectorised_process_matches_report_by_report_stepping():
         flip = rng.random(n) < 0.02
         results = np.where(flip, rng.integers(0, 3, n), results).astype(np.int8)
         if tick % 997 == 0:
-            assert a.restart_operation_cycle() == b.restart_operation_cycle()
+            assert _nan_equal(a.restart_operation_cycle()) == _nan_equal(b.restart_operation_cycle())
         ev_a = a.process(results)
         ev_b = b.step([Report(d.dtc, TestResult(int(r))) for d, r in zip(DTC_TABLE, results, strict=True)])
-        assert ev_a == ev_b
+        assert _nan_equal(ev_a) == _nan_equal(ev_b)
     assert a.status_bytes.tolist() == b.status_bytes.tolist()
     assert a.counter.tolist() == b.counter.tolist()
+
+
+def test_a_new_failure_carries_no_stale_estimate():
+    """The estimate belongs to its failure episode: a DTC that fails again without a new
+    estimate reports NaN ("not available"), not the previous episode's value."""
+    dem = Dem(CFG, DT)
+    slot = dem.slot(DTC_TABLE[0].dtc)
+    failed = np.full(len(DTC_TABLE), int(TestResult.NOT_COMPLETED), dtype=np.int8)
+    failed[slot] = int(TestResult.FAILED)
+    passed = failed.copy()
+    passed[slot] = int(TestResult.PASSED)
+    for _ in range(200):
+        dem.process(failed, est={slot: -0.05})
+    assert dem.est[slot] == -0.05
+    for _ in range(400):
+        dem.process(passed)
+    assert not dem.status(DTC_TABLE[0].dtc) & 0x01
+    events = []
+    for _ in range(200):
+        events += dem.process(failed, est={slot: float("nan")})
+    rising = [e for e in events if e.status & 0x01 and not e.previous & 0x01]
+    assert rising and rising[0].est_change != rising[0].est_change  # NaN

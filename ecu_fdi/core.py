@@ -40,6 +40,11 @@ class DiagnoserCore:
         self._overrun_unreported = False
 
     def step(self, inp: TickInput) -> TickOutput:
+        if inp.overrun:
+            # Ticks were skipped: the running integrals and the filters assume one dt since
+            # the previous tick, so their state no longer matches the signals. Restart them;
+            # every residual is then unusable (its tests not completed) for [kalman].settle_s.
+            self.residuals.reset()
         rs = self.residuals.step(inp.values, inp.fresh, inp.valid)
         d = self.diagnostics.step(rs.r, rs.S, rs.usable, rs.scale, inp.node_status, inp.overrun)
         if inp.overrun:

@@ -36,7 +36,7 @@ from hypothesis import strategies as st
 import bus_faults as bf
 from ecu_fdi.calibration import load_calibration
 from ecu_fdi.dbc import ECU_NODE, default_database
-from ecu_fdi.dtc import dtc_to_str, node_dtc
+from ecu_fdi.dtc import OVERRUN, dtc_to_str, node_dtc
 from ecu_fdi.frame import Frame
 from ecu_fdi.tick import CHANNEL_INDEX, SENSOR_NODES
 
@@ -46,6 +46,7 @@ DT = CAL.ecu.dt
 NOMINAL = bf.FILES / "rb_nominal.toml"
 DURATION = 4.0
 TEST_FAILED = 0x01
+OVERRUN_CODE = OVERRUN.code
 
 #: Messages the ECU consumes, from the DBC: it receives a signal and is not a sender.
 CONSUMED = frozenset(
@@ -354,6 +355,52 @@ def test_foreign_frames_are_counted_and_ignored(stream):
     assert out.report["remote"] == len(remote)
     assert out.report["error_frames"] == len(errors)
     assert failed_codes(out) == set()
+
+
+# ------------------------------------------------------------------------------ skipped ticks
+def run_with_stall(frames: list[Frame], stall_at: float, stall_s: float) -> Outcome:
+    """Replay where the ECU misses every tick in [stall_at, stall_at + stall_s), as a live
+    ECU does when its process stalls (tools/GC pauses, a loaded host): the frames of the gap
+    are all delivered before the next tick, which is flagged as an overrun (ecu_fdi.live)."""
+    from ecu_fdi.ecu import Ecu, FrameClock
+
+    ecu = Ecu()
+    clock = FrameClock(ecu.dt)
+    out_frames, pending_overrun = [], False
+    for f in frames:
+        for t in clock.due(f.timestamp):
+            if stall_at <= t < stall_at + stall_s:
+                pending_overrun = True
+                continue
+            out_frames.extend(ecu.tick(t, overrun=pending_overrun).frames)
+            pending_overrun = False
+        ecu.on_frame(f)
+    from ecu_fdi.verdict import DtcMonitor
+
+    mon = DtcMonitor(DB)
+    for f in out_frames:
+        mon.on_frame(f)
+    return Outcome(ecu.receiver.report(), mon, bf.decode_status(out_frames, DB), ecu)
+
+
+@pytest.mark.parametrize("stall_at, stall_s", [(1.0, 0.02), (2.0, 0.1), (2.7, 0.02), (3.1, 0.5)])
+def test_skipped_ticks_restart_the_filters_and_raise_no_suspension_dtc(stream, stall_at, stall_s):
+    """Ticks skipped by an overrun break the fixed step the running integrals assume: before
+    the core restarted its filters at an overrun, each of these stalls gave a false C code
+    (C1A30-92 and Ks1..Ks4). Now: the overrun DTC only, every residual not completed for the
+    filter's settle time after the stall, then tested again."""
+    out = run_with_stall(stream, stall_at, stall_s)
+    assert_no_suspension_dtc(out)
+    assert [e["dtc"] for e in out.dtcs.other_dtcs()] == [OVERRUN_CODE]
+    resume = stall_at + stall_s
+    settle = CAL.kalman.settle_s
+    rows = status_between(out, resume + 2 * DT, resume + settle - 2 * DT)
+    for j in range(1, 8):
+        assert completed_share(rows, j) == 0.0, f"Res{j} completed while its filter was settling after the stall"
+    if resume + settle + 1.0 < DURATION:
+        late = status_between(out, resume + settle + 0.5, DURATION)
+        for j in range(1, 8):
+            assert completed_share(late, j) >= 0.5, f"Res{j} is not tested again after the stall"
 
 
 # ------------------------------------------------------------------------------ property

@@ -9,6 +9,10 @@ Overruns: a tick that starts more than one period after its deadline counts as a
 overrun, is reported to the core (status frame, overrun DTC) and the schedule is
 re-anchored instead of bursting to catch up.
 
+Garbage collection: the objects that exist when the loop starts are frozen
+(``gc.freeze``), so the collector's passes during the run only look at what the loop
+allocates. An overrun that happens anyway restarts the core's filters (``DiagnoserCore``).
+
 Shutdown: SIGINT/SIGTERM (or ``stop()``) end the loop; the Notifier is stopped before the
 bus is shut down.
 """
@@ -16,6 +20,7 @@ bus is shut down.
 from __future__ import annotations
 
 import collections
+import gc
 import signal
 import threading
 import time
@@ -89,6 +94,11 @@ class LiveEcu:
                 # before its sensors does not time them out while they boot.
                 while not inbox.queue and not self._stop.is_set():
                     self.sleep(0.001)
+            # Everything allocated so far (modules, DBC, calibration, filters) lives for the
+            # whole run: move it out of the collector's reach so that a full collection never
+            # scans it mid-loop (~20 ms here, ~20x that under an emulator: whole missed ticks).
+            gc.collect()
+            gc.freeze()
             origin = self.clock()
             n = 1  # index of the next tick on the grid origin + n * period
             while not self._stop.is_set():

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import math
 import sys
 import time
@@ -177,6 +178,9 @@ def _run(args: argparse.Namespace) -> int:
         # the first sample (t = 0) also loads the compiled plant: compute it before the clock starts
         frames = session.advance()
         if not args.no_realtime:
+            # keep full garbage collections from scanning the long-lived setup mid-run
+            gc.collect()
+            gc.freeze()
             pacer = _Pacer(args.time_scale, session.sample_period)
         while True:
             for frame in frames:

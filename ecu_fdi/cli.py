@@ -33,7 +33,9 @@ examples:
 
 Runs the core at the calibration's fixed rate (default 200 Hz) on a monotonic clock with
 absolute deadlines, counts overruns (reported in FDI_Status and as DTC U3000-48) and
-stops cleanly on SIGINT/SIGTERM.
+stops cleanly on SIGINT/SIGTERM. On socketcan, frames are timed by the kernel's receive
+stamps, the ones `candump -L` records: `ecu-fdi replay REC.log --time-scale X` of such a
+record runs the core on the same inputs (bit for bit, unless a tick overran).
 """
 
 
@@ -57,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="REPORT.json", help="write detections and frame counts as JSON")
     p.add_argument("--plot", metavar="PNG", help="plot residuals and thresholds (needs matplotlib)")
     p.add_argument("--skip-bad", action="store_true", help="count and report malformed lines instead of stopping")
+    p.add_argument("--time-scale", type=float, metavar="X",
+                   help="the trace was recorded X times slower than real time (a live run with --time-scale X): "
+                        "ECU time = (t - first timestamp) / X, as the live ECU computed it")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no timeline")
     p.add_argument("-v", "--verbose", action="store_true", help="timeline of every status-bit change (also the test-completed bits)")
     _common(p)
@@ -68,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-scale", type=float, default=1.0, metavar="X", help="run X times slower than real time (for slow machines; default 1)")
     p.add_argument("--report", metavar="REPORT.json", help="write detections and frame counts as JSON at the end")
     p.add_argument("--start-on-traffic", action="store_true", help="start the fixed-rate schedule at the first received frame (bench use: the sensors boot after the ECU)")
+    p.add_argument("--timestamps", choices=("auto", "bus", "arrival"), default="auto",
+                   help="frame time: the bus's receive timestamp (SocketCAN: the kernel's, as candump records it) "
+                        "or the arrival in this process; auto = bus on socketcan, arrival otherwise")
     _common(p)
 
     p = sub.add_parser("dtcs", help="print the DTC table")
@@ -90,6 +98,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from ecu_fdi.logio import BadLine, CandumpWriter, read_trace
     from ecu_fdi.replay import replay
 
+    if args.time_scale is not None and not args.time_scale > 0:
+        raise FdiError(f"--time-scale: expected a positive number, got {args.time_scale}")
     cal, db = _load(args)
     ecu = Ecu(cal, db)
     trace = Path(args.trace)
@@ -106,7 +116,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         progress = bar.update
     started = time.perf_counter()
     try:
-        res = replay(frames, ecu, keep_frames=bool(args.out), progress=progress)
+        res = replay(frames, ecu, keep_frames=bool(args.out), progress=progress, time_scale=args.time_scale)
     finally:
         if bar is not None:
             bar.close()
@@ -155,7 +165,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     cal, db = _load(args)
     ecu = Ecu(cal, db)
     bus = open_bus(args.interface, args.channel)
-    live = LiveEcu(bus, ecu, time_scale=args.time_scale)
+    stamps = args.timestamps if args.timestamps != "auto" else ("bus" if args.interface == "socketcan" else "arrival")
+    live = LiveEcu(bus, ecu, time_scale=args.time_scale, stamps=stamps)
     live.install_signal_handlers()
     dtcs = DtcMonitor(db)
 
@@ -171,7 +182,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     fr = ecu.receiver.report()
     print(f"ticks {live.ticks}, overruns {live.overruns}, frames sent {live.sent} (send errors {live.send_errors}), received {fr['received']}, rejected {fr['rejected']}", file=sys.stderr)
     if args.report:
-        _write_json(args.report, {"interface": args.interface, "detections": dtcs.detections(), "other_dtcs": dtcs.other_dtcs(), "frames": fr, "ticks": live.ticks, "overruns": live.overruns})
+        _write_json(args.report, {"interface": args.interface, "detections": dtcs.detections(), "other_dtcs": dtcs.other_dtcs(), "frames": fr, "ticks": live.ticks, "overruns": live.overruns,
+                                  "sent": live.sent, "send_errors": live.send_errors, "timestamps": stamps})
     return 0
 
 

@@ -11,7 +11,8 @@ One tick, in order::
       -> Diagnostics         evaluation (adaptive thresholds, evidence over time),
                              isolation (signature matrix + identification), Dem (debounce,
                              UDS status bits), comm-loss and overrun monitors
-      -> Transmitter         FDI_Status / FDI_DTC / FDI_Residual frames, counter and CRC
+      -> Transmitter         FDI_Status / FDI_DTC / FDI_Residual / FDI_BusStats frames,
+                             counter and CRC
       -> TickOutput
 """
 
@@ -73,6 +74,8 @@ class DiagnoserCore:
             overrun_count=self.overruns,
             events=d.events,
             active=active,
+            rx_counts=inp.rx_counts,
+            tx_failed=inp.tx_failed,
         )
         out = TickOutput(
             tick=self.tick,

@@ -39,10 +39,12 @@ class Ecu:
         self.dt = self.cal.ecu.dt
         self.on_frame = self.receiver.on_frame
 
-    def tick(self, t: float, overrun: bool = False) -> TickOutput:
+    def tick(self, t: float, overrun: bool = False, tx_failed: int = 0) -> TickOutput:
+        """One core step at ``t``; the live shell passes its overrun flag and the number of
+        frames it failed to send so far (both reported on the bus)."""
         inp = self.receiver.tick_input(t)
-        if overrun:
-            inp = replace(inp, overrun=True)
+        if overrun or tx_failed:
+            inp = replace(inp, overrun=overrun, tx_failed=tx_failed)
         return self.core.step(inp)
 
 

@@ -2,8 +2,19 @@
 
 It runs the same :class:`~ecu_fdi.ecu.Ecu` as replay, on a fixed-rate loop with absolute
 deadlines on a monotonic clock. A python-can Notifier thread only queues received
-frames, stamped with their arrival time on that clock; the loop thread owns the ECU, so
-no lock is needed. The bus is injected (tests hand it a virtual bus).
+frames, with their arrival time on that clock; the loop thread owns the ECU, so no lock
+is needed. The bus is injected (tests hand it a virtual bus).
+
+Frame time (``stamps``):
+
+* ``"bus"``: the bus's own receive timestamp (``msg.timestamp``). On SocketCAN that is
+  the kernel's, taken when the frame entered the socket layer, the same stamp that
+  ``candump -L`` on the same bus records. Ticks fall half a step after the first frame,
+  as in replay, and a tick sees exactly the frames stamped before it: replaying a
+  ``candump -L`` record of the bus (``ecu-fdi replay --time-scale``) runs the core on the
+  very same inputs and gives the same frames, as long as no tick overran.
+* ``"arrival"``: the time the Notifier thread took the frame off the bus, on the loop's
+  clock (buses whose timestamps come from another clock; the tests' fake clock).
 
 Overruns: a tick that starts more than one period after its deadline counts as an
 overrun, is reported to the core (status frame, overrun DTC) and the schedule is
@@ -25,6 +36,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from typing import Literal
 
 import can
 
@@ -55,8 +67,13 @@ class LiveEcu:
         time_scale: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
+        stamps: Literal["arrival", "bus"] = "arrival",
     ) -> None:
+        if stamps not in ("arrival", "bus"):
+            raise ValueError(f"stamps: expected 'arrival' or 'bus', got {stamps!r}")
         self.bus, self.ecu = bus, ecu
+        self.stamps = stamps
+        self.stamp0: float | None = None
         self.time_scale = time_scale
         self.clock, self.sleep = clock, sleep
         self._stop = threading.Event()
@@ -80,26 +97,38 @@ class LiveEcu:
     ) -> None:
         """Run until stopped or until ``duration_s`` of ECU time has passed.
 
-        Deadlines sit on the absolute grid ``origin + n * period`` (no drift). ECU time is
-        ``(wall - origin) / time_scale``, for ticks and frame arrivals alike. With
-        ``start_on_traffic`` the origin is the arrival of the first frame.
+        Wall deadlines sit on the absolute grid ``origin + n * period`` (no drift); tick n
+        has ECU time ``(n - 1/2) dt`` and sees the frames whose ECU time is before that,
+        the rule of :class:`~ecu_fdi.ecu.FrameClock` (so a tick runs half a period after
+        its ECU time: the frames stamped just before it have had time to be read). A
+        frame's ECU time is ``(stamp - stamp0) / time_scale`` with the stamp of
+        ``self.stamps`` and stamp0 that of the origin. With ``start_on_traffic`` the origin
+        is the first frame (its ECU time is 0), otherwise the start of the call.
         """
         inbox = _Inbox(self.clock)
         notifier = can.Notifier(self.bus, [inbox], timeout=0.05)
         period = self.ecu.dt * self.time_scale  # wall seconds per tick
         scale = self.time_scale
+        bus_stamps = self.stamps == "bus"
+        queue = inbox.queue
         try:
             if start_on_traffic:
                 # Bench use: start the schedule with the first frame, so that an ECU started
                 # before its sensors does not time them out while they boot.
-                while not inbox.queue and not self._stop.is_set():
+                while not queue and not self._stop.is_set():
                     self.sleep(0.001)
             # Everything allocated so far (modules, DBC, calibration, filters) lives for the
             # whole run: move it out of the collector's reach so that a full collection never
             # scans it mid-loop (~20 ms here, ~20x that under an emulator: whole missed ticks).
             gc.collect()
             gc.freeze()
-            origin = self.clock()
+            if start_on_traffic and queue:
+                origin, first = queue[0]
+                stamp0 = first.timestamp if bus_stamps else origin
+            else:
+                origin = self.clock()
+                stamp0 = time.time() if bus_stamps else origin
+            self.stamp0 = stamp0
             n = 1  # index of the next tick on the grid origin + n * period
             while not self._stop.is_set():
                 deadline = origin + n * period
@@ -112,25 +141,36 @@ class LiveEcu:
                     self.overruns += 1
                     # Skip the missed ticks (stay on the grid) rather than burst to catch up.
                     n += int((now - deadline) // period)
-                t_ecu = n * self.ecu.dt  # ECU time of this tick, exact on the grid
-                while inbox.queue:
-                    arrival, msg = inbox.queue.popleft()
+                t_ecu = (n - 0.5) * self.ecu.dt  # ECU time of this tick, exact on the grid
+                # Frames stamped before the tick, in arrival order; a frame that arrived two
+                # periods ago goes in whatever its stamp says (a bus clock that runs fast
+                # must not hold frames back for ever).
+                stale = now - 2.0 * period
+                while queue:
+                    arrival, msg = queue[0]
+                    stamp = msg.timestamp if bus_stamps else arrival
+                    t_frame = (stamp - stamp0) / scale
+                    if t_frame >= t_ecu and arrival > stale:
+                        break
+                    queue.popleft()
                     self.ecu.on_frame(
-                        Frame((arrival - origin) / scale, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame)
+                        Frame(t_frame, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame)
                     )
-                out = self.ecu.tick(t_ecu, overrun=overrun)
+                out = self.ecu.tick(t_ecu, overrun=overrun, tx_failed=self.send_errors)
                 self.ticks += 1
                 for f in out.frames:
                     try:
                         self.bus.send(to_message(f))
                         self.sent += 1
                     except can.CanError:
-                        self.send_errors += 1  # full TX queue: the frame is lost, the ECU goes on
+                        # full TX queue (ENOBUFS): the frame is lost; counted, reported in
+                        # FDI_BusStats, and the next cycle's frames are tried again
+                        self.send_errors += 1
                 if on_tick is not None:
                     on_tick(out)
                 if getattr(inbox, "error", None) is not None:
                     raise inbox.error
-                if duration_s is not None and t_ecu >= duration_s - 0.5 * self.ecu.dt:
+                if duration_s is not None and n * self.ecu.dt >= duration_s - 0.5 * self.ecu.dt:
                     break
                 n += 1
         finally:

@@ -8,8 +8,8 @@ here reads a clock or a random source).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field, replace
 
 from ecu_fdi.ecu import Ecu, FrameClock
 from ecu_fdi.frame import Frame
@@ -34,8 +34,19 @@ def replay(
     on_tick: Callable[[TickOutput], None] | None = None,
     keep_frames: bool = True,
     progress: Callable[[int], None] | None = None,
+    time_scale: float | None = None,
 ) -> ReplayResult:
-    """Run ``ecu`` over ``frames`` (in file order). Returns the output frames and the bench view."""
+    """Run ``ecu`` over ``frames`` (in file order). Returns the output frames and the bench view.
+
+    ``time_scale``: the trace was recorded on a bus running that many times slower than
+    real time (``ecu-fdi run --time-scale X``, ``plant-sim run --time-scale X``); each
+    timestamp t becomes ECU time ``(t - t_first) / time_scale``, the live shell's mapping
+    (``ecu_fdi.live``), so the replay's times start at 0.
+    """
+    if time_scale is not None:
+        if not time_scale > 0:
+            raise ValueError(f"time_scale: expected a positive number, got {time_scale}")
+        frames = _rescaled(frames, time_scale)
     clock = FrameClock(ecu.dt)
     res = ReplayResult(dtcs=DtcMonitor(ecu.db), residuals=ResidualMonitor(ecu.db))
     on_frame = ecu.on_frame
@@ -69,3 +80,12 @@ def replay(
         progress(n % 4096)
     res.frames_in = n
     return res
+
+
+def _rescaled(frames: Iterable[Frame], scale: float) -> Iterator[Frame]:
+    t0 = None
+    for f in frames:
+        if t0 is None:
+            t0 = f.timestamp
+        # the live shell's expression, so that the same stamps give the same floats
+        yield replace(f, timestamp=(f.timestamp - t0) / scale)

@@ -303,6 +303,7 @@ class Receiver:
         self._values = [math.nan] * len(CHANNELS)
         self._t0: float | None = None
         self._n_unknown = self._n_not_consumed = self._n_remote = self._n_error_frames = 0
+        self._n_rejected = 0  # all reasons but timeouts, for FDI_BusStats
 
     # ------------------------------------------------------------------ per frame
     def on_frame(self, frame: Frame) -> None:
@@ -324,26 +325,31 @@ class Receiver:
         data = frame.data
         if len(data) != s.length:
             s.n_dlc += 1
+            self._n_rejected += 1
             self._sm_check(s, _P_ERROR)  # the E2E check cannot run: E2E_P_ERROR
             return
         status = check(s.spec, data, s.last_counter)  # CRC first, then the alive counter
         if status is _E2E_ERROR:
             s.n_crc += 1
+            self._n_rejected += 1
             self._sm_check(s, _P_ERROR)
             return
         s.last_counter = counter_of(data)  # E2E_P05Check: any CRC-valid frame is the new counter reference
         if status is _E2E_REPEATED:
             s.n_counter += 1
+            self._n_rejected += 1
             self._sm_check(s, _P_REPEATED)
             return
         if status is _E2E_WRONGSEQ:
             s.n_counter += 1
+            self._n_rejected += 1
             self._sm_check(s, _P_WRONGSEQ)
             return
         raw = s.decode(data, False, False)  # raw integers; decode_choices=False, scaling=False
         for name, lo, hi in s.ranges:
             if not lo <= raw[name] <= hi:  # written so that a NaN (float signal) fails too
                 s.n_range += 1
+                self._n_rejected += 1
                 self._sm_check(s, _P_ERROR)
                 return
         s.n_received += 1
@@ -454,6 +460,7 @@ class Receiver:
             valid=np.array(valid, dtype=bool),
             node_status=np.array(nodes, dtype=np.int8),
             overrun=overrun,
+            rx_counts=(self._n_unknown, self._n_not_consumed, self._n_rejected),
         )
 
     def _timeout(self, s: _Slot) -> None:

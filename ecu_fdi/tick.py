@@ -58,6 +58,8 @@ class TickInput:
     valid: np.ndarray  # (len(CHANNELS),) bool: the channel's message is VALID and not timed out
     node_status: np.ndarray  # (len(SENSOR_NODES),) int8 of NodeStatus
     overrun: bool = False  # the live shell missed the previous deadline
+    rx_counts: tuple[int, int, int] = (0, 0, 0)  # frames so far: unknown id, not consumed, rejected
+    tx_failed: int = 0  # frames the shell could not send so far (full TX queue)
 
 
 @dataclass(frozen=True, slots=True)

@@ -9,6 +9,9 @@ meaning of the signals is code.
 * ``FDI_DTC`` on every DTC status change, immediately, plus every DBC cycle (100 ms)
   one DTC whose testFailed bit is set, round-robin (the cyclic repeat of active DTCs).
 * ``FDI_Residual`` every tick, one residual per frame, round-robin Res1..Res7.
+* ``FDI_BusStats`` every DBC cycle (100 ms): frames received with unknown ids, with DBC
+  ids the ECU does not consume, consumed frames rejected, frames the shell failed to
+  send; counts since power-up, saturating.
 
 Values outside a signal's DBC range are saturated to the range (a monitor value, not a
 measurement), so encoding never fails at run time.
@@ -77,15 +80,18 @@ class Transmitter:
         self._status = Protector(db, "FDI_Status")
         self._dtc = Protector(db, "FDI_DTC")
         self._res = Protector(db, "FDI_Residual")
+        self._stats = Protector(db, "FDI_BusStats")
+        self._clip_stats = _Saturator(self._stats)
         self._clip_status = _Saturator(self._status)
         self._clip_dtc = _Saturator(self._dtc)
         self._clip_res = _Saturator(self._res)
-        self._ids = {p: p.message.frame_id for p in (self._status, self._dtc, self._res)}
+        self._ids = {p: p.message.frame_id for p in (self._status, self._dtc, self._res, self._stats)}
         self.est_not_available = est_not_available(db)
         # Timers count ticks, not seconds (openpilot style).
         self._status_every = self._ticks(db.get_message_by_name("FDI_Status"))
         self._dtc_every = self._ticks(db.get_message_by_name("FDI_DTC"))
         self._res_every = self._ticks(db.get_message_by_name("FDI_Residual"))
+        self._stats_every = self._ticks(db.get_message_by_name("FDI_BusStats"))
         self._rr_dtc = 0
         self._rr_res = 0
 
@@ -123,6 +129,8 @@ class Transmitter:
         overrun_count: int,
         events: tuple[DtcEvent, ...],
         active: list[tuple[int, int, float, tuple[str, ...]]],
+        rx_counts: tuple[int, int, int] = (0, 0, 0),
+        tx_failed: int = 0,
     ) -> list[Frame]:
         """The frames of this tick. ``active`` lists (dtc, status, est_change, candidates) with testFailed set."""
         frames: list[Frame] = []
@@ -157,4 +165,9 @@ class Transmitter:
                 "Res_NotCompleted": float(not completed[j]),
             }
             frames.append(self._frame(self._res, t, self._clip_res(sig)))
+        if tick % self._stats_every == 0:
+            unknown, not_consumed, rejected = rx_counts
+            sig = {"RxUnknown": float(unknown), "RxNotConsumed": float(not_consumed),
+                   "RxRejected": float(rejected), "TxFailed": float(tx_failed)}
+            frames.append(self._frame(self._stats, t, self._clip_stats(sig)))
         return frames

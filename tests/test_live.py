@@ -157,7 +157,8 @@ def test_ticks_run_at_the_fixed_rate_on_absolute_deadlines(time_scale):
     assert live.ticks == len(ecu_t) == n, (
         f"run(duration_s=0.5) at {1 / DT:g} Hz ran {live.ticks} ticks, the last at ECU time {ecu_t[-1]!r}")
     assert live.overruns == 0
-    assert ecu_t == pytest.approx([k * DT for k in range(1, n + 1)], abs=1e-9)  # ECU time on the 5 ms grid
+    # ECU time on the 5 ms grid, half a step behind the wall deadline (FrameClock's phase)
+    assert ecu_t == pytest.approx([(k - 0.5) * DT for k in range(1, n + 1)], abs=1e-9)
     assert starts == pytest.approx([k * period for k in range(1, n + 1)], abs=1e-9)  # wall time on its grid
     # each sleep is what is left of the period after the previous tick's work
     assert len(clock.sleeps) == n
@@ -189,8 +190,8 @@ def test_a_stalled_tick_counts_one_overrun_reported_on_the_bus():
         observer.shutdown()
     assert live.overruns == 1
     # ECU times on the grid, strictly increasing, the missed deadlines skipped (no burst)
-    grid = [round(t / DT) for t in ecu_t]
-    assert ecu_t == pytest.approx([k * DT for k in grid], abs=1e-9)
+    grid = [round(t / DT + 0.5) for t in ecu_t]
+    assert ecu_t == pytest.approx([(k - 0.5) * DT for k in grid], abs=1e-9)
     assert all(b > a for a, b in zip(grid, grid[1:]))
     assert grid[:20] == list(range(1, 21))
     assert len(starts) == len(set(starts))  # never two ticks at the same instant
@@ -214,6 +215,53 @@ def test_a_stalled_tick_counts_one_overrun_reported_on_the_bus():
     assert stall_t < ovr[0]["detected_s"] <= stall_t + 5 * DT
     assert ovr[0]["cleared_s"] is not None
     assert ovr[0]["cleared_s"] - ovr[0]["detected_s"] == pytest.approx(CAL.dem.ecu_pass_s, abs=2 * DT)
+
+
+def test_a_full_tx_queue_loses_frames_but_not_ticks_and_the_count_reaches_the_bus():
+    """ENOBUFS: on SocketCAN a full TX queue makes send() raise CanOperationError at once
+    (library-facts). While it lasts (ticks 40..99 here) every frame is lost; the loop keeps
+    its rate, counts each failure and sends afresh on the next cycle. FDI_BusStats carries
+    the count once frames get through again."""
+    errno_enobufs = 105
+
+    class FullTxBus(WatchedBus):
+        def __init__(self, ch: str) -> None:
+            super().__init__(ch)
+            self.full = False
+            self.refused = 0
+
+        def send(self, msg, timeout=None):
+            if self.full:
+                self.refused += 1
+                raise can.CanOperationError("Failed to transmit: No buffer space available", error_code=errno_enobufs)
+            super().send(msg, timeout)
+
+    ch = channel()
+    observer = vbus(ch)
+    clock = FakeClock()
+    bus = FullTxBus(ch)
+    live = LiveEcu(bus, Ecu(), clock=clock, sleep=clock.sleep)
+    seen_ticks = []
+
+    def on_tick(out):
+        seen_ticks.append(out.t)
+        bus.full = 40 <= len(seen_ticks) < 100  # the queue is full for the sends of these ticks
+
+    try:
+        live.run(duration_s=1.0, on_tick=on_tick)
+        frames = drain(observer)
+    finally:
+        observer.shutdown()
+    assert live.ticks == len(seen_ticks) == round(1.0 / DT) and live.overruns == 0
+    assert live.send_errors == bus.refused > 60  # at least one frame per tick (FDI_Residual)
+    stats_msg = DB.get_message_by_name("FDI_BusStats")
+    stats = [(f.timestamp, stats_msg.decode(f.data)) for f in frames if f.arbitration_id == stats_msg.frame_id]
+    before = [sig["TxFailed"] for t, sig in stats if t < 40 * DT]
+    after = [sig["TxFailed"] for t, sig in stats if t > 101 * DT]
+    assert before and all(v == 0 for v in before)
+    assert after and all(v == min(bus.refused, 255) for v in after)
+    # nothing was sent in the full window, and the protection counters simply go on
+    assert not [f for f in frames if 40.5 * DT < f.timestamp < 99.5 * DT]
 
 
 # ------------------------------------------------------------------------------ stopping
@@ -312,6 +360,105 @@ def test_live_ecu_receives_a_plant_stream_and_stays_quiet():
     assert live.sent > 0 and live.send_errors == 0
     ecu_frames = [f for f in seen if f.arbitration_id == STATUS.frame_id]
     assert len(ecu_frames) == pytest.approx(2.0 / (STATUS.cycle_time / 1000.0), abs=1)
+
+
+def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_bit():
+    """stamps='bus': a frame's ECU time comes from msg.timestamp (the kernel's on SocketCAN),
+    not from when the loop got it. The first frame reaches the shell late (0.7 period), so
+    the grid starts late and later frames arrive before the tick that is theirs by stamp:
+    the shell must hold them back. A tick at ECU time T sees exactly the frames stamped
+    before T (FrameClock's rule), so ``replay(time_scale=...)`` of the same stamped frames,
+    what ``ecu-fdi replay --time-scale`` does with a candump record, sends the very same
+    frames at the very same times."""
+    import random
+
+    from ecu_fdi.replay import replay
+
+    ch = channel()
+    scale = 2.5
+    period = DT * scale
+    plant = [f for f in bf.plant_stream(bf.FILES / "rb_nominal.toml") if f.timestamp < 1.5]
+    epoch0 = 1_765_000_000.123456  # the bus's clock (epoch), unrelated to the loop's clock
+    rng = random.Random(7)
+    clock = FakeClock()
+    # wall arrival on the loop's clock: stamp time plus a latency of 0..0.3 period, 0.7 for the first
+    arrivals = [clock.t0 + f.timestamp * scale + (0.7 if k == 0 else rng.uniform(0.0, 0.3)) * period
+                for k, f in enumerate(plant)]
+    stamped = [Frame(epoch0 + f.timestamp * scale, f.arbitration_id, f.data) for f in plant]
+    sender = vbus(ch)
+    bus = WatchedBus(ch)
+    live = LiveEcu(bus, Ecu(), time_scale=scale, clock=clock, sleep=clock.sleep, stamps="bus")
+    delivered: list[tuple[int, float]] = []  # (index of the tick it went into, ECU time)
+    tick_no = [1]
+    on_frame = live.ecu.on_frame
+    live.ecu.on_frame = lambda fr: (delivered.append((tick_no[0], fr.timestamp)), on_frame(fr))[1]
+    sent = [0]
+
+    def before_sleep(now: float, seconds: float) -> None:
+        # the frames that arrive during this sleep are handed over before the clock moves on;
+        # while the shell waits for traffic (1 ms sleeps) the first one goes at once
+        while sent[0] < len(stamped) and (arrivals[sent[0]] < now + seconds or sent[0] == 0):
+            f = stamped[sent[0]]
+            sender.send(can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
+            sent[0] += 1
+            if sent[0] == 1:
+                clock.t = arrivals[0]  # the first frame's late arrival is the origin
+        bus.wait_dispatched(sent[0])
+
+    live_out: list[Frame] = []
+
+    def on_tick(out):
+        live_out.extend(out.frames)
+        tick_no[0] += 1
+
+    clock.before_sleep = before_sleep
+    try:
+        live.run(duration_s=1.4, on_tick=on_tick, start_on_traffic=True)
+    finally:
+        sender.shutdown()
+    assert live.overruns == 0
+    assert live.stamp0 == stamped[0].timestamp
+    n_ticks = live.ticks
+    # FrameClock's rule: the tick with ECU time T = (n - 1/2) dt sees the frames stamped in [T - dt, T)
+    for n, t in delivered:
+        assert (n - 1.5) * DT - 1e-9 <= t < (n - 0.5) * DT, (n, t)
+    # ... and the rule was exercised: some frames had arrived a whole period before their tick
+    origin = arrivals[0]
+    # (frames are delivered in the order sent: the k-th delivered is plant[k])
+    held = sum(1 for k, (n, _) in enumerate(delivered) if arrivals[k] < origin + (n - 1) * period)
+    assert held > 100, f"only {held} frames were held back by their stamp"
+
+    res = replay(stamped, Ecu(), time_scale=scale)
+    replayed = [f for f in res.out_frames if f.timestamp < (n_ticks - 0.5) * DT + 1e-9]
+    assert len(live_out) == len(replayed) > 0
+    assert [(f.timestamp, f.arbitration_id, f.data) for f in live_out] == [(f.timestamp, f.arbitration_id, f.data) for f in replayed]
+
+
+def test_arrival_stamps_ignore_the_bus_timestamp():
+    """stamps='arrival' (the default): a frame whose msg.timestamp is far off (another
+    clock) is timed by when the shell got it, so it reaches the next tick."""
+    ch = channel()
+    sender = vbus(ch)
+    live, bus, clock = make_live(ch)
+    got: list[float] = []
+    on_frame = live.ecu.on_frame
+    live.ecu.on_frame = lambda fr: (got.append(fr.timestamp), on_frame(fr))[1]
+    done = [False]
+
+    def before_sleep(now: float, seconds: float) -> None:
+        if not done[0] and now - clock.t0 > 10 * DT:
+            f = bf.plant_stream(bf.FILES / "rb_nominal.toml")[0]
+            sender.send(can.Message(timestamp=123.0, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
+            done[0] = True
+            bus.wait_dispatched(1)
+
+    clock.before_sleep = before_sleep
+    try:
+        live.run(duration_s=0.2)
+    finally:
+        sender.shutdown()
+    assert len(got) == 1
+    assert 10 * DT < got[0] < 12 * DT  # the loop's clock, relative to the start; not 123 s
 
 
 # ------------------------------------------------------------------------------ the command

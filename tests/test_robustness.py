@@ -74,6 +74,7 @@ class Outcome:
     dtcs: object  # DtcMonitor
     status: list  # decoded FDI_Status frames (t, signals)
     ecu: object
+    bus_stats: list = None  # decoded FDI_BusStats frames (t, signals)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -89,7 +90,9 @@ def stream() -> list[Frame]:
 
 def run(frames: list[Frame]) -> Outcome:
     ecu, res = bf.run_replay(frames)
-    return Outcome(ecu.receiver.report(), res.dtcs, bf.decode_status(res.out_frames, DB), ecu)
+    stats = DB.get_message_by_name("FDI_BusStats")
+    bus_stats = [(f.timestamp, stats.decode(f.data)) for f in res.out_frames if f.arbitration_id == stats.frame_id]
+    return Outcome(ecu.receiver.report(), res.dtcs, bf.decode_status(res.out_frames, DB), ecu, bus_stats)
 
 
 def consumed_count(frames: list[Frame]) -> int:
@@ -155,6 +158,10 @@ def test_sparse_crc_errors_are_counted_and_raise_no_dtc(stream, message, byte, m
     rejected(out, crc=m.n)
     assert out.report["received"] == consumed_count(stream) - m.n
     assert failed_codes(out) == set()
+    # the bench sees the count on the bus: FDI_BusStats, every 100 ms
+    t_last, last = out.bus_stats[-1]
+    assert t_last > 3.5 and last["RxRejected"] == m.n and last["TxFailed"] == 0
+    assert [sig["RxRejected"] for t, sig in out.bus_stats if t < 1.0] == [0] * sum(1 for t, _ in out.bus_stats if t < 1.0)
 
 
 @pytest.mark.parametrize("node, message, kind", [
@@ -355,6 +362,14 @@ def test_foreign_frames_are_counted_and_ignored(stream):
     assert out.report["remote"] == len(remote)
     assert out.report["error_frames"] == len(errors)
     assert failed_codes(out) == set()
+    # FDI_BusStats carries the counts to the bench (cyclic 100 ms, from the DBC)
+    assert len(out.bus_stats) == pytest.approx(DURATION / 0.1, abs=1)
+    last = out.bus_stats[-1][1]
+    assert last["RxUnknown"] == len(unknown) + len(extended)
+    assert last["RxNotConsumed"] == out.report["not_consumed"]
+    assert last["RxRejected"] == 0
+    unknown_seen = [sig["RxUnknown"] for _, sig in out.bus_stats]
+    assert unknown_seen == sorted(unknown_seen) and unknown_seen[0] == 0  # counts since power-up
 
 
 # ------------------------------------------------------------------------------ skipped ticks

@@ -112,16 +112,16 @@ class LiveEcu:
         bus_stamps = self.stamps == "bus"
         queue = inbox.queue
         try:
-            if start_on_traffic:
-                # Bench use: start the schedule with the first frame, so that an ECU started
-                # before its sensors does not time them out while they boot.
-                while not queue and not self._stop.is_set():
-                    self.sleep(0.001)
             # Everything allocated so far (modules, DBC, calibration, filters) lives for the
             # whole run: move it out of the collector's reach so that a full collection never
             # scans it mid-loop (~20 ms here, ~20x that under an emulator: whole missed ticks).
             gc.collect()
             gc.freeze()
+            if start_on_traffic:
+                # Bench use: start the schedule with the first frame, so that an ECU started
+                # before its sensors does not time them out while they boot.
+                while not queue and not self._stop.is_set():
+                    self.sleep(0.001)
             if start_on_traffic and queue:
                 origin, first = queue[0]
                 stamp0 = first.timestamp if bus_stamps else origin

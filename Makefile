@@ -1,10 +1,14 @@
-# User commands: `make demo` and `make test`. Both create .venv on a fresh clone.
+# User commands: `make demo`, `make test` and `make test-vcan`. All create .venv on a fresh clone.
+# `make test-vcan` runs only the tests marked vcan, on a real SocketCAN vcan0: through
+# tools/with-vcan, natively where vcan0 exists (or can be created as root), else inside the
+# emulated kernel of tools/vcan_vm.py (prepare it once: python3 tools/vcan_vm.py prepare);
+# it fails, rather than skips, where neither is possible. VCAN_ARGS go to tools/with-vcan.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test
+.PHONY: demo test test-vcan
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,3 +21,6 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+test-vcan: $(STAMP)
+	tools/with-vcan $(VCAN_ARGS) -- $(BIN)/python -m pytest -m vcan $(PYTEST_ARGS)

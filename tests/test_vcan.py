@@ -6,13 +6,18 @@ are skipped with how to enable them. Python in the emulated kernel is about 8x s
 so they are short (a 256-frame burst, a 0.5 s scenario).
 
 The other tests check the VM tool's parts against independent readers (``cpio``) and
-known kernel facts, and run one VM command end to end where the VM is available.
+known kernel facts, the mode choice of ``tools/with-vcan`` with injected probes (nothing
+on the system is changed), and run one command end to end through ``tools/with-vcan`` and
+the VM where the VM is available.
 """
 
 from __future__ import annotations
 
 import gzip
+import importlib.machinery
+import importlib.util
 import math
+import re
 import os
 import random
 import shutil
@@ -40,6 +45,20 @@ SCENARIO_DURATION_S = 0.5  # duration_s of vcan_short.toml
 PROBE_ID = 0x7F0  # not in the DBC: marks the start and end of a candump recording
 
 vm = vcan_gate.load_vm_tool()
+WITH_VCAN = vcan_gate.ROOT / "tools" / "with-vcan"
+
+
+def _load_with_vcan():
+    """``tools/with-vcan`` as a module (a script without ``.py``: its loader is named explicitly)."""
+    loader = importlib.machinery.SourceFileLoader("with_vcan", str(WITH_VCAN))
+    spec = importlib.util.spec_from_loader("with_vcan", loader)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["with_vcan"] = module  # its dataclasses look themselves up here
+    loader.exec_module(module)
+    return module
+
+
+with_vcan = _load_with_vcan()
 
 
 def open_socketcan() -> can.BusABC:
@@ -269,17 +288,210 @@ def test_cli_help_and_errors_say_how_to_fix(tmp_path):
     assert status.returncode == 0 and "vcan tests:" in status.stdout and "not prepared" in status.stdout
 
 
+# ----------------------------------------------------------------------- tools/with-vcan
+def _never(*_args):
+    raise AssertionError("this probe must not be called for this choice")
+
+
+def test_with_vcan_chooses_native_then_vm_then_none():
+    hint = "HINT"
+    native = with_vcan.choose(native=lambda: (True, "native SocketCAN vcan0"), vm_unavailable=_never, in_vm=False,
+                              hint=hint)
+    assert (native.mode, native.reason, native.hint) == ("native", "native SocketCAN vcan0", "")
+    created = with_vcan.choose(native=lambda: (True, "native SocketCAN vcan0, set up here as root (...)"),
+                               vm_unavailable=_never, in_vm=False, hint=hint)
+    assert created.mode == "native" and "set up here as root" in created.reason
+    in_vm = with_vcan.choose(native=lambda: (False, "errno 97"), vm_unavailable=lambda: None, in_vm=False, hint=hint)
+    assert in_vm.mode == "vm" and "errno 97" in in_vm.reason and in_vm.hint == ""
+    none = with_vcan.choose(native=lambda: (False, "errno 97"), vm_unavailable=lambda: "qemu is not installed",
+                            in_vm=False, hint=hint)
+    assert none.mode == "none" and "errno 97" in none.reason and "qemu is not installed" in none.reason
+    assert none.message.endswith(hint)
+    # the options: --vm skips the native probe; --native-only never asks about the VM
+    forced = with_vcan.choose(native=_never, vm_unavailable=lambda: None, in_vm=False, force_vm=True, hint=hint)
+    assert forced.mode == "vm" and "--vm" in forced.reason
+    forced_none = with_vcan.choose(native=_never, vm_unavailable=lambda: "not prepared", in_vm=False, force_vm=True,
+                                   hint=hint)
+    assert forced_none.mode == "none" and forced_none.hint == hint
+    only = with_vcan.choose(native=lambda: (False, "no vcan0"), vm_unavailable=_never, in_vm=False, native_only=True,
+                            hint=hint)
+    assert only.mode == "none" and "--native-only" in only.reason and only.hint == hint
+    with pytest.raises(ValueError):
+        with_vcan.choose(native=_never, vm_unavailable=_never, in_vm=False, force_vm=True, native_only=True)
+    # inside the VM: native if its vcan0 works, else none (a broken guest), never a nested VM
+    guest = with_vcan.choose(native=lambda: (True, "native SocketCAN vcan0"), vm_unavailable=_never, in_vm=True)
+    assert guest.mode == "native"
+    broken = with_vcan.choose(native=lambda: (False, "no interface vcan0"), vm_unavailable=_never, in_vm=True,
+                              hint=hint)
+    assert broken.mode == "none" and "no nested VM" in broken.reason and broken.hint == ""  # prepare would not help
+    nested = with_vcan.choose(native=_never, vm_unavailable=_never, in_vm=True, force_vm=True, hint=hint)
+    assert nested.mode == "none" and "no nested VM" in nested.reason
+
+
+class _FakeHost:
+    """A root shell and /sys for ensure_native_vcan: records the commands, applies their effect on vcan0."""
+
+    def __init__(self, sysfs: Path, *, loadable: bool = True, fail: str | None = None) -> None:
+        self.sysfs, self.loadable, self.fail = sysfs, loadable, fail
+        self.commands: list[str] = []
+        self.up = False
+
+    def probe(self, channel: str) -> tuple[bool, str]:
+        if self.up:
+            return True, f"native SocketCAN {channel}"
+        if not (self.sysfs / "class" / "net" / channel).exists():
+            return False, f"SocketCAN works but there is no interface {channel}"
+        return False, f"{channel} exists but is down"
+
+    def run(self, argv) -> tuple[int, str]:
+        line = " ".join(argv)
+        self.commands.append(line)
+        if self.fail is not None and line.startswith(self.fail):
+            return 2, "RTNETLINK answers: Operation not permitted"
+        if argv[:2] == ["modprobe", "--dry-run"]:
+            return (0, "") if self.loadable else (1, "modprobe: FATAL: Module vcan not found in directory /lib/modules/x")
+        if argv[:3] == ["ip", "link", "add"]:
+            (self.sysfs / "class" / "net" / argv[4]).mkdir(parents=True)
+        if argv[:4] == ["ip", "link", "set", "up"]:
+            self.up = (self.sysfs / "class" / "net" / argv[4]).exists()
+        return 0, ""
+
+
+def test_ensure_native_vcan_creates_vcan0_only_as_root_and_only_if_the_kernel_has_vcan(tmp_path):
+    def ensure(host: _FakeHost, root: bool = True) -> tuple[bool, str]:
+        return vm.ensure_native_vcan("vcan0", probe=host.probe, is_root=root, run_cmd=host.run, sysfs=host.sysfs)
+
+    there = _FakeHost(tmp_path / "a")
+    there.up = True
+    assert ensure(there) == (True, "native SocketCAN vcan0") and there.commands == []
+
+    user = _FakeHost(tmp_path / "b")
+    ok, why = ensure(user, root=False)
+    assert not ok and "not root" in why and "no interface vcan0" in why and user.commands == []
+
+    no_module = _FakeHost(tmp_path / "c", loadable=False)
+    ok, why = ensure(no_module)
+    assert not ok and "Module vcan not found" in why
+    assert no_module.commands == ["modprobe --dry-run vcan"]  # asked, changed nothing
+
+    fresh = _FakeHost(tmp_path / "d")
+    ok, why = ensure(fresh)
+    # the steps of the kernel's vcan documentation, in order; can-raw for the AF_CAN sockets
+    assert fresh.commands == ["modprobe --dry-run vcan", "modprobe vcan", "modprobe can-raw",
+                              "ip link add dev vcan0 type vcan", "ip link set up vcan0"]
+    assert ok and "set up here as root" in why and "ip link add dev vcan0 type vcan" in why
+
+    loaded_down = _FakeHost(tmp_path / "e")
+    for d in ("module/vcan", "module/can_raw", "class/net/vcan0"):
+        (loaded_down.sysfs / d).mkdir(parents=True)
+    ok, why = ensure(loaded_down)
+    assert ok and loaded_down.commands == ["ip link set up vcan0"]  # modules there, interface there: only up
+
+    denied = _FakeHost(tmp_path / "f", fail="ip link add")
+    ok, why = ensure(denied)
+    assert not ok and "`ip link add dev vcan0 type vcan` failed (exit 2: RTNETLINK answers: Operation not permitted)" in why
+    assert denied.commands[-1] == "ip link add dev vcan0 type vcan"  # stopped there
+
+
+def test_with_vcan_writable_shares_add_the_current_folder_unless_shared_or_above_the_job_folder(tmp_path):
+    work = tmp_path / "work"
+    assert with_vcan.writable_shares(work, work, []) == []
+    assert with_vcan.writable_shares(work / "sub", work, []) == []
+    assert with_vcan.writable_shares(tmp_path / "elsewhere", work, []) == [tmp_path / "elsewhere"]
+    assert with_vcan.writable_shares(tmp_path / "x" / "y", work, [tmp_path / "x"]) == [tmp_path / "x"]
+    assert with_vcan.writable_shares(Path("/"), work, []) == []  # it would hide the job script in /tmp
+    assert with_vcan.writable_shares(Path("/tmp"), work, []) == []
+
+
+def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
+    host = {"PATH": "/usr/bin:/bin", "HOME": "/home/u", "MY_SETTING": "x y", "DISPLAY": ":0", "TMPDIR": "/tmp/u",
+            "SSH_AUTH_SOCK": "/run/agent", "MAKEFLAGS": "-j2 --jobserver-auth=3,4", "BASH_FUNC_f%%": "() { :; }"}
+    env = with_vcan.guest_env(host, vm.PROJECT_ROOT)
+    assert env["MY_SETTING"] == "x y" and env["HOME"] == "/home/u"
+    assert not {"DISPLAY", "TMPDIR", "SSH_AUTH_SOCK", "MAKEFLAGS", "BASH_FUNC_f%%"} & env.keys()
+    assert env[vm.MARKER_ENV] == "1" and env["PATH"].endswith("/usr/bin:/bin")
+    assert "NO_COLOR" not in env
+    assert with_vcan.guest_env(host, vm.PROJECT_ROOT, host_tty=False)["NO_COLOR"] == "1"  # a log, not a terminal
+    assert "NO_COLOR" not in with_vcan.guest_env({**host, "FORCE_COLOR": "1"}, vm.PROJECT_ROOT, host_tty=False)
+
+
+def _with_vcan(*args: str, env: dict[str, str] | None = None, cwd: Path = vm.PROJECT_ROOT,
+               timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([str(WITH_VCAN), *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=timeout)
+
+
+def test_with_vcan_help_names_the_modes_the_options_and_the_exit_codes():
+    assert os.access(WITH_VCAN, os.X_OK) and WITH_VCAN.read_text().startswith("#!/usr/bin/env python3\n")
+    helped = _with_vcan("--help")
+    assert helped.returncode == 0 and helped.stderr == ""
+    for word in ("native", "vm\n", "none\n", "modprobe vcan", "ip link add dev vcan0 type vcan", "emulated kernel",
+                 "--timeout", "--vm", "--native-only", "--share-rw", "--prepare", vm.VM_DIR_ENV, vm.MARKER_ENV):
+        assert word in helped.stdout, word
+    for code in (with_vcan.EXIT_NO_VCAN, with_vcan.EXIT_TIMEOUT, with_vcan.EXIT_VM_FAILED):
+        assert re.search(rf"^  {code} ", helped.stdout, re.M), code
+    assert len({with_vcan.EXIT_NO_VCAN, with_vcan.EXIT_TIMEOUT, with_vcan.EXIT_VM_FAILED, 0, 1, 2}) == 6
+    no_command = _with_vcan("--vm")
+    assert no_command.returncode == 2 and "no COMMAND" in no_command.stderr
+
+
+def _assert_says_how_to_enable(result: subprocess.CompletedProcess, marker: Path, prepare: str) -> None:
+    assert result.returncode == with_vcan.EXIT_NO_VCAN, result.stderr
+    assert result.stderr.startswith("with-vcan: error: cannot get vcan0: ") and "Traceback" not in result.stderr
+    assert f"`{prepare}`" in result.stderr
+    assert "ip link add dev vcan0 type vcan" in result.stderr
+    assert not marker.exists(), "the command ran although there was no vcan0"
+
+
+def test_with_vcan_without_vcan0_or_vm_exits_69_and_says_how_to_enable_it(tmp_path):
+    empty = tmp_path / "no-vm"
+    empty.mkdir()
+    marker = tmp_path / "ran"
+    command = ["sh", "-c", f"touch {marker}"]
+    forced = _with_vcan("--vm", "--vm-dir", str(empty), "--", *command)  # --vm: no native probe at all
+    _assert_says_how_to_enable(forced, marker, f"python3 tools/vcan_vm.py prepare --dir {empty}")
+    assert f"the VM is not prepared in {empty}" in forced.stderr
+
+
+@pytest.mark.skipif(vm.native_vcan()[0] or (os.geteuid() == 0 and vm.vcan_module()[0]),
+                    reason="vcan0 exists or could be created natively here, so with-vcan would not refuse")
+def test_with_vcan_on_a_kernel_without_can_refuses_natively_and_without_a_vm(tmp_path):
+    empty = tmp_path / "no-vm"
+    empty.mkdir()
+    marker = tmp_path / "ran"
+    command = ["sh", "-c", f"touch {marker}"]
+    by_env = _with_vcan(*command, env={**os.environ, vm.VM_DIR_ENV: str(empty)})
+    # with the variable still set, the plain prepare command prepares that folder
+    _assert_says_how_to_enable(by_env, marker, "python3 tools/vcan_vm.py prepare")
+    assert vm.native_vcan()[1] in by_env.stderr and f"the VM is not prepared in {empty}" in by_env.stderr
+    native_only = _with_vcan("--native-only", "--vm-dir", str(empty), *command)
+    _assert_says_how_to_enable(native_only, marker, f"python3 tools/vcan_vm.py prepare --dir {empty}")
+    assert "--native-only" in native_only.stderr
+
+
 @pytest.mark.skipif(vm.vm_unavailable() is not None or os.environ.get(vm.MARKER_ENV) == "1",
                     reason="the vcan VM is not prepared here (python3 tools/vcan_vm.py prepare), or this is the VM")
-def test_vm_runs_a_command_with_vcan0_and_returns_its_exit_code(tmp_path):
-    """One VM run end to end: output streamed, exit code kept, writable share, marker, vcan0."""
+def test_with_vcan_runs_a_command_in_the_vm_and_returns_its_exit_code(tmp_path):
+    """One VM run end to end, through tools/with-vcan (so through vcan_vm.run too).
+
+    Evidence: the guest's stdout and stderr reach the host's stdout, without boot noise;
+    the exit code comes back; the --share-rw folder is writable; the marker and the host's
+    environment are there; vcan0 is a CAN interface (ARPHRD_CAN = 280); and a nested
+    with-vcan in the guest takes the native path (exec) and passes the exit code 3 through.
+    """
     script = ('cat /sys/class/net/vcan0/type > "$1/type"; echo "$FDI_VCAN_VM" > "$1/marker"; pwd > "$1/cwd"; '
-              'printf "to stdout\\n"; echo "to stderr" >&2; exit 7')
-    result = vm.run(["sh", "-c", script, "sh", str(tmp_path)], cwd=vm.PROJECT_ROOT, writable=[tmp_path], timeout=300)
-    assert result.failure is None, f"{result.failure}\n{result.console_tail()}"
-    assert result.returncode == 7
-    assert result.output == b"to stdout\nto stderr\n"
+              'echo "$WITH_VCAN_TEST_VALUE" > "$1/env"; printf "to stdout\\n"; echo "to stderr" >&2; '
+              "exec tools/with-vcan sh -c 'ip -details link show vcan0 && exit 3'")
+    env = {**os.environ, "WITH_VCAN_TEST_VALUE": "passed through"}
+    result = _with_vcan("--vm", "-v", "--timeout", "240", "--share-rw", str(tmp_path), "--",
+                        "sh", "-c", script, "sh", str(tmp_path), env=env, timeout=300)
+    assert result.returncode == 3, f"{result.stdout}\n{result.stderr}"
+    host_says = [line for line in result.stderr.splitlines() if line.startswith("with-vcan: emulated kernel")]
+    assert len(host_says) == 1 and "--vm given" in host_says[0]
+    assert re.search(r"with-vcan: VM boot \d+\.\d s, command \d+\.\d s, total \d+\.\d s", result.stderr)
+    assert result.stdout.startswith("to stdout\nto stderr\nwith-vcan: native vcan0: native SocketCAN vcan0\n")
+    assert re.search(r"^\d+: vcan0: <NOARP,UP,LOWER_UP>.*\n\s+link/can", result.stdout, re.M), result.stdout
+    assert "@@vcan-vm" not in result.stdout and "Power down" not in result.stdout  # no boot noise on stdout
     assert (tmp_path / "type").read_text().strip() == "280"  # ARPHRD_CAN: a CAN interface
     assert (tmp_path / "marker").read_text().strip() == "1"
     assert (tmp_path / "cwd").read_text().strip() == str(vm.PROJECT_ROOT)
-    assert result.boot_s is not None and result.command_s is not None
+    assert (tmp_path / "env").read_text().strip() == "passed through"

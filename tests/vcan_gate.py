@@ -5,8 +5,11 @@ is decided once per session (:func:`decide`), from what the machine has:
 
 ``native``
     ``AF_CAN`` works and ``vcan0`` is up (a developer's Linux box, a Raspberry Pi, a CI
-    runner with vcan modules, or the guest of ``tools/vcan_vm.py`` itself): the tests run
-    here, as any other test.
+    runner with vcan modules, or the guest of ``tools/vcan_vm.py`` itself), or we are root
+    on a kernel with the vcan module and ``vcan0`` could be created
+    (``vcan_vm.ensure_native_vcan``: ``modprobe vcan``, ``ip link add dev vcan0 type vcan``,
+    ``ip link set up vcan0``; never tried otherwise, and a failure only gives the reason):
+    the tests run here, as any other test.
 ``vm``
     the kernel has no CAN, but qemu and the VM prepared by ``tools/vcan_vm.py prepare``
     are there: at the first vcan test the VM boots once and runs
@@ -25,7 +28,12 @@ is decided once per session (:func:`decide`), from what the machine has:
     none of that: the tests are skipped with a reason that says how to enable them
     (with ``--vcan-required``, as CI runs, they fail instead).
 
-The VM tool is a standalone script (standard library only); it is loaded from its path.
+The vcan tests go through the same machinery as ``tools/with-vcan`` (which ``make
+test-vcan`` uses to run just them): the same native probe and creation
+(``ensure_native_vcan``), the same VM folder (``.vcan-vm``, or ``$FDI_VCAN_VM_DIR``) and
+the same VM runner (``vcan_vm.run``). Under ``tools/with-vcan`` in the emulated kernel,
+the gate finds a native ``vcan0`` and runs the tests in place. The VM tool is a
+standalone script (standard library only); it is loaded from its path.
 """
 
 from __future__ import annotations
@@ -154,7 +162,7 @@ class VcanGate:
         self.vm = load_vm_tool()
         self.vm_dir: Path = self.vm.DEFAULT_DIR
         self.decision = decide(
-            self.vm.native_vcan(CHANNEL),
+            self.vm.ensure_native_vcan(CHANNEL),
             os.environ.get(self.vm.MARKER_ENV) == "1",
             self.vm.vm_unavailable(self.vm_dir),
             enable_hint(self.vm),

@@ -28,7 +28,13 @@ Subcommands:
     ``FDI_VCAN_VM=1``, streams CMD's output to stdout and exits with CMD's exit code.
 ``status``
     says whether a native ``vcan0`` exists, whether the VM is prepared, and what the
-    ``vcan`` tests will therefore do.
+    ``vcan`` tests and ``tools/with-vcan`` will therefore do.
+
+``tools/with-vcan COMMAND...`` is the user-facing front end: it runs COMMAND natively
+where ``vcan0`` exists or can be created (:func:`ensure_native_vcan`), else through
+:func:`run`; the pytest gate (``tests/vcan_gate.py``) makes the same choice.
+
+The VM folder is ``.vcan-vm`` in the project, or ``$FDI_VCAN_VM_DIR`` if that is set.
 
 How the guest boots (the ``/init`` of the initramfs): mount proc/sys/devtmpfs, ``insmod``
 the modules in dependency order (virtio_ring before virtio, otherwise "unknown symbol"),
@@ -74,7 +80,9 @@ from pathlib import Path
 from typing import BinaryIO
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_DIR = PROJECT_ROOT / ".vcan-vm"
+#: Environment variable naming another VM folder (read by this tool, tools/with-vcan and the gate).
+VM_DIR_ENV = "FDI_VCAN_VM_DIR"
+DEFAULT_DIR = Path(os.environ.get(VM_DIR_ENV) or PROJECT_ROOT / ".vcan-vm").resolve()
 
 #: The meta package whose dependency names the current kernel image package.
 KERNEL_META_PACKAGE = "linux-image-amd64"
@@ -536,6 +544,79 @@ def native_vcan(channel: str = "vcan0") -> tuple[bool, str]:
     return True, f"native SocketCAN {channel}"
 
 
+def _run_quiet(argv: Sequence[str]) -> tuple[int, str]:
+    """Run a host command; its exit code and its last output line (127 if it is missing)."""
+    try:
+        proc = subprocess.run(list(argv), capture_output=True, text=True, check=False, timeout=60)
+    except FileNotFoundError:
+        return 127, f"{argv[0]} not found"
+    except subprocess.TimeoutExpired:
+        return 124, f"`{shlex.join(argv)}` hung for 60 s"
+    lines = (proc.stderr or proc.stdout).strip().splitlines()
+    return proc.returncode, lines[-1] if lines else ""
+
+
+def vcan_module(
+    *, run_cmd: Callable[[Sequence[str]], tuple[int, str]] = _run_quiet, sysfs: Path = Path("/sys")
+) -> tuple[bool, str]:
+    """Whether this kernel has the ``vcan`` driver: loaded or built in (``/sys/module/vcan``), or loadable."""
+    if (sysfs / "module" / "vcan").is_dir():
+        return True, "the vcan module is loaded (or built in)"
+    rc, out = run_cmd(["modprobe", "--dry-run", "vcan"])  # reads modules.dep only, loads nothing
+    if rc != 0:
+        return False, f"the kernel has no vcan module ({out or f'modprobe --dry-run vcan: exit {rc}'})"
+    return True, "the vcan module can be loaded (modprobe vcan)"
+
+
+def ensure_native_vcan(
+    channel: str = "vcan0",
+    *,
+    probe: Callable[[str], tuple[bool, str]] = native_vcan,
+    is_root: bool | None = None,
+    run_cmd: Callable[[Sequence[str]], tuple[int, str]] = _run_quiet,
+    sysfs: Path = Path("/sys"),
+) -> tuple[bool, str]:
+    """A usable native ``channel``: there already, or created if we are root and the kernel has vcan.
+
+    Never raises, and touches the system only where creating the channel can work: if
+    ``probe`` (default :func:`native_vcan`) says it is usable, that is the answer. Otherwise, and only
+    as root (``is_root``, default: effective uid 0), and only if the ``vcan`` module is
+    loaded, built in, or found by ``modprobe --dry-run``, it runs ``modprobe vcan`` (and
+    ``modprobe can-raw``) unless loaded, ``ip link add dev CHANNEL type vcan`` unless the
+    interface exists, and ``ip link set up CHANNEL``, then probes again. The reason says
+    what was found or done, or why it was not tried or what failed. ``run_cmd`` runs a
+    command and returns (exit code, last output line); ``sysfs`` is where ``/sys`` is.
+    Both are parameters so that tests can decide without touching the system.
+    """
+    ok, why = probe(channel)
+    if ok:
+        return True, why
+    root = os.geteuid() == 0 if is_root is None else is_root
+    if not root:
+        return False, f"{why}; not root, so {channel} was not created"
+    have, module_why = vcan_module(run_cmd=run_cmd, sysfs=sysfs)
+    if not have:
+        return False, f"{why}; {module_why}"
+    modules = sysfs / "module"
+    steps: list[list[str]] = []
+    if not (modules / "vcan").is_dir():
+        steps.append(["modprobe", "vcan"])
+    if not (modules / "can_raw").is_dir():
+        steps.append(["modprobe", "can-raw"])
+    if not (sysfs / "class" / "net" / channel).exists():
+        steps.append(["ip", "link", "add", "dev", channel, "type", "vcan"])
+    steps.append(["ip", "link", "set", "up", channel])
+    for step in steps:
+        rc, out = run_cmd(step)
+        if rc != 0:
+            return False, f"{why}; as root, `{shlex.join(step)}` failed (exit {rc}: {out})"
+    ok, after = probe(channel)
+    done = "; ".join(shlex.join(step) for step in steps)
+    if ok:
+        return True, f"{after}, set up here as root ({done})"
+    return False, f"{why}; as root ran `{done}`, but still: {after}"
+
+
 def find_qemu() -> str:
     """The qemu binary; VmError saying how to install it if it is missing."""
     path = shutil.which(QEMU)
@@ -824,6 +905,10 @@ def status_lines(vm_dir: Path = DEFAULT_DIR, channel: str = "vcan0") -> list[str
     """What ``status`` prints: native vcan, qemu, prepared VM, and what the vcan tests will do."""
     ok, why = native_vcan(channel)
     lines = [f"native SocketCAN {channel}: {'yes' if ok else 'no (' + why + ')'}"]
+    if not ok and os.geteuid() == 0:
+        have, module_why = vcan_module()
+        lines.append(f"  as root: {module_why}" + (
+            f", so tools/with-vcan and the vcan tests will create {channel} (ensure_native_vcan)" if have else ""))
     if os.environ.get(MARKER_ENV) == "1":
         lines.append(f"running inside the vcan VM ({MARKER_ENV}=1)")
     qemu = shutil.which(QEMU)
@@ -837,14 +922,17 @@ def status_lines(vm_dir: Path = DEFAULT_DIR, channel: str = "vcan0") -> list[str
         vm_ok = False
     if ok:
         lines.append(f"vcan tests: run natively on {channel}")
+        lines.append(f"tools/with-vcan CMD: runs CMD natively on {channel}")
     elif vm_ok and os.environ.get(MARKER_ENV) != "1":
         lines.append("vcan tests: run inside the emulated kernel (one VM boot per pytest session)")
+        lines.append(f"tools/with-vcan CMD: runs CMD inside the emulated kernel, with {channel} up (one VM boot)")
     else:
         lines.append(
             "vcan tests: skipped; to enable them run `python3 tools/vcan_vm.py prepare` "
             f"(needs apt packages {HOST_PACKAGES}) or create {channel} with "
             f"`ip link add dev {channel} type vcan && ip link set up {channel}`"
         )
+        lines.append(f"tools/with-vcan CMD: refuses (no {channel} to be had), with the same advice")
     return lines
 
 

@@ -141,7 +141,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         for line in lines:
             print("  " + line)
         fr = report["frames"]
-        print(f"frames: {res.frames_in} read, {fr['received']} accepted, rejected {fr['rejected']}, ignored {fr.get('unknown', 0)} unknown / {fr.get('not_consumed', 0)} not consumed")
+        print(f"frames: {res.frames_in} read, {fr['received']} accepted, rejected {fr['rejected']}, ignored {fr.get('unknown', 0)} unknown / {fr.get('not_consumed', 0)} not consumed / {fr.get('own', 0)} the ECU's own")
         if bad:
             print(f"skipped {len(bad)} malformed line(s), first at line {bad[0].lineno}: {bad[0].reason}")
         print(f"{res.ticks} ticks in {wall:.2f} s ({res.frames_in / wall if wall > 0 else 0:,.0f} frames/s)")

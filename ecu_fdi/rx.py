@@ -22,6 +22,7 @@ check           failure                                   counted as    E2E SM s
 frame kind      remote frame / error frame                remote /      (none)
                                                           error_frames
 id              not in the DBC                            unknown       (none)
+sender          sent by the ECU itself (in a bus record)  own           (none)
 consumer        in the DBC, not consumed by the ECU       not_consumed  (none)
 data length     ``len(data) != DBC length``               dlc           ERROR
 CRC             :func:`ecu_fdi.e2e.check` says ERROR      crc           ERROR
@@ -252,10 +253,13 @@ class Receiver:
         self._first_timeout_s = cal_rx.first_timeout_s
 
         self._known: set[int] = set()
+        self._own: set[int] = set()  # ids of the messages this node sends
         self._slots: dict[int, _Slot] = {}
         for message in db.messages:
             key = message.frame_id | _EFF if message.is_extended_frame else message.frame_id
             self._known.add(key)
+            if node in message.senders:
+                self._own.add(key)
             if node not in _receivers(message) or node in message.senders:
                 continue  # not for this node, or its own output
             where = f"DBC message {message.name} (0x{message.frame_id:X})"
@@ -304,6 +308,7 @@ class Receiver:
         self._t0: float | None = None
         self._n_unknown = self._n_not_consumed = self._n_remote = self._n_error_frames = 0
         self._n_rejected = 0  # all reasons but timeouts, for FDI_BusStats
+        self._n_own = 0  # frames with the ids this node sends (in a bus record)
 
     # ------------------------------------------------------------------ per frame
     def on_frame(self, frame: Frame) -> None:
@@ -317,7 +322,11 @@ class Receiver:
         key = frame.arbitration_id | _EFF if frame.is_extended_id else frame.arbitration_id
         s = self._slots.get(key)
         if s is None:
-            if key in self._known:
+            if key in self._own:
+                # our own transmissions: a live ECU does not receive them (no own-receive),
+                # a record of the bus has them; replay ignores them, uncounted elsewhere
+                self._n_own += 1
+            elif key in self._known:
                 self._n_not_consumed += 1
             else:
                 self._n_unknown += 1
@@ -486,6 +495,7 @@ class Receiver:
             "dlc": sum(s.n_dlc for s in slots),
             "unknown": self._n_unknown,
             "not_consumed": self._n_not_consumed,
+            "own": self._n_own,
             "remote": self._n_remote,
             "error_frames": self._n_error_frames,
         }
@@ -498,6 +508,7 @@ class Receiver:
             "rejected": {reason: c[reason] for reason in REASONS},
             "unknown": c["unknown"],
             "not_consumed": c["not_consumed"],
+            "own": c["own"],
             "remote": c["remote"],
             "error_frames": c["error_frames"],
         }

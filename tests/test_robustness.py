@@ -349,16 +349,21 @@ def test_foreign_frames_are_counted_and_ignored(stream):
     times = [0.7 + 0.05 * k for k in range(60)]  # 0.7 .. 3.65 s
     unknown = [Frame(t, bf.UNKNOWN_ID, bytes(8)) for t in times[::3]]
     extended = [Frame(t, fl, bytes(8), is_extended_id=True) for t in times[1::3]]
-    foreign = [Frame(t, DB.get_message_by_name(name).frame_id, bytes(8))
-               for t, name in zip(times[2::3], ["HIL_FaultInject", "FDI_Status", "FDI_DTC", "FDI_Residual"] * 5)]
+    names = ["HIL_FaultInject", "FDI_Status", "FDI_DTC", "FDI_Residual"] * 5
+    foreign = [Frame(t, DB.get_message_by_name(name).frame_id, bytes(8)) for t, name in zip(times[2::3], names)
+               if name == "HIL_FaultInject"]
+    # the ECU's own frames, as a record of the bus holds them: not received live, ignored in replay
+    own = [Frame(t, DB.get_message_by_name(name).frame_id, bytes(8)) for t, name in zip(times[2::3], names)
+           if name != "HIL_FaultInject"]
     remote = [Frame(t + 0.001, fl, b"", is_remote_frame=True) for t in times[::4]]
     errors = [Frame(t + 0.002, 0x004, bytes(8), is_error_frame=True) for t in times[::5]]
-    m = bf.insert(stream, unknown + extended + foreign + remote + errors)
+    m = bf.insert(stream, unknown + extended + foreign + own + remote + errors)
     out = run(m.frames)
     rejected(out)
     assert out.report["received"] == consumed_count(stream)
     assert out.report["unknown"] == len(unknown) + len(extended)
     assert out.report["not_consumed"] == len(stream) - consumed_count(stream) + len(foreign)
+    assert out.report["own"] == len(own) == 15
     assert out.report["remote"] == len(remote)
     assert out.report["error_frames"] == len(errors)
     assert failed_codes(out) == set()

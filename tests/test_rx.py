@@ -236,7 +236,8 @@ def test_unknown_not_consumed_remote_and_error_frames_are_counted_and_ignored():
     rx = Receiver(DB, RxConfig())
     rx.on_frame(Frame(0.0, 0x7FF, bytes(8)))  # no such id in the DBC
     rx.on_frame(Frame(0.0, 0x110, Sender("CORNER_FL").data(), is_extended_id=True))  # 29-bit 0x110 is another id
-    for name in ("PT_Steering", "HIL_FaultInject", "FDI_Status", "FDI_DTC"):  # receivers are not FDI_ECU
+    # receivers are not FDI_ECU; FDI_Status and FDI_DTC are the ECU's own output (as in a bus record)
+    for name in ("PT_Steering", "HIL_FaultInject", "FDI_Status", "FDI_DTC"):
         p = Protector(DB, name)
         payload = {sig.name: 0 for sig in p.message.signals if sig.name not in (CRC_SIGNAL, COUNTER_SIGNAL)}
         if name == "FDI_DTC":
@@ -245,7 +246,7 @@ def test_unknown_not_consumed_remote_and_error_frames_are_counted_and_ignored():
     rx.on_frame(Frame(0.0, 0x110, b"", is_remote_frame=True))
     rx.on_frame(Frame(0.0, 0x0, b"", is_error_frame=True))
     c = rx.counts
-    assert (c["unknown"], c["not_consumed"], c["remote"], c["error_frames"]) == (2, 4, 1, 1)
+    assert (c["unknown"], c["not_consumed"], c["own"], c["remote"], c["error_frames"]) == (2, 2, 2, 1, 1)
     assert c["received"] == 0 and all(c[r] == 0 for r in REASONS)
     assert all(m["state"] == "NODATA" for m in rx.message_states().values())
     inp = rx.tick_input(0.001)

@@ -12,10 +12,13 @@ Two ways to run, one verdict:
   gives the same DTCs.
 * any other interface (``socketcan`` on ``vcan0`` ...): the plant (``plant-sim run``) and
   the ECU (``ecu-fdi run``) run as separate processes in real time (``--time-scale`` slows
-  both); this process is the bench on the same bus.
+  both, on the same scaled clock), and a third one records the bus: ``candump -L`` on
+  socketcan (:class:`Recorder`). This process is the bench: it starts and stops them,
+  optionally runs other traffic beside them (``--extra-traffic``, e.g. cangen) and the
+  same scenario on the virtual bus for comparison (``--reference``).
 
-The verdict comes only from the ECU's FDI_DTC frames as seen on the bus
-(:class:`~ecu_fdi.verdict.DtcMonitor`), never from the ECU's internal state.
+The verdict comes only from the ECU's FDI_DTC frames as seen on the bus (the record, on
+the ECU's time base: :func:`judge_record`), never from the ECU's internal state.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ import argparse
 import dataclasses
 import json
 import os
+import shlex
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -37,7 +42,11 @@ examples:
   fdi-hil scenarios/paper_fig16.toml --report report.json --plot fig16.png
   fdi-hil scenarios/paper_fig17.toml --noise none
   fdi-hil scenarios/nominal.toml --seed 3
-  fdi-hil scenarios/paper_fig16.toml --interface socketcan --channel vcan0 --time-scale 2
+  fdi-hil scenarios/paper_fig16.toml --interface socketcan --channel vcan0 --log bus.log --reference
+  fdi-hil scenarios/nominal.toml --interface socketcan --extra-traffic 'cangen vcan0 -g 5' --time-scale 2
+
+On a real bus the plant and the ECU are separate processes and `candump -L` records the
+bus (--log keeps the record); `ecu-fdi replay bus.log --time-scale X` replays it.
 
 The report's "checks" compare each injected fault with the detections: the right
 component confirmed within --max-latency s of onset, testFailed cleared within
@@ -45,9 +54,6 @@ component confirmed within --max-latency s of onset, testFailed cleared within
 anything that was not injected. Exit code 0 when all checks pass, 1 otherwise, 2 on
 bad input.
 """
-
-PLANT_FIRST_SAMPLE_S = 0.0  # the plant's first frames carry simulated time 0
-
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -67,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", metavar="CAL.toml", help="diagnoser calibration")
     p.add_argument("--bench-faults", action="store_true", help="inject the scenario's faults from the bench over the bus (HIL_FaultInject) instead of inside the plant")
     p.add_argument("--time-scale", type=float, default=1.0, metavar="X", help="non-virtual interfaces: run X times slower than real time")
+    p.add_argument("--extra-traffic", metavar="CMD", help="non-virtual interfaces: also run CMD beside the plant, e.g. 'cangen vcan0 -g 5' (bus sharing)")
+    p.add_argument("--reference", action="store_true", help="non-virtual interfaces: also run the scenario on the virtual bus and check that the detections match")
+    p.add_argument("--ref-tolerance", type=float, default=0.015, metavar="S", help="check with --reference: |detection time on the bus - on the virtual bus| (default 0.015)")
     p.add_argument("--max-latency", type=float, default=1.0, metavar="S", help="check: confirmation latency after onset (default 1.0)")
     p.add_argument("--max-clear", type=float, default=1.5, metavar="S", help="check: testFailed cleared after the window (default 1.5)")
     p.add_argument("--max-est-error", type=float, default=0.03, metavar="X", help="check: |estimated - injected| change (default 0.03)")
@@ -156,86 +165,224 @@ def run_virtual(scenario, *, cal=None, db=None, noise=None, seed=None, channel="
     return HilResult(dtcs, resmon, ecu.receiver.report(), ticks, time.perf_counter() - started)
 
 
-def run_processes(scenario_path: Path, scenario, args) -> HilResult:
-    """Plant and ECU as separate processes on a real bus; this process is the bench."""
-    from ecu_fdi.bus import open_bus
-    from ecu_fdi.dbc import default_database
-    from ecu_fdi.frame import Frame
-    from ecu_fdi.logio import CandumpWriter
+class Recorder:
+    """A record of the bus in candump -L format, from a process of its own.
+
+    ``candump -L CHANNEL`` (can-utils) where the interface is socketcan and candump is
+    installed: a third process, with the kernel's timestamps. Otherwise an in-process
+    python-can listener writing the same format (``msg.timestamp`` of the interface).
+    """
+
+    def __init__(self, interface: str, channel: str, path: Path) -> None:
+        self.path = path
+        self.tool = shutil.which("candump") if interface == "socketcan" else None
+        self._proc = None
+        self._bus = self._notifier = self._writer = None
+        if self.tool:
+            self._fh = open(path, "w", encoding="ascii")
+            self._proc = subprocess.Popen([self.tool, "-L", channel], stdout=self._fh, stderr=subprocess.PIPE, text=True)
+        else:
+            import can
+
+            from ecu_fdi.bus import open_bus
+            from ecu_fdi.frame import from_message
+            from ecu_fdi.logio import CandumpWriter
+
+            self._bus = open_bus(interface, channel)
+            self._writer = CandumpWriter(path, channel)
+            writer = self._writer
+
+            class _Write(can.Listener):
+                def on_message_received(self, msg):
+                    writer.write(from_message(msg))
+
+            self._notifier = can.Notifier(self._bus, [_Write()], timeout=0.05)
+
+    def lines(self) -> int:
+        """Lines written so far (candump buffers its output: a lower bound)."""
+        try:
+            with open(self.path, "rb") as fh:
+                return sum(1 for _ in fh)
+        except OSError:
+            return 0
+
+    def stop(self) -> None:
+        if self._proc is not None:
+            if self._proc.poll() is None:
+                self._proc.terminate()  # candump flushes and exits on SIGTERM
+            try:
+                self._proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+            self._fh.close()
+            if self._proc.returncode not in (0, -15):
+                raise BusError(f"candump failed ({self._proc.returncode}): {self._proc.stderr.read().strip()}")
+            self._proc.stderr.close()
+        if self._notifier is not None:
+            self._notifier.stop()
+            self._bus.shutdown()
+            self._writer.close()
+
+
+def judge_record(path: Path, db, scale: float, duration_s: float | None):
+    """(DtcMonitor, ResidualMonitor, frames) of a bus record, on the ECU's time base.
+
+    ECU time 0 is the first frame of the record (the plant's first frame: the recorder and
+    the ECU start before the plant, other traffic after it), and a stamp t maps to
+    ``(t - t_first) / scale``, as in the live ECU. Frames after ``duration_s`` are not
+    judged: once the plant has stopped, its sensors are silent and the ECU rightly
+    reports lost communication.
+    """
+    from ecu_fdi.logio import read_trace
     from ecu_fdi.verdict import DtcMonitor, ResidualMonitor
 
-    db = default_database()
-    sensor_ids = {m.frame_id for m in db.messages if set(m.senders) & {"CORNER_FL", "CORNER_FR", "CORNER_RL", "CORNER_RR", "BMU", "PTS"}}
-    scale = args.time_scale
-    bench = open_bus(args.interface, args.channel)
     dtcs, resmon = DtcMonitor(db), ResidualMonitor(db)
-    writer = CandumpWriter(args.log, args.channel) if args.log else None
+    frames = []
+    t0 = None
+    for f in read_trace(path):
+        if t0 is None:
+            t0 = f.timestamp
+        fr = dataclasses.replace(f, timestamp=(f.timestamp - t0) / scale)
+        frames.append(fr)
+        if duration_s is None or fr.timestamp <= duration_s:
+            dtcs.on_frame(fr)
+            resmon.on_frame(fr)
+    return dtcs, resmon, frames
+
+
+def ecu_command(args, report: Path, start_on_traffic: bool = True) -> list[str]:
+    cmd = [sys.executable, "-m", "ecu_fdi.cli", "run", "--interface", args.interface, "--channel", args.channel,
+           "--time-scale", str(args.time_scale), "--report", str(report)]
+    if start_on_traffic:
+        cmd.append("--start-on-traffic")
+    if getattr(args, "calibration", None):
+        cmd += ["--calibration", args.calibration]
+    return cmd
+
+
+def plant_command(args, scenario_path: Path) -> list[str]:
+    cmd = [sys.executable, "-m", "plant_sim.cli", "run", str(scenario_path), "--interface", args.interface,
+           "--channel", args.channel, "--time-scale", str(args.time_scale)]
+    if getattr(args, "noise", None):
+        cmd += ["--noise", args.noise]
+    if getattr(args, "seed", None) is not None:
+        cmd += ["--seed", str(args.seed)]
+    return cmd
+
+
+def start_ecu(args, report: Path, env: dict | None = None, start_on_traffic: bool = True) -> subprocess.Popen:
+    """``ecu-fdi run [--start-on-traffic]`` as a process; returns once it says it is running."""
+    proc = subprocess.Popen(ecu_command(args, report, start_on_traffic), env=env or dict(os.environ, PYTHONUNBUFFERED="1"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    line = proc.stderr.readline()
+    if "running" not in line:
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        raise BusError(f"the ECU process did not start: {line.strip()} {proc.stderr.read().strip()}")
+    return proc
+
+
+def stop_process(proc: subprocess.Popen | None, timeout: float = 30.0) -> str:
+    """SIGTERM, wait, SIGKILL if need be; returns what it wrote on its pipes."""
+    if proc is None:
+        return ""
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return ((out or "") + (err or "")).strip()
+
+
+def run_processes(scenario_path: Path, scenario, args, progress=None) -> HilResult:
+    """Plant and ECU as separate processes on a real bus, recorded by a third; the verdict
+    comes from that record (see :class:`Recorder`, :func:`judge_record`)."""
+    from ecu_fdi.dbc import default_database
+
+    db = default_database()
+    scale = args.time_scale
     tmp = Path(tempfile.mkdtemp(prefix="fdi-hil-"))
+    record = Path(args.log) if args.log else tmp / "bus.log"
     ecu_report = tmp / "ecu.json"
-    py = sys.executable
-    common = ["--interface", args.interface, "--channel", args.channel, "--time-scale", str(scale)]
-    ecu_cmd = [py, "-m", "ecu_fdi.cli", "run", *common, "--report", str(ecu_report), "--start-on-traffic"]
-    if args.calibration:
-        ecu_cmd += ["--calibration", args.calibration]
-    plant_cmd = [py, "-m", "plant_sim.cli", "run", str(scenario_path), *common]
-    if args.noise:
-        plant_cmd += ["--noise", args.noise]
-    if args.seed is not None:
-        plant_cmd += ["--seed", str(args.seed)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     started = time.perf_counter()
-    ecu_proc = subprocess.Popen(ecu_cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    frames_seen = 0
-    plant_summary = ""
+    recorder = Recorder(args.interface, args.channel, record)
+    ecu_proc = plant_proc = extra_proc = None
+    plant_err = ecu_err = ""
     try:
-        # Wait until the ECU announces itself, so that it sees the plant's first frames.
-        line = ecu_proc.stderr.readline()
-        if "running" not in line:
-            ecu_proc.wait(timeout=10)
-            raise BusError(f"the ECU process did not start: {line.strip()} {ecu_proc.stderr.read().strip()}")
-        plant_proc = subprocess.Popen(plant_cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        t_ref = None
-        tail_until = None
-        while True:
-            msg = bench.recv(timeout=0.1)
-            if msg is not None:
-                frames_seen += 1
-                if t_ref is None and msg.arbitration_id in sensor_ids:
-                    t_ref = msg.timestamp - PLANT_FIRST_SAMPLE_S * scale
-                if t_ref is not None:
-                    fr = Frame((msg.timestamp - t_ref) / scale, msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
-                    # Judge the ECU over the scenario only: once the plant has stopped, its
-                    # sensors are silent and the ECU rightly reports lost communication.
-                    if fr.timestamp <= scenario.duration_s:
-                        dtcs.on_frame(fr)
-                        resmon.on_frame(fr)
-                    if writer:
-                        writer.write(fr)
-            if tail_until is None and plant_proc.poll() is not None:
-                plant_summary = plant_proc.stderr.read().strip()
-                if plant_proc.returncode != 0:
-                    raise BusError(f"plant-sim failed ({plant_proc.returncode}): {plant_summary}")
-                tail_until = time.monotonic() + 0.5 * scale  # the last frames in flight
-            if tail_until is not None and time.monotonic() >= tail_until:
-                break
+        # The ECU first: it starts its schedule with the plant's first frame.
+        ecu_proc = start_ecu(args, ecu_report, env)
+        plant_proc = subprocess.Popen(plant_command(args, scenario_path), env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        if args.extra_traffic:
+            # Other traffic shares the bus once the plant is on it (the record's first frame
+            # stays the plant's, the time base of judge_record).
+            while recorder.lines() == 0 and plant_proc.poll() is None and ecu_proc.poll() is None:
+                time.sleep(0.05)
+            time.sleep(0.05 * scale)
+            try:
+                extra_proc = subprocess.Popen(shlex.split(args.extra_traffic), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            except OSError as exc:
+                raise FdiError(f"--extra-traffic: cannot start {args.extra_traffic!r}: {exc.strerror}") from None
+        plant_t0, shown = None, 0.0
+        while plant_proc.poll() is None:
+            if ecu_proc.poll() is not None:
+                raise BusError(f"the ECU process ended during the run ({ecu_proc.returncode}): {stop_process(ecu_proc)}")
+            time.sleep(0.1)
+            if progress is not None:
+                # simulated time from the wall clock since the plant's first frame (display only)
+                if plant_t0 is None and recorder.lines() > 0:
+                    plant_t0 = time.monotonic()
+                if plant_t0 is not None:
+                    t_sim = min((time.monotonic() - plant_t0) / scale, scenario.duration_s)
+                    progress(t_sim - shown)
+                    shown = t_sim
+        plant_err = stop_process(plant_proc)
+        if plant_proc.returncode != 0:
+            raise BusError(f"plant-sim failed ({plant_proc.returncode}): {plant_err}")
+        if extra_proc is not None:
+            stop_process(extra_proc)
+        time.sleep(0.1 * scale)  # the last frames reach the ECU, its last ticks the record
     finally:
-        if ecu_proc.poll() is None:
-            ecu_proc.terminate()
-        try:
-            ecu_proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            ecu_proc.kill()
-        bench.shutdown()
-        if writer:
-            writer.close()
-    frames = {}
-    ecu_json = {}
-    if ecu_report.exists():
-        ecu_json = json.loads(ecu_report.read_text())
-        frames = ecu_json.get("frames", {})
-    res = HilResult(dtcs, resmon, frames, int(ecu_json.get("ticks", 0)), time.perf_counter() - started, frames_seen)
-    res.processes = {"plant": plant_summary.splitlines()[-1:] if plant_summary else [], "ecu_overruns": ecu_json.get("overruns")}
+        if extra_proc is not None and extra_proc.poll() is None:
+            stop_process(extra_proc)
+        ecu_err = stop_process(ecu_proc)
+        if plant_proc is not None and plant_proc.poll() is None:
+            stop_process(plant_proc)
+        recorder.stop()
+    dtcs, resmon, frames = judge_record(record, db, scale, scenario.duration_s)
+    ecu_json = json.loads(ecu_report.read_text()) if ecu_report.exists() else {}
+    res = HilResult(dtcs, resmon, ecu_json.get("frames", {}), int(ecu_json.get("ticks", 0)), time.perf_counter() - started, len(frames))
+    res.processes = {
+        "recorder": recorder.tool or "python-can (in the bench process)",
+        "record": str(record),
+        "plant": plant_err.splitlines()[-4:] if plant_err else [],
+        "ecu": {k: ecu_json.get(k) for k in ("ticks", "overruns", "sent", "send_errors", "timestamps")},
+        # the ECU's own view: DTC changes at the ECU time of the tick that made them (the
+        # record shows them later by the transmit latency, half a step plus computing)
+        "ecu_detections": ecu_json.get("detections"),
+        "ecu_stderr": ecu_err.splitlines()[-2:] if ecu_err else [],
+        "extra_traffic": args.extra_traffic,
+    }
     return res
+
+
+def compare_reference(bus: list[dict], virtual: list[dict], tolerance_s: float) -> dict:
+    """The bus run's detections against the virtual-bus run of the same scenario: the same
+    DTCs in the same order, each confirmed within ``tolerance_s`` of the virtual one."""
+    same = [d["dtc"] for d in bus] == [d["dtc"] for d in virtual]
+    pairs = []
+    for b, v in zip(bus, virtual):
+        delta = b["detected_s"] - v["detected_s"]
+        pairs.append({"dtc": b["dtc"], "component": b["component"], "bus_s": b["detected_s"],
+                      "virtual_s": v["detected_s"], "delta_s": round(delta, 6)})
+    ok = same and all(abs(pr["delta_s"]) <= tolerance_s for pr in pairs)
+    return {"same_dtcs": same, "virtual_dtcs": [d["dtc"] for d in virtual], "pairs": pairs, "tolerance_s": tolerance_s, "ok": ok}
 
 
 def checks(injected: list[dict], detections: list[dict], other: list[dict], max_latency: float, max_clear: float, max_est: float) -> list[dict]:
@@ -280,6 +427,10 @@ def _main(args) -> int:
 
     if args.time_scale <= 0:
         raise FdiError(f"--time-scale: expected a positive number, got {args.time_scale}")
+    if args.interface == "virtual" and (args.extra_traffic or args.reference):
+        raise FdiError("--extra-traffic and --reference: expected a real bus (--interface socketcan ...), got the virtual one")
+    if not args.ref_tolerance > 0:
+        raise FdiError(f"--ref-tolerance: expected a positive number of seconds, got {args.ref_tolerance}")
     path = Path(args.scenario)
     scenario = load_scenario(path)
     cal = load_calibration(args.calibration)
@@ -302,7 +453,19 @@ def _main(args) -> int:
     else:
         if args.bench_faults:
             raise FdiError("--bench-faults: only with --interface virtual for now (the separate-process plant reads HIL_FaultInject frames itself; send them with cansend)")
-        res = run_processes(path, scenario, args)
+        bar = None
+        progress = None
+        if not args.quiet:
+            from tqdm import tqdm
+
+            bar = tqdm(total=scenario.duration_s, unit=" sim-s", file=sys.stderr, desc=f"{scenario.name} on {args.interface}:{args.channel}",
+                       leave=False, bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
+            progress = bar.update
+        try:
+            res = run_processes(path, scenario, args, progress=progress)
+        finally:
+            if bar is not None:
+                bar.close()
     detections = res.dtcs.detections()
     other = res.dtcs.other_dtcs()
     report = {
@@ -320,6 +483,10 @@ def _main(args) -> int:
         **({"processes": res.processes} if res.processes else {}),
     }
     ok = all(c["ok"] for c in report["checks"])
+    if args.reference and args.interface != "virtual":
+        ref = run_virtual(scenario, cal=cal, noise=args.noise, seed=args.seed, channel=f"fdi-hil-reference-{os.getpid()}")
+        report["reference"] = compare_reference(detections, ref.dtcs.detections(), args.ref_tolerance)
+        ok = ok and report["reference"]["ok"]
     print(f"{scenario.name}: {args.interface}, noise {noise}, seed {seed}, {scenario.duration_s:g} s simulated in {res.wall_s:.1f} s")
     for line in res.dtcs.timeline_lines():
         print("  " + line)
@@ -332,7 +499,17 @@ def _main(args) -> int:
     print(f"  unexpected DTCs: {len(unexpected)}" + ("" if not unexpected else "  " + ", ".join(d["dtc"] for d in unexpected)))
     fr = res.frames
     if fr:
-        print(f"  ECU frames: {fr.get('received')} accepted, rejected {fr.get('rejected')}")
+        print(f"  ECU frames: {fr.get('received')} accepted, rejected {fr.get('rejected')}, unknown {fr.get('unknown')}")
+    if res.processes:
+        pr = res.processes
+        print(f"  record: {pr['record']} by {pr['recorder']}; ECU {pr['ecu']}")
+    if "reference" in report:
+        ref = report["reference"]
+        for pair in ref["pairs"]:
+            print(f"  vs virtual bus: {pair['dtc']} {pair['bus_s']:.4f} s here, {pair['virtual_s']:.4f} s there (delta {pair['delta_s'] * 1e3:+.1f} ms)")
+        if not ref["same_dtcs"]:
+            print(f"  vs virtual bus: different DTCs there: {ref['virtual_dtcs']}")
+        print(f"  vs virtual bus: {'ok' if ref['ok'] else 'FAIL'} (tolerance {ref['tolerance_s'] * 1e3:g} ms)")
     print("verdict: PASS" if ok else "verdict: FAIL")
     if args.report:
         try:

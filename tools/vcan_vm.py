@@ -93,6 +93,7 @@ INSMOD_ORDER: tuple[str, ...] = (
     "virtio_ring", "virtio", "virtio_pci_legacy_dev", "virtio_pci_modern_dev", "virtio_pci",
     "netfs", "fscache", "9pnet", "9pnet_virtio", "9p",
     "can", "can-raw", "can-dev", "vcan",
+    "sch_tbf",  # a token-bucket qdisc on vcan0 makes a full TX queue (ENOBUFS) for the tests
 )
 
 #: Debian packages the VM needs on the host (for the messages that say how to fix things).
@@ -702,9 +703,12 @@ def qemu_command(prepared: Prepared, job_dir: Path, writable: Sequence[Path], qe
     """The qemu line: TCG, 2 CPUs, 2 GiB, serial console on stdio, no network, 9p shares."""
     cmd = [
         qemu or find_qemu(),
-        # one TCG thread for both vCPUs: on a busy 2-core host, multi-threaded TCG made each 9p
-        # request (every file Python opens) several times slower; max: SSE4.2/AVX for numpy
-        "-accel", "tcg,thread=single", "-cpu", "max",
+        # one TCG thread per vCPU: the plant and the ECU of the HIL tests really run in
+        # parallel. With one thread for both vCPUs, qemu switches vCPU only every 100 ms, so
+        # a process woken on the other one waited that long: at --time-scale 10 the plant
+        # missed 74 deadlines (max 185 ms late) and the ECU overran; multi-threaded: 11 and 0,
+        # imports no slower. max: SSE4.2/AVX for numpy
+        "-accel", "tcg,thread=multi", "-cpu", "max",
         "-m", "2048", "-smp", "2",
         "-nographic", "-no-reboot", "-net", "none",
         "-kernel", str(prepared.vmlinuz), "-initrd", str(prepared.initrd),

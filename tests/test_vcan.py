@@ -218,7 +218,7 @@ def test_load_order_puts_every_dependency_first():
         "virtio_ring": [], "virtio": ["virtio_ring"], "virtio_pci_legacy_dev": [], "virtio_pci_modern_dev": [],
         "virtio_pci": ["virtio_ring", "virtio_pci_modern_dev", "virtio_pci_legacy_dev", "virtio"],
         "netfs": [], "fscache": ["netfs"], "9pnet": [], "9pnet_virtio": ["virtio", "9pnet", "virtio_ring"],
-        "9p": ["9pnet", "fscache", "netfs"], "can": [], "can-raw": ["can"], "can-dev": [], "vcan": ["can-dev"],
+        "9p": ["9pnet", "fscache", "netfs"], "can": [], "can-raw": ["can"], "can-dev": [], "vcan": ["can-dev"], "sch_tbf": [],
     }
     assert vm.resolve_load_order(vm.INSMOD_ORDER, deps.__getitem__) == list(vm.INSMOD_ORDER)
     shuffled = list(deps)

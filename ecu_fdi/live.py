@@ -16,6 +16,10 @@ Frame time (``stamps``):
 * ``"arrival"``: the time the Notifier thread took the frame off the bus, on the loop's
   clock (buses whose timestamps come from another clock; the tests' fake clock).
 
+Kernel stamps are on the system (epoch) clock, the loop on the monotonic one. If the
+system clock is stepped during a run, stamps and ticks drift apart; a frame is then
+handed over by its arrival, at most two periods after it came, never held for ever.
+
 Overruns: a tick that starts more than one period after its deadline counts as an
 overrun, is reported to the core (status frame, overrun DTC) and the schedule is
 re-anchored instead of bursting to catch up.

@@ -57,7 +57,7 @@ ROOT = Path(__file__).resolve().parent.parent
 VM_TOOL = ROOT / "tools" / "vcan_vm.py"
 MARK = "vcan"
 CHANNEL = "vcan0"
-DEFAULT_TIMEOUT_S = 600.0
+DEFAULT_TIMEOUT_S = 1500.0  # the vcan set takes about 11 min in the emulated kernel
 CONSOLE_LINES = 80  # of the VM console shown with a failure
 
 Mode = Literal["native", "vm", "broken", "skip"]

@@ -109,6 +109,13 @@ class LiveEcu:
         ``self.stamps`` and stamp0 that of the origin. With ``start_on_traffic`` the origin
         is the first frame (its ECU time is 0), otherwise the start of the call.
         """
+        # Everything allocated so far (modules, DBC, calibration, filters) lives for the
+        # whole run: move it out of the collector's reach so that a full collection never
+        # scans it mid-loop (~20 ms here, ~20x that under an emulator: whole missed ticks).
+        # Before the Notifier starts, so that no frame waits through it (with traffic on the
+        # bus, the first frame would be that old and the first tick late).
+        gc.collect()
+        gc.freeze()
         inbox = _Inbox(self.clock)
         notifier = can.Notifier(self.bus, [inbox], timeout=0.05)
         period = self.ecu.dt * self.time_scale  # wall seconds per tick
@@ -116,11 +123,6 @@ class LiveEcu:
         bus_stamps = self.stamps == "bus"
         queue = inbox.queue
         try:
-            # Everything allocated so far (modules, DBC, calibration, filters) lives for the
-            # whole run: move it out of the collector's reach so that a full collection never
-            # scans it mid-loop (~20 ms here, ~20x that under an emulator: whole missed ticks).
-            gc.collect()
-            gc.freeze()
             if start_on_traffic:
                 # Bench use: start the schedule with the first frame, so that an ECU started
                 # before its sensors does not time them out while they boot.

@@ -180,9 +180,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"ecu-fdi: running on {args.interface}:{args.channel} at {cal.ecu.rate_hz:g} Hz (Ctrl-C stops)", file=sys.stderr, flush=True)
     live.run(duration_s=args.duration, on_tick=watch, start_on_traffic=args.start_on_traffic)
     fr = ecu.receiver.report()
-    print(f"ticks {live.ticks}, overruns {live.overruns}, frames sent {live.sent} (send errors {live.send_errors}), received {fr['received']}, rejected {fr['rejected']}", file=sys.stderr)
+    print(f"ticks {live.ticks}, overruns {live.overruns} (late but caught up {live.late_ticks}, worst {live.max_late_s * 1e3:.1f} ms), frames sent {live.sent} (send errors {live.send_errors}), received {fr['received']}, rejected {fr['rejected']}", file=sys.stderr)
     if args.report:
         _write_json(args.report, {"interface": args.interface, "detections": dtcs.detections(), "other_dtcs": dtcs.other_dtcs(), "frames": fr, "ticks": live.ticks, "overruns": live.overruns,
+                                  "late_ticks": live.late_ticks, "max_late_s": round(live.max_late_s, 6),
                                   "sent": live.sent, "send_errors": live.send_errors, "timestamps": stamps})
     return 0
 

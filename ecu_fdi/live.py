@@ -21,8 +21,12 @@ system clock is stepped during a run, stamps and ticks drift apart; a frame is t
 handed over by its arrival, at most two periods after it came, never held for ever.
 
 Overruns: a tick that starts more than one period after its deadline counts as an
-overrun, is reported to the core (status frame, overrun DTC) and the schedule is
-re-anchored instead of bursting to catch up.
+overrun, is reported to the core (status frame, overrun DTC; the core restarts its
+filters) and the missed ticks are skipped instead of bursting to catch up. With bus
+stamps a late tick still sees exactly the frames stamped before it, so a stall of up to
+``catch_up_ticks`` periods (default 10: 50 ms of ECU time) is caught up instead: the
+missed ticks run late, back to back, with the inputs they would have had, and are
+counted in ``late_ticks`` (``max_late_s`` is the worst lateness); their frames go out late.
 
 Garbage collection: the objects that exist when the loop starts are frozen
 (``gc.freeze``), so the collector's passes during the run only look at what the loop
@@ -72,17 +76,21 @@ class LiveEcu:
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         stamps: Literal["arrival", "bus"] = "arrival",
+        catch_up_ticks: int = 10,
     ) -> None:
         if stamps not in ("arrival", "bus"):
             raise ValueError(f"stamps: expected 'arrival' or 'bus', got {stamps!r}")
         self.bus, self.ecu = bus, ecu
         self.stamps = stamps
+        self.catch_up_ticks = catch_up_ticks
         self.stamp0: float | None = None
         self.time_scale = time_scale
         self.clock, self.sleep = clock, sleep
         self._stop = threading.Event()
         self.ticks = 0
         self.overruns = 0
+        self.late_ticks = 0  # ticks run more than a period late but caught up (bus stamps)
+        self.max_late_s = 0.0  # worst lateness of a tick start, in ECU seconds
         self.sent = 0
         self.send_errors = 0
 
@@ -121,6 +129,8 @@ class LiveEcu:
         period = self.ecu.dt * self.time_scale  # wall seconds per tick
         scale = self.time_scale
         bus_stamps = self.stamps == "bus"
+        # with bus stamps a late tick still sees exactly its frames: catch up short stalls
+        overrun_after = period * (1 + (self.catch_up_ticks if bus_stamps else 0))
         queue = inbox.queue
         try:
             if start_on_traffic:
@@ -142,16 +152,21 @@ class LiveEcu:
                 if now < deadline:
                     self.sleep(deadline - now)
                     now = self.clock()
-                overrun = now - deadline > period
+                late = now - deadline
+                overrun = late > overrun_after
                 if overrun:
                     self.overruns += 1
                     # Skip the missed ticks (stay on the grid) rather than burst to catch up.
-                    n += int((now - deadline) // period)
+                    n += int(late // period)
+                    deadline = origin + n * period
+                elif late > period:
+                    self.late_ticks += 1  # run late, back to back with the next ones: same inputs
+                self.max_late_s = max(self.max_late_s, late / scale)
                 t_ecu = (n - 0.5) * self.ecu.dt  # ECU time of this tick, exact on the grid
                 # Frames stamped before the tick, in arrival order; a frame that arrived two
-                # periods ago goes in whatever its stamp says (a bus clock that runs fast
-                # must not hold frames back for ever).
-                stale = now - 2.0 * period
+                # periods before the deadline goes in whatever its stamp says (a bus clock
+                # that runs fast must not hold frames back for ever).
+                stale = deadline - 2.0 * period
                 while queue:
                     arrival, msg = queue[0]
                     stamp = msg.timestamp if bus_stamps else arrival

@@ -362,7 +362,7 @@ def run_processes(scenario_path: Path, scenario, args, progress=None) -> HilResu
         "recorder": recorder.tool or "python-can (in the bench process)",
         "record": str(record),
         "plant": plant_err.splitlines()[-4:] if plant_err else [],
-        "ecu": {k: ecu_json.get(k) for k in ("ticks", "overruns", "sent", "send_errors", "timestamps")},
+        "ecu": {k: ecu_json.get(k) for k in ("ticks", "overruns", "late_ticks", "max_late_s", "sent", "send_errors", "timestamps")},
         # the ECU's own view: DTC changes at the ECU time of the tick that made them (the
         # record shows them later by the transmit latency, half a step plus computing)
         "ecu_detections": ecu_json.get("detections"),

@@ -191,7 +191,8 @@ def test_canplayer_playing_the_plants_offline_log_drives_the_live_ecu_to_the_sam
         hil.stop_process(ecu)
     live = json.loads(ecu_report.read_text())
     want = json.loads(offline.read_text())
-    assert live["overruns"] == 0
+    print("live ECU:", {k: live[k] for k in ("ticks", "overruns", "send_errors", "other_dtcs", "detections")})
+    assert live["overruns"] == 0, live["other_dtcs"]
     assert live["frames"]["received"] == want["frames"]["received"]
     got = [(d["dtc"], d["detected_s"]) for d in live["detections"]]
     exp = [(d["dtc"], d["detected_s"] - frames[0].timestamp) for d in want["detections"]]

@@ -362,14 +362,17 @@ def test_live_ecu_receives_a_plant_stream_and_stays_quiet():
     assert len(ecu_frames) == pytest.approx(2.0 / (STATUS.cycle_time / 1000.0), abs=1)
 
 
-def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_bit():
+@pytest.mark.parametrize("stall_periods", [None, 3.5])
+def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_bit(stall_periods):
     """stamps='bus': a frame's ECU time comes from msg.timestamp (the kernel's on SocketCAN),
     not from when the loop got it. The first frame reaches the shell late (0.7 period), so
     the grid starts late and later frames arrive before the tick that is theirs by stamp:
     the shell must hold them back. A tick at ECU time T sees exactly the frames stamped
     before T (FrameClock's rule), so ``replay(time_scale=...)`` of the same stamped frames,
     what ``ecu-fdi replay --time-scale`` does with a candump record, sends the very same
-    frames at the very same times."""
+    frames at the very same times. With a stall of 3.5 periods at tick 100 the missed
+    ticks are caught up late (not an overrun: their inputs are known by stamp), and the
+    output is still the replay's."""
     import random
 
     from ecu_fdi.replay import replay
@@ -410,6 +413,14 @@ def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_b
     def on_tick(out):
         live_out.extend(out.frames)
         tick_no[0] += 1
+        if stall_periods is not None and tick_no[0] == 100:
+            clock.work(stall_periods * period)  # this tick took that long
+            # what arrived meanwhile is in the kernel's buffer, and the Notifier queues it
+            while sent[0] < len(stamped) and arrivals[sent[0]] < clock.t:
+                f = stamped[sent[0]]
+                sender.send(can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
+                sent[0] += 1
+            bus.wait_dispatched(sent[0])
 
     clock.before_sleep = before_sleep
     try:
@@ -417,6 +428,8 @@ def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_b
     finally:
         sender.shutdown()
     assert live.overruns == 0
+    assert live.late_ticks == (2 if stall_periods else 0)  # 2.5 and 1.5 periods late; the third 0.5
+    assert live.ticks == round(1.4 / DT)  # none skipped
     assert live.stamp0 == stamped[0].timestamp
     n_ticks = live.ticks
     # FrameClock's rule: the tick with ECU time T = (n - 1/2) dt sees the frames stamped in [T - dt, T)

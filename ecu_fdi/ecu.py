@@ -17,7 +17,6 @@ with timestamp < T.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import replace
 
 from cantools.database.can import Database
 
@@ -42,10 +41,7 @@ class Ecu:
     def tick(self, t: float, overrun: bool = False, tx_failed: int = 0) -> TickOutput:
         """One core step at ``t``; the live shell passes its overrun flag and the number of
         frames it failed to send so far (both reported on the bus)."""
-        inp = self.receiver.tick_input(t)
-        if overrun or tx_failed:
-            inp = replace(inp, overrun=overrun, tx_failed=tx_failed)
-        return self.core.step(inp)
+        return self.core.step(self.receiver.tick_input(t, overrun, tx_failed))
 
 
 class FrameClock:

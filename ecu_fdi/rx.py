@@ -426,11 +426,12 @@ class Receiver:
         s.win_i = s.ok = s.err = 0
 
     # ------------------------------------------------------------------ per tick
-    def tick_input(self, t: float, overrun: bool = False) -> TickInput:
+    def tick_input(self, t: float, overrun: bool = False, tx_failed: int = 0) -> TickInput:
         """Evaluate timeouts at ``t`` and return what the core sees at this tick.
 
-        Call it after ``on_frame`` for every frame stamped before ``t``. ``overrun`` is passed
-        through for the live shell.
+        Call it after ``on_frame`` for every frame stamped before ``t``. ``overrun`` and
+        ``tx_failed`` (frames the shell could not send so far) are passed through for the
+        live shell.
         """
         if self._t0 is None:
             self._t0 = t
@@ -470,6 +471,7 @@ class Receiver:
             node_status=np.array(nodes, dtype=np.int8),
             overrun=overrun,
             rx_counts=(self._n_unknown, self._n_not_consumed, self._n_rejected),
+            tx_failed=tx_failed,
         )
 
     def _timeout(self, s: _Slot) -> None:

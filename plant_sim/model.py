@@ -416,15 +416,21 @@ def rk4_step(fun, t: float, x: np.ndarray, dt: float, u0, uh, u1, params) -> np.
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def initial_state(params: VehicleParams) -> np.ndarray:
-    """Static equilibrium at rest on a flat road (z_road = 0): body level, CoM at height h.
+def initial_state(params: VehicleParams, speed_mps: float = 0.0) -> np.ndarray:
+    """Static equilibrium on a flat road (z_road = 0): body level, CoM at height h.
 
     The springs carry the sprung corner loads (s_i - s_free_i = load_i/Ks_i) and the tyres
     the sprung plus unsprung loads; see ``VehicleParams.static_s`` and ``s_free``.
+    ``speed_mps``: already rolling straight ahead at that speed, every wheel at zero slip
+    (``om_i = V / R``); the drag's pitch moment and load transfer then settle within a
+    few tenths of a second (what a scenario's first seconds are for).
     """
     x0 = np.zeros(N_STATES)
     x0[IZ] = params.h
     x0[IS : IS + 4] = params.static_s()
+    if speed_mps:
+        x0[IVX] = speed_mps
+        x0[IOM : IOM + 4] = speed_mps / params.R
     return x0
 
 

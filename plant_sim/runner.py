@@ -38,7 +38,7 @@ from ecu_fdi.frame import Frame
 from ecu_fdi.tick import COMPONENTS
 from plant_sim import model
 from plant_sim.inputs import InputSchedule, half_step_times
-from plant_sim.params import DEFAULT_DT, load_vehicle
+from plant_sim.params import DEFAULT_DT, VehicleParams, load_vehicle
 from plant_sim.scenario import Scenario, load_scenario
 from plant_sim.sensors import SensorModel
 from plant_sim.truth import Truth
@@ -72,6 +72,8 @@ class PlantSession:
     seed : noise seed; overrides the scenario's ``seed``.
     record_truth : keep the ground truth of every emitted sample (see :mod:`plant_sim.truth`).
     chunk_samples : sample instants integrated per call of the compiled RK4.
+    vehicle : the plant's parameters, instead of the scenario's ``vehicle`` (a campaign's
+        dispersed vehicle: the plant's truth differs from the ECU's calibration).
 
     Attributes: ``dt`` (integrator step, s), ``sample_period`` (sensor grid, s), ``t``
     (time of the last emitted sample, s; 0 before the first), ``k`` (its index, -1 before
@@ -79,12 +81,13 @@ class PlantSession:
     """
 
     def __init__(self, scenario: Scenario | str | Path, db: Database | None = None, noise: str | None = None,
-                 seed: int | None = None, record_truth: bool = False, chunk_samples: int = 20) -> None:
+                 seed: int | None = None, record_truth: bool = False, chunk_samples: int = 20,
+                 vehicle: VehicleParams | None = None) -> None:
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         sc = self.scenario
         where = str(sc.source) if sc.source is not None else sc.name
         self.db = db if db is not None else default_database()
-        self.vehicle = load_vehicle(sc.vehicle_ref())
+        self.vehicle = vehicle if vehicle is not None else load_vehicle(sc.vehicle_ref())
         self._p = self.vehicle.to_array()
         if noise is not None and noise not in ("default", "none"):
             raise ConfigError(f"noise: expected 'default' or 'none', got {noise!r}")
@@ -121,7 +124,7 @@ class PlantSession:
 
         # simulation state
         self.k = -1
-        self._x_last = model.initial_state(self.vehicle)  # state at sample self.k (x0 before the first)
+        self._x_last = model.initial_state(self.vehicle, sc.initial_speed_mps)  # state at sample self.k (x0 before the first)
         self._chunk: dict[str, np.ndarray] | None = None
         self._chunk_k0 = 0  # sample index of chunk row 0
         self._chunk_rows: list[list[float]] = []

@@ -13,6 +13,7 @@ key and the problem. The schema (every key but ``duration_s`` is optional)::
                                       # or a TOML path (ends in .toml or has a /), relative to
                                       # this scenario file
     step_s = 0.001                    # integrator step (RK4); divides the frame period
+    initial_speed_mps = 0.0           # start rolling straight ahead at this speed (0: at rest)
 
     [inputs]
     motor_torque_nm = [95.0, 95.0, 0.0, 0.0]          # constant torque, FL FR RL RR, N m
@@ -255,6 +256,7 @@ class Scenario:
     seed: int = 0
     vehicle: str = "default"
     step_s: float = 0.001
+    initial_speed_mps: float = 0.0
     inputs: InputsSpec = field(default_factory=InputsSpec)
     faults: tuple[FaultSpec, ...] = ()
     sensors: SensorSpec = field(default_factory=SensorSpec)
@@ -265,6 +267,8 @@ class Scenario:
         require(self.duration_s > 0.0, _key(where, "duration_s"), f"expected > 0, got {self.duration_s}")
         require(1e-5 <= self.step_s <= 0.005, _key(where, "step_s"), f"expected 1e-5..0.005 s, got {self.step_s}")
         require(self.seed >= 0, _key(where, "seed"), f"expected an integer >= 0, got {self.seed}")
+        require(0.0 <= self.initial_speed_mps <= 70.0, _key(where, "initial_speed_mps"),
+                f"expected 0..70 m/s, got {self.initial_speed_mps}")
         for i, fault in enumerate(self.faults):
             require(fault.end_s <= self.duration_s + 1e-9, _key(where, f"faults[{i}].end_s"),
                     f"expected a window inside the duration 0..{self.duration_s} s, got end_s = {fault.end_s}")

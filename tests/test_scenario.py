@@ -104,6 +104,7 @@ def test_single_fault_scenarios_cover_every_component_with_road_at_every_wheel()
         ("[inputs]", "[inputs]\nroads = 1", "roads", "unknown key"),
         ("duration_s = 3.0", 'duration_s = "3"', "duration_s", "expected a number"),
         ("seed = 5", "seed = 5.5", "seed", "expected an integer"),
+        ("seed = 5", "seed = 5\ninitial_speed_mps = -1.0", "initial_speed_mps", "expected 0..70 m/s"),
         ('component = "Ks1"', 'component = "Ks9"', "faults[0].component", "expected one of Ks1"),
         ("end_s = 1.5", "end_s = 3.5", "faults[0].end_s", "inside the duration"),
         ("end_s = 1.5", "end_s = 0.2", "faults[0].end_s", "expected > start_s"),

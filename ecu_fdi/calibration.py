@@ -165,6 +165,9 @@ class EvalConfig:
     alpha: float = 1e-5
     # minimum relevant relative change per component (covers the nominal parameter tolerance)
     theta_min: tuple[float, float, float, float, float, float, float, float] = (0.02,) * 8
+    # scales both limits of an alarm, the GLR critical value (T / crit > factor) and the relevance
+    # (|theta_hat| / theta_min > factor): 1 is the design; campaigns sweep it for ROC curves
+    threshold_factor: float = 1.0
     # an alarm is held while the statistic and the estimate stay above this fraction of their limits...
     release_ratio: float = 0.8
     # ...unless the short window no longer fires and favours "no change" over the identified change
@@ -219,6 +222,7 @@ class EvalConfig:
         require(0.0 < self.alpha < 0.5, f"{where}.alpha", f"expected 0 < alpha < 0.5, got {self.alpha}")
         require(all(0.0 <= t < 1.0 for t in self.theta_min), f"{where}.theta_min", f"expected 0..1, got {self.theta_min}")
         require(0.0 < self.release_ratio <= 1.0, f"{where}.release_ratio", f"expected 0 < r <= 1, got {self.release_ratio}")
+        require(0.1 <= self.threshold_factor <= 10.0, f"{where}.threshold_factor", f"expected 0.1..10, got {self.threshold_factor}")
         require(all(s > 0.0 for s in self.sigma), f"{where}.sigma", f"expected 7 values > 0, got {self.sigma}")
         require(all(g >= 1.0 for g in self.corr_ticks), f"{where}.corr_ticks", f"expected 7 values >= 1, got {self.corr_ticks}")
         require(all(k >= 0.0 for k in self.model_uncertainty), f"{where}.model_uncertainty",

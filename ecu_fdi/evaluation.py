@@ -20,7 +20,8 @@ coloured noise (the Kalman-filtered noise is correlated over several ticks, so t
 effective number of samples is N / gamma); ``nu_j`` the online noise-level ratio below.
 The residual alarms when, in any of the windows (``windows_s``: the short one reacts fast
 when the noise is low, the long one accumulates more evidence when it is high),
-``T > chi2.isf(alpha / n_windows, p)`` AND some ``|theta_hat_k| > theta_min_k``, the
+``T > f chi2.isf(alpha / n_windows, p)`` AND some ``|theta_hat_k| > f theta_min_k``
+(``f``: ``threshold_factor``, 1 by design; a campaign's ``--sweep`` varies it), the
 minimum relevant change that covers the nominal parameter tolerance (model uncertainty
 correlated with the fault's own regressor shows up as an apparent theta; it must not
 alarm). Once alarmed, both limits are scaled by ``release_ratio`` (hysteresis), and the
@@ -384,7 +385,7 @@ class Evaluator:
             t0, t1 = th[:, 0] * r00, th[:, 1] * r10
             llr = (B0[0] * t0 + B1[0] * t1 - 0.5 * (A00[0] * t0 * t0 + 2.0 * A01[0] * t0 * t1 + A11[0] * t1 * t1)) / gnu
             llr *= complete[0]
-        h = np.where(self.alarm, cfg.release_ratio, 1.0)  # hysteresis once alarmed
+        h = np.where(self.alarm, cfg.release_ratio, 1.0) * cfg.threshold_factor  # hysteresis once alarmed
         ratio = T / crit
         fire = complete & (ratio > h) & (mag > h)
         alarm = fire.any(axis=0)

@@ -35,6 +35,7 @@ def replay(
     keep_frames: bool = True,
     progress: Callable[[int], None] | None = None,
     time_scale: float | None = None,
+    monitor_residuals: bool = True,
 ) -> ReplayResult:
     """Run ``ecu`` over ``frames`` (in file order). Returns the output frames and the bench view.
 
@@ -42,15 +43,19 @@ def replay(
     real time (``ecu-fdi run --time-scale X``, ``plant-sim run --time-scale X``); each
     timestamp t becomes ECU time ``(t - t_first) / time_scale``, the live shell's mapping
     (``ecu_fdi.live``), so the replay's times start at 0.
+
+    ``monitor_residuals=False``: no :class:`ResidualMonitor` (``result.residuals`` is None),
+    for callers that judge only the DTCs (campaigns); the ECU itself runs the same.
     """
     if time_scale is not None:
         if not time_scale > 0:
             raise ValueError(f"time_scale: expected a positive number, got {time_scale}")
         frames = _rescaled(frames, time_scale)
     clock = FrameClock(ecu.dt)
-    res = ReplayResult(dtcs=DtcMonitor(ecu.db), residuals=ResidualMonitor(ecu.db))
+    res = ReplayResult(dtcs=DtcMonitor(ecu.db), residuals=ResidualMonitor(ecu.db) if monitor_residuals else None)
     on_frame = ecu.on_frame
-    dtc_view, res_view = res.dtcs.on_frame, res.residuals.on_frame
+    dtc_view = res.dtcs.on_frame
+    res_view = res.residuals.on_frame if res.residuals is not None else None
     n = 0
 
     def run_tick(t: float) -> None:
@@ -58,7 +63,8 @@ def replay(
         res.ticks += 1
         for f in out.frames:
             dtc_view(f)
-            res_view(f)
+            if res_view is not None:
+                res_view(f)
         if keep_frames:
             res.out_frames.extend(out.frames)
         if on_tick is not None:

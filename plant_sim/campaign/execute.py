@@ -1,0 +1,172 @@
+"""Where a campaign's runs execute: in this process, a local process pool, or a Dask cluster.
+
+Every run is :func:`plant_sim.campaign.run.execute` ``(spec, index, factors)``: a pure
+function of the spec and the index (the run draws from its own seed, reads no file and
+no clock), so the records are the same wherever and in whatever order the runs execute.
+Records come back in completion order through ``on_record``; the returned list is sorted
+by index.
+
+* ``workers == 1`` and no scheduler: in this process, one run after the other.
+* ``workers > 1``: a :class:`concurrent.futures.ProcessPoolExecutor` whose workers fork
+  from this process after :func:`warm_up` (the compiled plant loaded from numba's cache,
+  every lazy import done), so they start ready to run: re-importing and loading the
+  compiled code in every worker (spawn, forkserver) costs about 2 s per worker, which
+  on a campaign of a few dozen 0.6 s runs is most of the gain of a second worker.
+* ``scheduler = "tcp://host:8786"``: the runs are tasks of a Dask ``distributed`` cluster
+  (``pip install '.[cluster]'``). The spec travels to the workers once (scattered, with
+  its vehicle and calibration already loaded: workers read no file of ours), the tasks
+  are impure (a rerun really reruns) and the cluster's workers must have this project
+  installed. ``workers`` is ignored: the cluster has the workers it has.
+
+A run that raises is a record with ``status = "error"`` (``execute`` catches it). A worker
+that dies (a segfault, the OOM killer, a lost Dask worker) turns its pending runs into
+such records, with the reason; the campaign goes on with the rest where it can.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+
+from ecu_fdi.errors import FdiError
+from plant_sim.campaign.run import execute
+from plant_sim.campaign.spec import CampaignSpec
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Load everything a run needs (numba's compiled plant, the DBC, scipy) with one healthy
+    run of 1 s (about 0.1 s once warm), once per process."""
+    global _warm
+    if _warm:
+        return
+    from plant_sim.campaign.spec import spec_from_table
+
+    spec = spec_from_table({"name": "warm-up", "duration_s": 1.0, "runs_per_component": 0, "healthy_runs": 1,
+                            "fault": {"onset_s": [0.0, 0.0], "duration_s": [0.5, 0.5]},
+                            "manoeuvre": {"steering": ["straight"]}}, "warm-up")
+    record = execute(spec, 0)
+    if record["status"] != "ok":
+        raise RuntimeError(f"campaign warm-up run failed: {record['error']}\n{record['traceback']}")
+    _warm = True
+
+
+class SchedulerError(FdiError):
+    """The Dask scheduler cannot be used (not installed, not reachable)."""
+
+
+def default_workers() -> int:
+    """The CPUs this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _error_record(index: int, reason: str) -> dict:
+    return {"index": index, "seed": None, "kind": None, "params": None, "status": "error", "error": reason,
+            "traceback": ""}
+
+
+def run_campaign(
+    spec: CampaignSpec,
+    indices: Sequence[int] | None = None,
+    factors: Sequence[float] = (1.0,),
+    workers: int | None = None,
+    scheduler: str | None = None,
+    on_record: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Execute runs ``indices`` (default: all) of ``spec``; returns their records by index.
+
+    ``on_record(record)`` is called as each run finishes (progress, incremental output).
+    KeyboardInterrupt stops the campaign: pending runs are cancelled and the exception
+    propagates after the pool is shut down (the records delivered so far stay delivered).
+    """
+    indices = list(range(spec.n_runs)) if indices is None else list(indices)
+    factors = tuple(float(f) for f in factors)
+    emit = on_record or (lambda record: None)
+    records: list[dict] = []
+
+    def deliver(record: dict) -> None:
+        records.append(record)
+        emit(record)
+
+    if scheduler:
+        _run_dask(spec, indices, factors, scheduler, deliver)
+    elif (workers or default_workers()) <= 1 or len(indices) <= 1:
+        for i in indices:
+            deliver(execute(spec, i, factors))
+    else:
+        _run_pool(spec, indices, factors, workers or default_workers(), deliver)
+    return sorted(records, key=lambda r: r["index"])
+
+
+def _run_pool(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...], workers: int,
+              deliver: Callable[[dict], None]) -> None:
+    warm_up()
+    ctx = multiprocessing.get_context("fork")
+    pending = list(indices)
+    while pending:
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx)
+        futures = {}
+        try:
+            futures = {pool.submit(execute, spec, i, factors): i for i in pending}
+            not_done = set(futures)
+            while not_done:
+                done, not_done = wait(not_done, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = futures[fut]
+                    try:
+                        deliver(fut.result())
+                    except BrokenProcessPool:
+                        raise
+                    except Exception as exc:  # execute never raises: this is pickling or the pool itself
+                        deliver(_error_record(i, f"{type(exc).__name__}: {exc}"))
+                    pending.remove(i)
+        except BrokenProcessPool as exc:
+            # A worker died. The runs that were executing are lost with it: report them, and
+            # go on with a fresh pool for those that never started.
+            running = [i for fut, i in futures.items() if i in pending and fut.running()]
+            lost = running or pending[:1]
+            for i in lost:
+                deliver(_error_record(i, f"worker process died while running it ({exc})"))
+                pending.remove(i)
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_dask(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...], address: str,
+              deliver: Callable[[dict], None]) -> None:
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise SchedulerError("--scheduler needs Dask's distributed package: pip install '.[cluster]'") from None
+    try:
+        client = Client(address, timeout="10s")
+    except (OSError, TimeoutError) as exc:
+        raise SchedulerError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    try:
+        spec_future = client.scatter(spec, broadcast=True, hash=False)
+        futures = client.map(execute, [spec_future] * len(indices), indices, [factors] * len(indices),
+                             key=[f"fdi-run-{spec.name}-{i}-{os.getpid()}" for i in indices], pure=False)
+        index_of = {fut.key: i for fut, i in zip(futures, indices, strict=True)}
+        try:
+            for fut in as_completed(futures):
+                try:
+                    deliver(fut.result())
+                except Exception as exc:  # a lost worker (KilledWorker), a failed deserialisation
+                    deliver(_error_record(index_of[fut.key], f"Dask task failed: {type(exc).__name__}: {exc}"))
+        except BaseException:
+            client.cancel(futures)
+            raise
+    finally:
+        client.close()

@@ -1,4 +1,4 @@
-# User commands: `make demo`, `make test` and `make test-vcan`. All create .venv on a fresh clone.
+# User commands: `make demo`, `make test`, `make test-vcan` and `make bench`. All create .venv on a fresh clone.
 # `make test-vcan` runs only the tests marked vcan, on a real SocketCAN vcan0: through
 # tools/with-vcan, natively where vcan0 exists (or can be created as root), else inside the
 # emulated kernel of tools/vcan_vm.py (prepare it once: python3 tools/vcan_vm.py prepare);
@@ -8,12 +8,12 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-vcan
+.PHONY: demo test test-vcan bench
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,plot,bench]'
+	$(BIN)/python -m pip install --quiet -e '.[test,plot,bench,cluster]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -24,3 +24,7 @@ test: $(STAMP)
 
 test-vcan: $(STAMP)
 	tools/with-vcan $(VCAN_ARGS) -- $(BIN)/python -m pytest -m vcan $(PYTEST_ARGS)
+
+# Every benchmark figure, each as a ratio against its peer measured in the same run.
+bench: $(STAMP)
+	$(BIN)/python tools/bench_all.py $(BENCH_ARGS)

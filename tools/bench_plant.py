@@ -16,11 +16,14 @@ numba compile (or cache-load) time is measured separately, printed, and excluded
 Targets (issue 2 section 7): ours >= 20x real time and >= 2x the peer.
 
     .venv/bin/python tools/bench_plant.py [--scenario PATH] [--peer-duration S] [--bus virtual] [--repeat N]
+                                          [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import json
 import math
 import sys
 import time
@@ -115,12 +118,28 @@ def bench_peer(duration: float, steering, dt: float = 1e-3) -> dict:
     return {"sim_s": duration, "wall_s": wall, "rtf": duration / wall, "v_end": float(x[3])}
 
 
+PEER_MISSING = "peer not installed: pip install '.[bench]'"
+
+
+def rows(ours: dict, peer: dict | None) -> tuple[list[dict], list[dict]]:
+    """Table rows and checks for tools/bench_all.py."""
+    row = {"figure": "plant real-time factor vs CommonRoad MB", "unit": "x real time", "ours": ours["rtf"],
+           "peer": None, "ratio": None, "target": ">= 20x RT, >= 2x the peer", "met": None}
+    if peer is None:
+        row["peer_missing"] = PEER_MISSING
+    else:
+        row.update(peer=peer["rtf"], ratio=ours["rtf"] / peer["rtf"],
+                   met=ours["rtf"] >= 20.0 and ours["rtf"] / peer["rtf"] >= 2.0)
+    return [row], []
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario for our plant (25 s default)")
     parser.add_argument("--peer-duration", type=float, default=10.0, help="simulated seconds of the peer (default 10)")
     parser.add_argument("--bus", choices=("virtual",), help="also send every frame on a python-can bus")
     parser.add_argument("--repeat", type=int, default=3, help="runs of ours; the best is reported (default 3)")
+    parser.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON to PATH")
     args = parser.parse_args(argv)
 
     ours = bench_ours(args.scenario, args.bus, max(1, args.repeat))
@@ -128,13 +147,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ours : {ours['name']}, {ours['sim_s']:g} s simulated in {ours['wall_s']:.3f} s wall, "
           f"RK4 dt {ours['dt'] * 1e3:g} ms, {ours['frames']} frames emitted"
           f"{' and sent on a virtual bus' if args.bus else ''}: {ours['rtf']:.1f}x real time")
-    peer = bench_peer(args.peer_duration, ours["steering"], ours["dt"])
-    print(f"peer : CommonRoad multi-body (29 states, BMW 320i), RK4 dt {ours['dt'] * 1e3:g} ms in Python, "
-          f"{peer['sim_s']:g} s simulated in {peer['wall_s']:.3f} s wall: {peer['rtf']:.1f}x real time")
-    ratio = ours["rtf"] / peer["rtf"]
-    print(f"ratio: ours / peer = {ratio:.2f}")
-    ok = ours["rtf"] >= 20.0 and ratio >= 2.0
-    print(f"targets (>= 20x real time, >= 2x the peer): {'met' if ok else 'NOT met'}")
+    peer = None
+    if importlib.util.find_spec("vehiclemodels") is None:  # the bench extra is not installed
+        print(f"peer : {PEER_MISSING}")
+        print(f"target (>= 20x real time): {'met' if ours['rtf'] >= 20.0 else 'NOT met'}; "
+              "the peer ratio is not measured")
+    else:
+        peer = bench_peer(args.peer_duration, ours["steering"], ours["dt"])
+        print(f"peer : CommonRoad multi-body (29 states, BMW 320i), RK4 dt {ours['dt'] * 1e3:g} ms in Python, "
+              f"{peer['sim_s']:g} s simulated in {peer['wall_s']:.3f} s wall: {peer['rtf']:.1f}x real time")
+        ratio = ours["rtf"] / peer["rtf"]
+        print(f"ratio: ours / peer = {ratio:.2f}")
+        ok = ours["rtf"] >= 20.0 and ratio >= 2.0
+        print(f"targets (>= 20x real time, >= 2x the peer): {'met' if ok else 'NOT met'}")
+    if args.json:
+        table, checks = rows(ours, peer)
+        raw = {k: v for k, v in ours.items() if k != "steering"}
+        args.json.write_text(json.dumps({"bench": "plant", "rows": table, "checks": checks,
+                                         "raw": {"ours": raw, "peer": peer}}, indent=1))
     return 0
 
 

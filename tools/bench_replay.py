@@ -16,6 +16,7 @@ The trace is made by the plant (``--scenario``, default the paper's Fig. 16 run)
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -51,12 +52,28 @@ def best_of(fn, repeat: int) -> float:
     return min(times)
 
 
-def main() -> int:
+#: frames/s of a 1 Mbit/s bus full of the shortest 8-byte standard frames (nominal, not measured)
+FULL_BUS_FPS = 9009
+
+
+def rows(fig: dict) -> tuple[list[dict], list[dict]]:
+    """Table rows and checks for tools/bench_all.py."""
+    full, bare = fig["fps_replay"], fig["fps_logreader"]
+    return [
+        {"figure": "replay all-in vs bare can.LogReader", "unit": "frames/s", "ours": full, "peer": bare,
+         "ratio": full / bare, "target": ">= 0.5x LogReader", "met": full / bare >= 0.5},
+        {"figure": "replay vs a full 1 Mbit/s bus (nominal)", "unit": "frames/s", "ours": full, "peer": FULL_BUS_FPS,
+         "ratio": full / FULL_BUS_FPS, "target": ">= 10x a full bus", "met": full / FULL_BUS_FPS >= 10.0},
+    ], []
+
+
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trace", type=Path, help="candump -L log to replay (default: generate one from --scenario)")
     ap.add_argument("--scenario", type=Path, default=ROOT / "scenarios" / "paper_fig16.toml")
     ap.add_argument("--repeat", type=int, default=3, help="take the best of N runs (default 3)")
-    args = ap.parse_args()
+    ap.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON to PATH")
+    args = ap.parse_args(argv)
 
     from ecu_fdi.ecu import Ecu
     from ecu_fdi.logio import read_trace
@@ -125,9 +142,16 @@ def main() -> int:
     print(f"bare can.LogReader          : {fps_bare:12,.0f} frames/s")
     print(f"our candump reader alone    : {fps_read:12,.0f} frames/s  ({fps_read / fps_bare:.2f} x LogReader)")
     print(f"replay all-in               : {fps_full:12,.0f} frames/s  ({fps_full / fps_bare:.2f} x LogReader; target >= 0.5)")
-    print(f"                              {fps_full / 9009:12.1f} x a full 1 Mbit/s bus (9,009 frames/s; target >= 10)")
+    print(f"                              {fps_full / FULL_BUS_FPS:12.1f} x a full 1 Mbit/s bus "
+          f"({FULL_BUS_FPS:,} frames/s; target >= 10)")
     print(f"core step (residuals, evaluation, Dem, TX): {core_us:8.1f} us/step")
     print(f"Kalman filter step ({n_channels} channels)           : {filt_us:8.2f} us/step")
+    if args.json:
+        fig = {"trace": str(trace) if tmp is None else None, "frames": n_lines, "ticks": ticks,
+               "fps_logreader": fps_bare, "fps_reader": fps_read, "fps_replay": fps_full,
+               "core_us": core_us, "kalman_us": filt_us, "n_channels": n_channels}
+        table, checks = rows(fig)
+        args.json.write_text(json.dumps({"bench": "replay", "rows": table, "checks": checks, "raw": fig}, indent=1))
     if tmp is not None:
         tmp.cleanup()
     return 0

@@ -34,6 +34,8 @@ import dataclasses
 import traceback
 from collections.abc import Sequence
 
+from threadpoolctl import threadpool_limits
+
 from ecu_fdi.calibration import Calibration
 from ecu_fdi.dbc import default_database
 from ecu_fdi.ecu import Ecu
@@ -113,6 +115,15 @@ def execute(spec: CampaignSpec, index: int, factors: Sequence[float] = (1.0,)) -
     ``status = "error"`` with ``error`` (the exception) and ``traceback``.
     """
     record: dict = {"index": index, "seed": None, "kind": None, "params": None, "status": "ok"}
+    # One BLAS thread: the runs are the parallelism. OpenBLAS's own threads gain nothing on
+    # the ECU's small matrices but spin on the other cores (6 runs: 4.4 s of CPU in 3.8 s of
+    # wall time without the limit, 3.8 in 3.8 with it), which halves a second worker's gain.
+    with threadpool_limits(limits=1, user_api="blas"):
+        _execute(spec, index, tuple(factors), record)
+    return record
+
+
+def _execute(spec: CampaignSpec, index: int, factors: tuple[float, ...], record: dict) -> None:
     try:
         draw: RunDraw = draw_run(spec, index)
         record.update(seed=draw.seed, kind="healthy" if draw.params["component"] is None else "fault",
@@ -137,7 +148,6 @@ def execute(spec: CampaignSpec, index: int, factors: Sequence[float] = (1.0,)) -
         record["status"] = "error"
         record["error"] = f"{type(exc).__name__}: {exc}"
         record["traceback"] = traceback.format_exc(limit=8)
-    return record
 
 
 def _frames(plant: PlantSession):

@@ -148,6 +148,7 @@ def _main(args: argparse.Namespace) -> int:
     if not args.quiet:
         from tqdm import tqdm
 
+        tqdm.monitor_interval = 0  # no monitor thread: the local pool forks this process
         bar = tqdm(total=len(indices), unit="run", file=sys.stderr, desc=spec.name, dynamic_ncols=True)
     failures = 0
 

@@ -9,9 +9,8 @@ by index.
 * ``workers == 1`` and no scheduler: in this process, one run after the other.
 * ``workers > 1``: a :class:`concurrent.futures.ProcessPoolExecutor` whose workers fork
   from this process after :func:`warm_up` (the compiled plant loaded from numba's cache,
-  every lazy import done), so they start ready to run: re-importing and loading the
-  compiled code in every worker (spawn, forkserver) costs about 2 s per worker, which
-  on a campaign of a few dozen 0.6 s runs is most of the gain of a second worker.
+  every lazy import done), so they start ready to run (spawn or forkserver would import
+  and load the compiled code again in every worker, about 1 s each).
 * ``scheduler = "tcp://host:8786"``: the runs are tasks of a Dask ``distributed`` cluster
   (``pip install '.[cluster]'``). The spec travels to the workers once (scattered, with
   its vehicle and calibration already loaded: workers read no file of ours), the tasks

@@ -64,6 +64,13 @@ def test_shipped_specs_load_and_are_balanced():
     assert 1000 <= load_spec(ROOT / "campaigns" / "full.toml").n_runs <= 3000
 
 
+def test_the_ideal_spec_is_smoke_without_dispersion():
+    smoke, ideal = _table(SMOKE), _table(ROOT / "campaigns" / "ideal.toml")
+    assert all(v == 0.0 for v in ideal.pop("dispersion").values()) and any(smoke.pop("dispersion").values())
+    assert {k: v for k, v in ideal.items() if k not in ("name", "description")} == \
+        {k: v for k, v in smoke.items() if k not in ("name", "description")}
+
+
 def test_a_truncated_campaign_stays_balanced():
     """Every component gets its run before any component gets its second one."""
     layout = load_spec(SMOKE).layout()

@@ -65,6 +65,8 @@ MIN_PER_BIN = 5
 FAMILIES = {"spring": "Ks", "damper": "Bs"}
 CONFUSION_COLUMNS = (*COMPONENTS, "ambiguous", "none")
 PLOT_HINT = "pip install '.[plot]'"
+#: labels of the false alarms listed in summary.md (the most frequent; summary.json has all)
+NAMED_SHOWN = 12
 
 
 class ReportError(FdiError):
@@ -382,7 +384,10 @@ def _markdown(spec: CampaignSpec, s: dict, timing: dict | None, plots: list[str]
             for key, name in (("all", "all"), ("spring", "spring (Ks)"), ("damper", "damper (Bs)"),
                               ("beyond_tolerance", "naming a part beyond tolerance"))]
     L += _table(["alarms", "events", "per hour", "95 % upper bound per hour"], rows)
-    named = ", ".join(f"{x['label']} ×{x['count']}" for x in fa["named"]) or "none"
+    shown, rest = fa["named"][:NAMED_SHOWN], fa["named"][NAMED_SHOWN:]
+    named = ", ".join(f"{x['label']} ×{x['count']}" for x in shown) or "none"
+    if rest:
+        named += f", and {len(rest)} other candidate sets ×{sum(x['count'] for x in rest)} (all in summary.json)"
     L += ["", f"Exposure: {fa['hours']:.3f} h (healthy runs whole, faulty runs before onset). Events: C-code "
           "episodes opening there. Upper bound: one-sided 95 % Poisson, chi2.ppf(0.95, 2(k+1)) / 2 / hours "
           "(k = 0 gives 2.996 / hours). Spring / damper: the candidates include a Ks / Bs (an alarm naming "

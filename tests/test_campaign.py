@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -212,6 +214,25 @@ def test_a_failing_run_is_reported_and_the_campaign_goes_on(monkeypatch):
     bad = records[1]
     assert bad["status"] == "error" and bad["error"] == "FloatingPointError: integrator diverged"
     assert bad["seed"] == draw_run(spec, 1).seed and "flaky" in bad["traceback"]
+    assert records[0]["status"] == records[2]["status"] == "ok"
+
+
+def test_a_run_whose_process_dies_is_reported_and_the_others_complete(monkeypatch):
+    """A run that kills its worker process (as a segfault or the OOM killer would) is an
+    error record naming how it died; the other runs, before and after it, complete."""
+    spec = tiny()
+    real = run_mod.PlantSession
+
+    def fatal(scenario, **kw):
+        if scenario.name.endswith("run1"):
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(scenario, **kw)
+
+    monkeypatch.setattr(run_mod, "PlantSession", fatal)  # the forked workers inherit it
+    records = run_campaign(spec, workers=2)
+    assert [r["index"] for r in records] == [0, 1, 2]
+    assert records[1]["status"] == "error"
+    assert records[1]["error"] == "worker process died while running it (killed by SIGKILL)"
     assert records[0]["status"] == records[2]["status"] == "ok"
 
 

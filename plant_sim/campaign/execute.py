@@ -7,28 +7,29 @@ Records come back in completion order through ``on_record``; the returned list i
 by index.
 
 * ``workers == 1`` and no scheduler: in this process, one run after the other.
-* ``workers > 1``: a :class:`concurrent.futures.ProcessPoolExecutor` whose workers fork
-  from this process after :func:`warm_up` (the compiled plant loaded from numba's cache,
-  every lazy import done), so they start ready to run (spawn or forkserver would import
-  and load the compiled code again in every worker, about 1 s each).
+* ``workers > 1``: at most that many runs at a time, each in a process forked from this
+  one after :func:`warm_up` (the compiled plant loaded from numba's cache, every lazy
+  import done), so it starts ready to run (spawn or forkserver would import and load the
+  compiled code again in every worker, about 1 s each); see :func:`_run_pool`.
 * ``scheduler = "tcp://host:8786"``: the runs are tasks of a Dask ``distributed`` cluster
   (``pip install '.[cluster]'``). The spec travels to the workers once (scattered, with
   its vehicle and calibration already loaded: workers read no file of ours), the tasks
   are impure (a rerun really reruns) and the cluster's workers must have this project
   installed. ``workers`` is ignored: the cluster has the workers it has.
 
-A run that raises is a record with ``status = "error"`` (``execute`` catches it). A worker
-that dies (a segfault, the OOM killer, a lost Dask worker) turns its pending runs into
-such records, with the reason; the campaign goes on with the rest where it can.
+A run that raises is a record with ``status = "error"`` (``execute`` catches it). A run
+whose process dies (a segfault, the OOM killer) or whose Dask task fails (a lost worker)
+is such a record too, with the reason; the campaign goes on with the rest.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
+from multiprocessing.connection import Connection
+from multiprocessing.connection import wait as connection_wait
 
 from ecu_fdi.errors import FdiError
 from plant_sim.campaign.run import execute
@@ -106,41 +107,61 @@ def run_campaign(
 
 def _run_pool(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...], workers: int,
               deliver: Callable[[dict], None]) -> None:
+    """At most ``workers`` runs at a time, each in a process forked for it from this warm one.
+
+    One process per run (a fork of a warm process costs milliseconds against a run's 0.6 s)
+    rather than a ``ProcessPoolExecutor``: when a pool's worker dies, the pool breaks and
+    cannot say which run killed it; here the dead process is the run's own, so exactly
+    that run is reported (with its exit status) and every other run completes.
+    """
     warm_up()
     ctx = multiprocessing.get_context("fork")
-    pending = list(indices)
-    while pending:
-        pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx)
-        futures = {}
+    queue = list(indices)
+    active: dict[int, tuple[multiprocessing.process.BaseProcess, Connection]] = {}
+    try:
+        while queue or active:
+            while queue and len(active) < workers:
+                i = queue.pop(0)
+                receiver, sender = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_child, args=(spec, i, factors, sender), name=f"fdi-run-{i}", daemon=True)
+                proc.start()
+                sender.close()  # the child's end: EOF here once the child is gone
+                active[i] = (proc, receiver)
+            connection_wait([receiver for _, receiver in active.values()])
+            for i, (proc, receiver) in list(active.items()):
+                if not receiver.poll():
+                    continue
+                try:
+                    record = receiver.recv()
+                except (EOFError, OSError):  # the process ended without a result
+                    proc.join()
+                    record = _error_record(i, f"worker process died while running it ({_exit_text(proc.exitcode)})")
+                except Exception as exc:  # a result that does not unpickle
+                    record = _error_record(i, f"cannot read the run's result: {type(exc).__name__}: {exc}")
+                proc.join()
+                receiver.close()
+                del active[i]
+                deliver(record)
+    finally:
+        for proc, receiver in active.values():  # interrupted: stop what still runs
+            proc.terminate()
+            proc.join()
+            receiver.close()
+
+
+def _child(spec: CampaignSpec, index: int, factors: tuple[float, ...], sender: Connection) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops us
+    sender.send(execute(spec, index, factors))
+    sender.close()
+
+
+def _exit_text(code: int | None) -> str:
+    if code is not None and code < 0:
         try:
-            futures = {pool.submit(execute, spec, i, factors): i for i in pending}
-            not_done = set(futures)
-            while not_done:
-                done, not_done = wait(not_done, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    i = futures[fut]
-                    try:
-                        deliver(fut.result())
-                    except BrokenProcessPool:
-                        raise
-                    except Exception as exc:  # execute never raises: this is pickling or the pool itself
-                        deliver(_error_record(i, f"{type(exc).__name__}: {exc}"))
-                    pending.remove(i)
-        except BrokenProcessPool as exc:
-            # A worker died. The runs that were executing are lost with it: report them, and
-            # go on with a fresh pool for those that never started.
-            running = [i for fut, i in futures.items() if i in pending and fut.running()]
-            lost = running or pending[:1]
-            for i in lost:
-                deliver(_error_record(i, f"worker process died while running it ({exc})"))
-                pending.remove(i)
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            for proc in list(getattr(pool, "_processes", {}).values()):
-                proc.terminate()
-            raise
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit status {code}"
 
 
 def _run_dask(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...], address: str,

@@ -7,10 +7,10 @@ Records come back in completion order through ``on_record``; the returned list i
 by index.
 
 * ``workers == 1`` and no scheduler: in this process, one run after the other.
-* ``workers > 1``: at most that many runs at a time, each in a process forked from this
-  one after :func:`warm_up` (the compiled plant loaded from numba's cache, every lazy
-  import done), so it starts ready to run (spawn or forkserver would import and load the
-  compiled code again in every worker, about 1 s each); see :func:`_run_pool`.
+* ``workers > 1``: that many worker processes, forked from this one after
+  :func:`warm_up` (the compiled plant loaded from numba's cache, every lazy import done),
+  so they start ready to run (spawn or forkserver would import and load the compiled code
+  again in every worker, about 1 s each); see :func:`_run_pool`.
 * ``scheduler = "tcp://host:8786"``: the runs are tasks of a Dask ``distributed`` cluster
   (``pip install '.[cluster]'``). The spec travels to the workers once (scattered, with
   its vehicle and calibration already loaded: workers read no file of ours), the tasks
@@ -107,52 +107,70 @@ def run_campaign(
 
 def _run_pool(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...], workers: int,
               deliver: Callable[[dict], None]) -> None:
-    """At most ``workers`` runs at a time, each in a process forked for it from this warm one.
+    """``workers`` long-lived processes forked from this warm one, each given one run at a time.
 
-    One process per run (a fork of a warm process costs milliseconds against a run's 0.6 s)
-    rather than a ``ProcessPoolExecutor``: when a pool's worker dies, the pool breaks and
-    cannot say which run killed it; here the dead process is the run's own, so exactly
-    that run is reported (with its exit status) and every other run completes.
+    Not a ``ProcessPoolExecutor``: when one of its workers dies, the whole pool breaks and
+    cannot say which run killed it. Here every worker runs exactly the run it was handed,
+    so a worker that dies is reported as that run (with its exit status), a fresh worker
+    takes its place, and every other run completes.
     """
     warm_up()
     ctx = multiprocessing.get_context("fork")
     queue = list(indices)
-    active: dict[int, tuple[multiprocessing.process.BaseProcess, Connection]] = {}
+    busy: dict[Connection, tuple[multiprocessing.process.BaseProcess, int]] = {}  # worker pipe -> (process, run)
+    idle: list[tuple[multiprocessing.process.BaseProcess, Connection]] = []
+
+    def start_worker() -> tuple[multiprocessing.process.BaseProcess, Connection]:
+        parent_end, child_end = ctx.Pipe(duplex=True)
+        proc = ctx.Process(target=_worker, args=(spec, factors, child_end), name="fdi-campaign-worker", daemon=True)
+        proc.start()
+        child_end.close()  # the worker's end: EOF here once the worker is gone
+        return proc, parent_end
+
     try:
-        while queue or active:
-            while queue and len(active) < workers:
+        for _ in range(min(workers, len(queue))):
+            idle.append(start_worker())
+        while queue or busy:
+            while queue and idle:
+                proc, conn = idle.pop()
                 i = queue.pop(0)
-                receiver, sender = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_child, args=(spec, i, factors, sender), name=f"fdi-run-{i}", daemon=True)
-                proc.start()
-                sender.close()  # the child's end: EOF here once the child is gone
-                active[i] = (proc, receiver)
-            connection_wait([receiver for _, receiver in active.values()])
-            for i, (proc, receiver) in list(active.items()):
-                if not receiver.poll():
-                    continue
+                conn.send(i)
+                busy[conn] = (proc, i)
+            for conn in connection_wait(list(busy)):
+                proc, i = busy.pop(conn)
                 try:
-                    record = receiver.recv()
-                except (EOFError, OSError):  # the process ended without a result
+                    record = conn.recv()
+                except (EOFError, OSError):  # the worker ended without a result
                     proc.join()
-                    record = _error_record(i, f"worker process died while running it ({_exit_text(proc.exitcode)})")
-                except Exception as exc:  # a result that does not unpickle
-                    record = _error_record(i, f"cannot read the run's result: {type(exc).__name__}: {exc}")
-                proc.join()
-                receiver.close()
-                del active[i]
+                    conn.close()
+                    deliver(_error_record(i, f"worker process died while running it ({_exit_text(proc.exitcode)})"))
+                    if queue:
+                        idle.append(start_worker())
+                    continue
+                idle.append((proc, conn))
                 deliver(record)
     finally:
-        for proc, receiver in active.values():  # interrupted: stop what still runs
+        for proc, conn in idle:
+            try:
+                conn.send(None)  # done: the worker exits
+            except OSError:
+                pass
+        for proc, _ in busy.values():  # interrupted in the middle of a run
             proc.terminate()
-            proc.join()
-            receiver.close()
+        for proc, conn in [*idle, *((p, c) for c, (p, _) in busy.items())]:
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            conn.close()
 
 
-def _child(spec: CampaignSpec, index: int, factors: tuple[float, ...], sender: Connection) -> None:
+def _worker(spec: CampaignSpec, factors: tuple[float, ...], conn: Connection) -> None:
+    """A pool worker: runs the indices it receives until it receives None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops us
-    sender.send(execute(spec, index, factors))
-    sender.close()
+    while (index := conn.recv()) is not None:
+        conn.send(execute(spec, index, factors))
+    conn.close()
 
 
 def _exit_text(code: int | None) -> str:

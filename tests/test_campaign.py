@@ -290,6 +290,19 @@ def test_cli_reruns_one_run_and_keeps_a_previous_report(tmp_path, capsys):
     assert main([str(spec_path), "--out", str(out), "-q"]) == 2
     assert "holds a previous campaign" in capsys.readouterr().err
     again = tmp_path / "again"
-    assert main([str(spec_path), "--out", str(again), "--only", "1", "-q"]) == 0
+    assert main([str(spec_path), "--out", str(again), "--only", "1", "--plot-runs", "-q"]) == 0
     (rerun,) = [json.loads(line) for line in (again / "runs.jsonl").read_text().splitlines()]
     assert rerun == runs[1]
+    pytest.importorskip("matplotlib", reason="the plot extra: pip install '.[plot]'")
+    assert (again / "run-1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main([str(spec_path), "--out", str(tmp_path / "p"), "--plot-runs", "-q"]) == 2
+    assert "--plot-runs: expected --only" in capsys.readouterr().err
+
+
+def test_the_plotted_rerun_is_the_same_run(tmp_path):
+    """plot_run replays with the residual monitor on: the outcome equals the campaign's."""
+    pytest.importorskip("matplotlib", reason="the plot extra: pip install '.[plot]'")
+    spec = tiny()
+    rec = execute(spec, 0)
+    outcome = run_mod.plot_run(spec, 0, tmp_path / "run-0.png")
+    assert {k: v for k, v in rec["outcome"].items() if k not in ("factor", "ticks", "frames_in")} == outcome

@@ -41,6 +41,7 @@ examples:
   fdi-campaign campaigns/smoke.toml --out roc --sweep               # + ROC over threshold factors
   fdi-campaign campaigns/full.toml --out full --scheduler tcp://10.0.0.5:8786
   fdi-campaign campaigns/smoke.toml --only 17 --out rerun-17        # rerun one run
+  fdi-campaign campaigns/smoke.toml --only 17 --plot-runs --out rerun-17   # ... and plot its residuals
 
 DIR gets summary.md (read it first), summary.json, runs.jsonl (one line per run: parameters,
 seed, outcome) and PNG plots (with matplotlib: pip install '.[plot]').
@@ -97,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep", nargs="?", type=_factors, const=DEFAULT_SWEEP, metavar="F,F,...",
                    help=f"also replay every run with these evaluator threshold factors and plot ROC curves (default grid: {','.join(f'{f:g}' for f in DEFAULT_SWEEP)})")
     p.add_argument("--only", type=_indices, metavar="I[,J-K]", help="run only these run indices (e.g. to rerun one from runs.jsonl)")
+    p.add_argument("--plot-runs", action="store_true", help="with --only: also plot each run's residuals, thresholds, fault window and detections to DIR/run-I.png (as fdi-hil --plot)")
     p.add_argument("--force", action="store_true", help="overwrite a previous campaign's report in DIR")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -121,6 +123,8 @@ def _main(args: argparse.Namespace) -> int:
         bad = [i for i in args.only if not 0 <= i < spec.n_runs]
         if bad:
             raise FdiError(f"--only: expected run indices 0..{spec.n_runs - 1} of {args.spec}, got {bad[0]}")
+    if args.plot_runs and (args.only is None or len(args.only) > 20):
+        raise FdiError("--plot-runs: expected --only with at most 20 runs (one plot each)")
     indices = args.only if args.only is not None else list(range(spec.n_runs))
     factors = args.sweep if args.sweep else (1.0,)
     if args.sweep and 1.0 not in factors:
@@ -191,6 +195,13 @@ def _main(args: argparse.Namespace) -> int:
           f"{failures} failed; report: {out / 'summary.md'}", file=sys.stderr)
     for name in result.get("files", []):
         print(f"  {name}", file=sys.stderr)
+    if args.plot_runs and not interrupted:
+        from plant_sim.campaign.run import plot_run
+
+        for i in indices:
+            path = out / f"run-{i}.png"
+            plot_run(spec, i, path)
+            print(f"  {path}", file=sys.stderr)
     if interrupted:
         print(f"fdi-campaign: interrupted after {len(records)} of {len(indices)} runs; the report covers those",
               file=sys.stderr)

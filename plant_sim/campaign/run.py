@@ -153,3 +153,25 @@ def _execute(spec: CampaignSpec, index: int, factors: tuple[float, ...], record:
 def _frames(plant: PlantSession):
     while not plant.done:
         yield from plant.advance()
+
+
+def plot_run(spec: CampaignSpec, index: int, path, factor: float = 1.0) -> dict:
+    """Run ``index`` again with the residual monitor on and plot it like ``fdi-hil --plot``
+    (each residual, its adaptive threshold, the fault window, the detections); returns the
+    run's outcome, which equals the one in runs.jsonl (same draw, same path)."""
+    from ecu_fdi.plot import plot_residuals
+
+    draw = draw_run(spec, index)
+    db = default_database()
+    with threadpool_limits(limits=1, user_api="blas"):
+        plant = PlantSession(draw.scenario, db=db, vehicle=draw.vehicle)
+        ecu = Ecu(calibration_with_factor(spec.cal, factor), db)
+        res = replay(_frames(plant), ecu, keep_frames=False)
+    p = draw.params
+    injected = [] if p["component"] is None else [
+        {"component": p["component"], "change": p["change"], "start_s": p["onset_s"], "end_s": p["end_s"]}]
+    road = p["road"].get("class", "sine")
+    title = (f"{spec.name} run {index}: road {road}, {p['speed_mps']:.1f} m/s, {p['steering']['kind']}, "
+             f"noise seed {p['noise_seed']}" + (f", threshold factor {factor:g}" if factor != 1.0 else ""))
+    plot_residuals(path, res.residuals, res.dtcs, injected, title=title)
+    return score(res.dtcs.detections(), res.dtcs.other_dtcs(), p, spec.duration_s, ecu.cal.evaluation.theta_min)

@@ -27,6 +27,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import uuid
 from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
 from multiprocessing.connection import wait as connection_wait
@@ -193,9 +194,10 @@ def _run_dask(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...]
     except (OSError, TimeoutError) as exc:
         raise SchedulerError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
     try:
+        campaign_id = uuid.uuid4().hex[:12]  # task keys unique on a cluster that others share
         spec_future = client.scatter(spec, broadcast=True, hash=False)
         futures = client.map(execute, [spec_future] * len(indices), indices, [factors] * len(indices),
-                             key=[f"fdi-run-{spec.name}-{i}-{os.getpid()}" for i in indices], pure=False)
+                             key=[f"fdi-run-{spec.name}-{i}-{campaign_id}" for i in indices], pure=False)
         index_of = {fut.key: i for fut, i in zip(futures, indices, strict=True)}
         try:
             for fut in as_completed(futures):

@@ -155,10 +155,12 @@ def _main(args: argparse.Namespace) -> int:
         tqdm.monitor_interval = 0  # no monitor thread: the local pool forks this process
         bar = tqdm(total=len(indices), unit="run", file=sys.stderr, desc=spec.name, dynamic_ncols=True)
     failures = 0
+    done: list[dict] = []  # completion order; also what an interrupted campaign reports on
 
     def on_record(record: dict) -> None:
         nonlocal failures
         record["rerun"] = _rerun_command(spec_arg, record["index"])
+        done.append(record)
         fh.write(json.dumps(record, sort_keys=True) + "\n")
         fh.flush()
         if record["status"] != "ok":
@@ -171,9 +173,8 @@ def _main(args: argparse.Namespace) -> int:
 
     started = time.perf_counter()
     interrupted = False
-    records: list[dict] = []
     try:
-        records = run_campaign(spec, indices, factors, workers=workers, scheduler=args.scheduler, on_record=on_record)
+        run_campaign(spec, indices, factors, workers=workers, scheduler=args.scheduler, on_record=on_record)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -181,10 +182,7 @@ def _main(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - started
-    if interrupted:
-        # what finished is in runs.jsonl (completion order); report on it
-        records = [json.loads(line) for line in runs_path.read_text(encoding="utf-8").splitlines() if line.strip()]
-        records.sort(key=lambda r: r["index"])
+    records = sorted(done, key=lambda r: r["index"])
     # runs.jsonl sorted by index: the same spec gives the same file wherever it ran
     runs_path.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records), encoding="utf-8")
     timing = {"workers": None if args.scheduler else workers, "scheduler": args.scheduler, "wall_s": wall,

@@ -133,10 +133,7 @@ def _execute(spec: CampaignSpec, index: int, factors: tuple[float, ...], record:
         frames = _frames(plant) if len(factors) == 1 else list(_frames(plant))
         outcomes = []
         for factor in factors:
-            ecu = Ecu(calibration_with_factor(spec.cal, factor), db)
-            res = replay(frames, ecu, keep_frames=False, monitor_residuals=False)
-            outcome = score(res.dtcs.detections(), res.dtcs.other_dtcs(), draw.params, spec.duration_s,
-                            ecu.cal.evaluation.theta_min)
+            res, outcome = _ecu_pass(spec, draw, frames, factor, db, monitor_residuals=False)
             outcome["ticks"] = res.ticks
             outcome["frames_in"] = res.frames_in
             outcomes.append({"factor": float(factor), **outcome})
@@ -148,6 +145,15 @@ def _execute(spec: CampaignSpec, index: int, factors: tuple[float, ...], record:
         record["status"] = "error"
         record["error"] = f"{type(exc).__name__}: {exc}"
         record["traceback"] = traceback.format_exc(limit=8)
+
+
+def _ecu_pass(spec: CampaignSpec, draw: RunDraw, frames, factor: float, db, monitor_residuals: bool):
+    """One ECU, at threshold factor ``factor``, over the run's frames: (replay result, outcome)."""
+    ecu = Ecu(calibration_with_factor(spec.cal, factor), db)
+    res = replay(frames, ecu, keep_frames=False, monitor_residuals=monitor_residuals)
+    outcome = score(res.dtcs.detections(), res.dtcs.other_dtcs(), draw.params, spec.duration_s,
+                    ecu.cal.evaluation.theta_min)
+    return res, outcome
 
 
 def _frames(plant: PlantSession):
@@ -165,8 +171,7 @@ def plot_run(spec: CampaignSpec, index: int, path, factor: float = 1.0) -> dict:
     db = default_database()
     with threadpool_limits(limits=1, user_api="blas"):
         plant = PlantSession(draw.scenario, db=db, vehicle=draw.vehicle)
-        ecu = Ecu(calibration_with_factor(spec.cal, factor), db)
-        res = replay(_frames(plant), ecu, keep_frames=False)
+        res, outcome = _ecu_pass(spec, draw, _frames(plant), factor, db, monitor_residuals=True)
     p = draw.params
     injected = [] if p["component"] is None else [
         {"component": p["component"], "change": p["change"], "start_s": p["onset_s"], "end_s": p["end_s"]}]
@@ -174,4 +179,4 @@ def plot_run(spec: CampaignSpec, index: int, path, factor: float = 1.0) -> dict:
     title = (f"{spec.name} run {index}: road {road}, {p['speed_mps']:.1f} m/s, {p['steering']['kind']}, "
              f"noise seed {p['noise_seed']}" + (f", threshold factor {factor:g}" if factor != 1.0 else ""))
     plot_residuals(path, res.residuals, res.dtcs, injected, title=title)
-    return score(res.dtcs.detections(), res.dtcs.other_dtcs(), p, spec.duration_s, ecu.cal.evaluation.theta_min)
+    return outcome

@@ -8,7 +8,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-vcan bench
+.PHONY: demo test test-vcan bench golden
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -28,3 +28,7 @@ test-vcan: $(STAMP)
 # Every benchmark figure, each as a ratio against its peer measured in the same run.
 bench: $(STAMP)
 	$(BIN)/python tools/bench_all.py $(BENCH_ARGS)
+
+# Rewrite the golden references of tests/test_golden.py (after a change meant to move them).
+golden: $(STAMP)
+	$(BIN)/python tools/golden.py regenerate

@@ -2,7 +2,7 @@
 
 The command is a thin shell (STYLE example 2) around :class:`plant_sim.runner.PlantSession`:
 it owns the bus, the clock and the output files. ``can.Message`` appears only here, at
-the edge (``ecu_fdi.frame.to_message`` / ``from_message``).
+the edge (``ecu_fdi.contract.frame.to_message`` / ``from_message``).
 """
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ import time
 
 import can
 
-from ecu_fdi.bus import open_bus
-from ecu_fdi.cli import guarded
-from ecu_fdi.errors import BusError, TraceError
-from ecu_fdi.frame import from_message, to_message
-from ecu_fdi.logio import CandumpWriter
+from ecu_fdi.contract.bus import open_bus
+from ecu_fdi.contract.cli import guarded
+from ecu_fdi.contract.errors import BusError, TraceError
+from ecu_fdi.contract.frame import from_message, to_message
+from ecu_fdi.contract.logio import CandumpWriter
 from plant_sim.runner import PlantSession
 from plant_sim.scenario import DEFAULT_SIGMA, load_scenario
 

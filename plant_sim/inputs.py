@@ -18,13 +18,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ecu_fdi.tick import COMPONENTS
+from ecu_fdi.contract.names import COMPONENTS
 from plant_sim.scenario import RoadSpec, Scenario, iso8608_waves
 
 TORQUE_INPUTS = ("T_1", "T_2", "T_3", "T_4")
 STEER_INPUT = "delta"
 ROAD_INPUTS = ("zr_1", "zr_2", "zr_3", "zr_4")
-#: fault-change inputs in the order of ecu_fdi.tick.COMPONENTS (Ks1..Ks4, Bs1..Bs4)
+#: fault-change inputs in the order of ecu_fdi.contract.names.COMPONENTS (Ks1..Ks4, Bs1..Bs4)
 FAULT_INPUTS = ("ks_change_1", "ks_change_2", "ks_change_3", "ks_change_4",
                 "bs_change_1", "bs_change_2", "bs_change_3", "bs_change_4")
 

@@ -2,8 +2,8 @@
 
 A vehicle is a TOML file in ``plant_sim/vehicles/`` (``default`` = READING section 8 set A,
 ``bmw320i`` = set B) or any path. It is validated on load with
-:func:`ecu_fdi.config.from_table`: an unknown key, a wrong type or a non-physical value is a
-:class:`~ecu_fdi.errors.ConfigError` naming the file and the key.
+:func:`ecu_fdi.contract.config.from_table`: an unknown key, a wrong type or a non-physical value is a
+:class:`~ecu_fdi.contract.errors.ConfigError` naming the file and the key.
 
 The compiled plant (``plant_sim.model``) takes the flat float64 array of
 :meth:`VehicleParams.to_array`, whose layout is given by the ``P_*`` index constants
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ecu_fdi.config import load_file, require
+from ecu_fdi.contract.config import load_file, require
 
 VEHICLES_DIR = Path(__file__).resolve().parent / "vehicles"
 

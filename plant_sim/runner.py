@@ -31,11 +31,11 @@ from pathlib import Path
 import numpy as np
 from cantools.database.can import Database
 
-from ecu_fdi.dbc import default_database
-from ecu_fdi.e2e import E2EStatus, check, counter_of, e2e_spec
-from ecu_fdi.errors import ConfigError, ContractError
-from ecu_fdi.frame import Frame
-from ecu_fdi.tick import COMPONENTS
+from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.contract.e2e import E2EStatus, check, counter_of, e2e_spec
+from ecu_fdi.contract.errors import ConfigError, ContractError
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.names import COMPONENTS
 from plant_sim import model
 from plant_sim.inputs import InputSchedule, half_step_times
 from plant_sim.params import DEFAULT_DT, VehicleParams, load_vehicle

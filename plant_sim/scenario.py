@@ -1,6 +1,6 @@
 """Scenario files: what the plant is asked to drive, and which faults it carries when.
 
-A scenario is a TOML file, validated strictly on load (``ecu_fdi.config``): an unknown
+A scenario is a TOML file, validated strictly on load (``ecu_fdi.contract.config``): an unknown
 key, a wrong type, an unknown component, a fault window outside the duration or two
 overlapping windows of one component is a :class:`ConfigError` that names the file, the
 key and the problem. The schema (every key but ``duration_s`` is optional)::
@@ -63,9 +63,9 @@ from typing import Literal
 
 import numpy as np
 
-from ecu_fdi.config import from_table, read_toml, require
-from ecu_fdi.errors import ConfigError
-from ecu_fdi.tick import COMPONENTS, CORNERS
+from ecu_fdi.contract.config import from_table, read_toml, require
+from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.contract.names import COMPONENTS, CORNERS
 
 #: Default 1-sigma sensor noise per DBC signal, SI units (issue 2, sensor model table).
 DEFAULT_SIGMA: dict[str, float] = {
@@ -216,7 +216,7 @@ class FaultSpec:
 
     @property
     def index(self) -> int:
-        """Column of the component in :data:`ecu_fdi.tick.COMPONENTS` (Ks1..Ks4, Bs1..Bs4)."""
+        """Column of the component in :data:`ecu_fdi.contract.names.COMPONENTS` (Ks1..Ks4, Bs1..Bs4)."""
         return COMPONENTS.index(self.component)
 
 

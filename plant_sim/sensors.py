@@ -1,7 +1,7 @@
 """The sensor model: exact plant outputs -> noisy, biased, clipped, quantised, E2E-protected frames.
 
 Everything about the frames comes from the DBC: the sensor messages are those sent by
-the sensor nodes (``ecu_fdi.tick.SENSOR_NODES``: CORNER_*, BMU, PTS); their ids, signal
+the sensor nodes (``ecu_fdi.contract.names.SENSOR_NODES``: CORNER_*, BMU, PTS); their ids, signal
 layouts, scaling, ranges and cycle times (``GenMsgCycleTime``) are read from it.
 
 Timing. Samples are taken on a common grid whose period is the greatest common divisor
@@ -30,11 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 from cantools.database.can import Database, Message
 
-from ecu_fdi.dbc import cycle_time_s
-from ecu_fdi.e2e import COUNTER_SIGNAL, CRC_SIGNAL, Protector
-from ecu_fdi.errors import ConfigError, ContractError
-from ecu_fdi.frame import Frame
-from ecu_fdi.tick import SENSOR_NODES
+from ecu_fdi.contract.dbc import cycle_time_s
+from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, Protector
+from ecu_fdi.contract.errors import ConfigError, ContractError
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.names import SENSOR_NODES
 
 _E2E_SIGNALS = (CRC_SIGNAL, COUNTER_SIGNAL)
 _NOISE_BLOCK = 512  # rows of standard normals drawn at a time

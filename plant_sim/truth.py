@@ -64,8 +64,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ecu_fdi.config import from_table
-from ecu_fdi.errors import ConfigError, TraceError
+from ecu_fdi.contract.config import from_table
+from ecu_fdi.contract.errors import ConfigError, TraceError
 from plant_sim.params import VehicleParams
 
 FORMAT_VERSION = 1

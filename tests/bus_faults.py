@@ -1,7 +1,7 @@
 """Frame-stream manglers for the end-to-end robustness tests: what a bad bus or a bad sender does.
 
 Every mangler is a pure function ``(frames, ...) -> Mangled``: it takes a time-ordered
-list of :class:`~ecu_fdi.frame.Frame` and returns a new list plus ``n``, the number of
+list of :class:`~ecu_fdi.contract.frame.Frame` and returns a new list plus ``n``, the number of
 frames it acted on. That count is the test's own bookkeeping of the fault it injected,
 so the expected rejection counts of a test come from the injection, never from the ECU.
 
@@ -44,10 +44,10 @@ from pathlib import Path
 import pytest
 from cantools.database.can import Database
 
-from ecu_fdi.dbc import default_database
-from ecu_fdi.e2e import COUNTER_SIGNAL, CRC_SIGNAL, e2e_spec
-from ecu_fdi.frame import Frame
-from ecu_fdi.tick import SENSOR_NODES
+from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, e2e_spec
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.names import SENSOR_NODES
 
 FILES = Path(__file__).parent / "files"
 
@@ -304,8 +304,8 @@ def plant_stream(scenario, noise: str | None = None, seed: int | None = None,
 def run_replay(frames: Iterable[Frame], cal=None, db: Database | None = None,
                on_tick: Callable | None = None):
     """Run a fresh ECU over ``frames`` like ``ecu-fdi replay``; returns ``(ecu, ReplayResult)``."""
-    from ecu_fdi.ecu import Ecu
-    from ecu_fdi.replay import replay
+    from ecu_fdi.core.ecu import Ecu
+    from ecu_fdi.shell.replay import replay
 
     ecu = Ecu(cal, db)
     return ecu, replay(frames, ecu, on_tick=on_tick)
@@ -322,12 +322,12 @@ def decode_status(out_frames: Iterable[Frame], db: Database) -> list[tuple[float
 def kalman_design_cached():
     """Compute the Kalman filter's q/r for the calibrated bandwidth once, not per ECU.
 
-    ``ecu_fdi.kalman.q_over_r_for_bandwidth(dt, bandwidth_hz)`` is a pure function of two
+    ``ecu_fdi.core.kalman.q_over_r_for_bandwidth(dt, bandwidth_hz)`` is a pure function of two
     floats that costs about 1.4 s (a root search over frequency-response sweeps), paid by
     every ``Ecu()``. Memoising it returns the very same float, so nothing the tests observe
     changes; it only makes a fresh ECU per case affordable.
     """
-    import ecu_fdi.kalman as kalman
+    import ecu_fdi.core.kalman as kalman
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(kalman, "q_over_r_for_bandwidth", functools.lru_cache(maxsize=8)(kalman.q_over_r_for_bandwidth))

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ecu_fdi.errors import ConfigError
+from ecu_fdi.contract.errors import ConfigError
 from plant_sim import model
-from plant_sim.campaign import run as run_mod
-from plant_sim.campaign.cli import main
-from plant_sim.campaign.execute import run_campaign
-from plant_sim.campaign.run import execute, score
-from plant_sim.campaign.spec import draw_run, load_spec, spec_from_table
+from plant_sim.bench.campaign import run as run_mod
+from plant_sim.bench.campaign.cli import main
+from plant_sim.bench.campaign.execute import run_campaign
+from plant_sim.bench.campaign.run import execute, score
+from plant_sim.bench.campaign.spec import draw_run, load_spec, spec_from_table
 from plant_sim.runner import PlantSession
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,5 +1,5 @@
 """The campaign report: its figures against hand-computed values, on hand-made records
-(with the fields of :func:`plant_sim.campaign.run.execute`), and one report of real runs."""
+(with the fields of :func:`plant_sim.bench.campaign.run.execute`), and one report of real runs."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import sys
 import pytest
 from scipy import stats
 
-from plant_sim.campaign import report
-from plant_sim.campaign.report import ReportError, poisson_upper, summarise, wilson, write_report
-from plant_sim.campaign.spec import spec_from_table
+from plant_sim.bench.campaign import report
+from plant_sim.bench.campaign.report import ReportError, poisson_upper, summarise, wilson, write_report
+from plant_sim.bench.campaign.spec import spec_from_table
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TIMING = {"workers": 2, "scheduler": None, "wall_s": 63.2, "runs_per_min": 45.6}
@@ -345,7 +345,7 @@ def test_summary_md_overview_tables_and_failed_runs(tmp_path):
 def test_rerun_command_uses_the_cli_record_and_the_spec_source(tmp_path):
     spec_path = tmp_path / "camp.toml"
     spec_path.write_text('name = "camp"\ncomponents = ["Ks1"]\nruns_per_component = 1\nhealthy_runs = 1\n')
-    from plant_sim.campaign.spec import load_spec
+    from plant_sim.bench.campaign.spec import load_spec
 
     spec = load_spec(spec_path)
     recs = [hit(0, "Ks1", 0.1), error_record(1)]
@@ -377,7 +377,7 @@ def test_unknown_reported_component_is_a_clear_error():
 # ---- real runs ----------------------------------------------------------------------------------
 
 def test_report_of_two_real_runs(tmp_path):
-    from plant_sim.campaign.run import execute
+    from plant_sim.bench.campaign.run import execute
 
     spec = spec_from_table({"name": "tiny", "duration_s": 4.0, "components": ["Ks1"], "runs_per_component": 1,
                             "healthy_runs": 1, "manoeuvre": {"steering": ["straight"]},

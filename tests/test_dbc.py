@@ -6,10 +6,10 @@ import sys
 import cantools
 import pytest
 
-from ecu_fdi.dbc import DEFAULT_DBC, ECU_NODE, cycle_time_s, load_database, message_attribute
-from ecu_fdi.e2e import e2e_spec
-from ecu_fdi.errors import ContractError
-from ecu_fdi.tick import CHANNELS, SENSOR_NODES
+from ecu_fdi.contract.dbc import DEFAULT_DBC, ECU_NODE, cycle_time_s, load_database, message_attribute
+from ecu_fdi.contract.e2e import e2e_spec
+from ecu_fdi.contract.errors import ContractError
+from ecu_fdi.contract.names import CHANNELS, SENSOR_NODES
 
 DB = load_database()
 SENSOR_MESSAGES = [m for m in DB.messages if set(m.senders) & set(SENSOR_NODES)]

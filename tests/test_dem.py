@@ -5,24 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ecu_fdi.calibration import DemConfig
-from ecu_fdi.dem import (
-    CONFIRMED_DTC,
-    PENDING_DTC,
-    STATUS_AFTER_CLEAR,
-    TEST_FAILED,
-    TEST_FAILED_SINCE_LAST_CLEAR,
-    TEST_FAILED_THIS_OPERATION_CYCLE,
-    TEST_NOT_COMPLETED_SINCE_LAST_CLEAR,
-    TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE,
-    WARNING_INDICATOR_REQUESTED,
-    Dem,
-    Report,
-    TestResult,
-    status_text,
-    ticks,
-)
-from ecu_fdi.dtc import DTC_TABLE, OVERRUN, component_dtc, node_dtc
+from ecu_fdi.core.calibration import DemConfig
+from ecu_fdi.contract.uds import CONFIRMED_DTC, PENDING_DTC, STATUS_AFTER_CLEAR, TEST_FAILED, TEST_FAILED_SINCE_LAST_CLEAR, TEST_FAILED_THIS_OPERATION_CYCLE, TEST_NOT_COMPLETED_SINCE_LAST_CLEAR, TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE, WARNING_INDICATOR_REQUESTED, status_text
+from ecu_fdi.core.dem import Dem, Report, TestResult, ticks
+from ecu_fdi.core.dtc import DTC_TABLE, OVERRUN, component_dtc, node_dtc
 
 DT = 0.005
 # 10 ticks to fail, 20 to pass for the suspension class; 4 / 8 for comm

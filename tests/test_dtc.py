@@ -4,9 +4,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ecu_fdi import dtc
-from ecu_fdi.errors import FdiError
-from ecu_fdi.tick import COMPONENTS, SENSOR_NODES
+from ecu_fdi.core import dtc
+from ecu_fdi.contract.errors import FdiError
+from ecu_fdi.contract.names import COMPONENTS, SENSOR_NODES
 
 
 def test_codes_are_unique_24_bit_numbers_and_texts():
@@ -113,7 +113,7 @@ def test_format_table_lists_every_dtc_with_its_text_and_cause():
 
 
 def test_bench_decoder_reads_the_same_text():
-    from ecu_fdi import verdict
+    from ecu_fdi.shell import verdict
 
     for d in dtc.DTC_TABLE:
         assert verdict.dtc_to_str(d.dtc) == d.code

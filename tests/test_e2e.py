@@ -5,9 +5,9 @@ import random
 import pytest
 from crccheck.crc import Crc8SaeJ1850
 
-from ecu_fdi.dbc import default_database
-from ecu_fdi.e2e import E2EStatus, Protector, check, counter_of, crc8_sae_j1850, e2e_spec
-from ecu_fdi.errors import ContractError
+from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.contract.e2e import E2EStatus, Protector, check, counter_of, crc8_sae_j1850, e2e_spec
+from ecu_fdi.contract.errors import ContractError
 
 
 def test_crc_check_value():

@@ -9,18 +9,27 @@ one case with its seed to reproduce it.
 """
 
 import dataclasses
+import importlib.util
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.signal import butter, freqz, lfilter
 
-from ecu_fdi.calibration import load_calibration
-from ecu_fdi.dem import CONFIRMED_DTC, TEST_FAILED, TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE
-from ecu_fdi.dtc import component_dtc, node_dtc
-from ecu_fdi.errors import ConfigError, FdiError
-from ecu_fdi.evaluation import Diagnostics, Evaluator, fit_noise
-from ecu_fdi.signature import FSM
-from ecu_fdi.tick import COMPONENTS, SENSOR_NODES, NodeStatus
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.contract.uds import CONFIRMED_DTC, TEST_FAILED, TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE
+from ecu_fdi.core.diagnostics import Diagnostics
+from ecu_fdi.core.dtc import component_dtc, node_dtc
+from ecu_fdi.contract.errors import ConfigError, FdiError
+from ecu_fdi.core.evaluation import Evaluator
+from ecu_fdi.core.signature import FSM
+from ecu_fdi.contract.names import COMPONENTS, SENSOR_NODES
+from ecu_fdi.core.tick import NodeStatus
+
+_spec = importlib.util.spec_from_file_location("fit_noise_tool", Path(__file__).resolve().parent.parent / "tools" / "fit_noise.py")
+_tool = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_tool)
+fit_noise = _tool.fit_noise
 
 BASE = load_calibration()
 DT = BASE.ecu.dt
@@ -314,8 +323,8 @@ def test_wrong_input_shapes_are_an_error():
 
 
 def test_calibration_knobs_are_validated():
-    from ecu_fdi.calibration import EvalConfig
-    from ecu_fdi.config import from_table
+    from ecu_fdi.core.calibration import EvalConfig
+    from ecu_fdi.contract.config import from_table
 
     with pytest.raises(ConfigError, match="decision_s"):
         from_table(EvalConfig, {"windows_s": [0.2, 0.5], "decision_s": 0.3}, "cal.toml: [evaluation]")

@@ -38,9 +38,9 @@ def test_the_faulty_reference_holds_a_damper_detection_and_the_healthy_one_none(
     fault = (golden.GOLDEN / "ecu_fault.log").read_text()
     healthy = (golden.GOLDEN / "ecu_healthy.log").read_text()
     assert gzip.decompress((golden.INPUTS / "bs2.log.gz").read_bytes()).count(b"\n") == 19209
-    from ecu_fdi.dbc import default_database
-    from ecu_fdi.logio import parse_candump_line
-    from ecu_fdi.verdict import DtcMonitor
+    from ecu_fdi.contract.dbc import default_database
+    from ecu_fdi.contract.logio import parse_candump_line
+    from ecu_fdi.shell.verdict import DtcMonitor
 
     def components(text):
         mon = DtcMonitor(default_database())

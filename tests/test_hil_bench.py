@@ -9,12 +9,12 @@ import sys
 import pytest
 
 import bus_faults as bf
-from ecu_fdi.dbc import default_database
-from ecu_fdi.ecu import Ecu
-from ecu_fdi.frame import Frame
-from ecu_fdi.logio import CandumpWriter
-from ecu_fdi.replay import replay
-from plant_sim import hil
+from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.core.ecu import Ecu
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.logio import CandumpWriter
+from ecu_fdi.shell.replay import replay
+from plant_sim.bench import hil
 
 DB = default_database()
 
@@ -74,7 +74,7 @@ def test_the_reference_comparison_wants_the_same_dtcs_within_the_tolerance(bus, 
     (["--interface", "socketcan", "--ref-tolerance", "-1"], "--ref-tolerance: expected a positive number"),
 ])
 def test_bad_bench_options_exit_2_with_a_message_and_no_traceback(argv, message):
-    proc = subprocess.run([sys.executable, "-m", "plant_sim.hil", str(bf.FILES / "rb_nominal.toml"), *argv],
+    proc = subprocess.run([sys.executable, "-m", "plant_sim.bench.hil", str(bf.FILES / "rb_nominal.toml"), *argv],
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert message in proc.stderr and "Traceback" not in proc.stderr

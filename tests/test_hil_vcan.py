@@ -28,9 +28,9 @@ import can
 import pytest
 
 import vcan_gate
-from ecu_fdi.dbc import default_database
-from ecu_fdi.logio import read_trace
-from plant_sim import hil
+from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.contract.logio import read_trace
+from plant_sim.bench import hil
 
 FILES = Path(__file__).resolve().parent / "files"
 ROOT = Path(__file__).resolve().parent.parent
@@ -88,7 +88,7 @@ def test_replaying_the_candump_record_gives_the_live_ecu_frames_bit_for_bit(run,
     _, rep, log = run
     assert rep["processes"]["ecu"]["overruns"] == 0, "a live tick overran: its skipped ticks cannot be replayed"
     out, report = tmp_path / "replay.log", tmp_path / "replay.json"
-    proc = subprocess.run([sys.executable, "-m", "ecu_fdi.cli", "replay", str(log), "--time-scale", str(SCALE),
+    proc = subprocess.run([sys.executable, "-m", "ecu_fdi.shell.cli", "replay", str(log), "--time-scale", str(SCALE),
                            "--out", str(out), "--report", str(report), "-q"], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     frames = list(read_trace(log))
@@ -165,7 +165,7 @@ def test_canplayer_playing_the_plants_offline_log_drives_the_live_ecu_to_the_sam
     log is stretched SCALE times for the emulator (canplayer keeps a log's timing and has
     no time scale of its own); the ECU runs with the same ``--time-scale``. Its detections
     must be those of ``ecu-fdi replay`` over the original log."""
-    from ecu_fdi.logio import CandumpWriter
+    from ecu_fdi.contract.logio import CandumpWriter
 
     log, slow = tmp_path / "plant.log", tmp_path / "plant-slow.log"
     proc = subprocess.run([sys.executable, "-m", "plant_sim.cli", "run", str(SCENARIO), "--interface", "virtual",
@@ -176,7 +176,7 @@ def test_canplayer_playing_the_plants_offline_log_drives_the_live_ecu_to_the_sam
         for f in frames:
             w.write(dataclasses.replace(f, timestamp=frames[0].timestamp + (f.timestamp - frames[0].timestamp) * SCALE))
     offline = tmp_path / "replay.json"
-    proc = subprocess.run([sys.executable, "-m", "ecu_fdi.cli", "replay", str(log), "--report", str(offline), "-q"],
+    proc = subprocess.run([sys.executable, "-m", "ecu_fdi.shell.cli", "replay", str(log), "--report", str(offline), "-q"],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
 

@@ -13,9 +13,9 @@ import pytest
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-from ecu_fdi.calibration import KalmanConfig
-from ecu_fdi.errors import ConfigError
-from ecu_fdi.kalman import KalmanBank, design, predict, q_over_r_for_bandwidth, steady_state, update
+from ecu_fdi.core.calibration import KalmanConfig
+from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.core.kalman import KalmanBank, design, predict, q_over_r_for_bandwidth, steady_state, update
 
 DT = 0.005  # the core's default step (200 Hz)
 

@@ -1,4 +1,4 @@
-"""The live ECU shell (``ecu_fdi.live.LiveEcu``) on python-can virtual buses, on a fake clock.
+"""The live ECU shell (``ecu_fdi.shell.live.LiveEcu``) on python-can virtual buses, on a fake clock.
 
 The shell's clock and sleep are injected: :class:`FakeClock` is a monotonic clock that
 only moves when the shell sleeps or when a test says a tick took time, so every
@@ -28,13 +28,13 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 
 import bus_faults as bf
-from ecu_fdi.calibration import load_calibration
-from ecu_fdi.dbc import ECU_NODE, default_database
-from ecu_fdi.dtc import OVERRUN
-from ecu_fdi.ecu import Ecu
-from ecu_fdi.frame import Frame, from_message, to_message
-from ecu_fdi.live import LiveEcu
-from ecu_fdi.verdict import DtcMonitor
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.contract.dbc import ECU_NODE, default_database
+from ecu_fdi.core.dtc import OVERRUN
+from ecu_fdi.core.ecu import Ecu
+from ecu_fdi.contract.frame import Frame, from_message, to_message
+from ecu_fdi.shell.live import LiveEcu
+from ecu_fdi.shell.verdict import DtcMonitor
 
 BIN = Path(sys.executable).parent
 ECU_FDI = BIN / "ecu-fdi"
@@ -164,7 +164,7 @@ def test_ticks_run_at_the_fixed_rate_on_absolute_deadlines(time_scale):
     assert len(clock.sleeps) == n
     for k, (_, slept) in enumerate(clock.sleeps[1:], start=1):
         assert slept == pytest.approx(period - 1.1e-3 * (k % 3) * time_scale, abs=1e-9)
-    assert bus.shutdown_calls == 1
+    assert bus.shutdown_calls == 0  # the caller's bus, left open
 
 
 def test_a_stalled_tick_counts_one_overrun_reported_on_the_bus():
@@ -274,7 +274,7 @@ def test_stop_from_on_tick_ends_the_loop_after_that_tick():
 
     live.run(on_tick=on_tick)  # no duration: only stop() ends it
     assert live.ticks == 10
-    assert bus.shutdown_calls == 1
+    assert bus.shutdown_calls == 0  # the caller's bus, left open
 
 
 def test_stop_from_another_thread_ends_an_endless_run():
@@ -297,15 +297,15 @@ def test_stop_from_another_thread_ends_an_endless_run():
     assert live.ticks >= 50
 
 
-def test_notifier_is_stopped_before_the_bus_is_shut_down_and_no_thread_is_left():
+def test_the_notifier_stops_with_the_loop_and_the_callers_bus_stays_open():
     before = set(threading.enumerate())
     live, bus, clock = make_live(channel())
     live.run(duration_s=0.1)
-    assert bus.shutdown_calls == 1
-    assert bus.notifier_threads_at_shutdown == []  # the Notifier thread had ended before shutdown()
+    assert bus.shutdown_calls == 0  # the bus is the caller's: LiveEcu leaves it open
     assert can.Notifier.find_instances(bus) == ()
-    with pytest.raises(can.CanOperationError):
-        bus.send(can.Message(arbitration_id=0x123, data=b"", is_extended_id=False))  # the bus is closed
+    bus.send(can.Message(arbitration_id=0x123, data=b"", is_extended_id=False))  # still usable
+    bus.shutdown()
+    assert bus.notifier_threads_at_shutdown == []  # the Notifier thread had ended before the owner's shutdown()
     assert set(threading.enumerate()) == before
 
 
@@ -319,7 +319,7 @@ def test_an_exception_in_the_loop_still_stops_the_notifier_then_the_bus():
 
     with pytest.raises(RuntimeError, match="boom"):
         live.run(on_tick=on_tick)
-    assert bus.shutdown_calls == 1 and bus.notifier_threads_at_shutdown == []
+    assert bus.shutdown_calls == 0 and can.Notifier.find_instances(bus) == ()  # the caller's bus, left open
     assert set(threading.enumerate()) == before
 
 
@@ -375,7 +375,7 @@ def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_b
     output is still the replay's."""
     import random
 
-    from ecu_fdi.replay import replay
+    from ecu_fdi.shell.replay import replay
 
     ch = channel()
     scale = 2.5

@@ -6,11 +6,11 @@ import sys
 import can
 import pytest
 
-from ecu_fdi.dbc import DEFAULT_DBC, default_database
-from ecu_fdi.e2e import Protector
-from ecu_fdi.errors import TraceError
-from ecu_fdi.frame import Frame
-from ecu_fdi.logio import BadLine, CandumpWriter, parse_candump_line, read_candump, read_trace
+from ecu_fdi.contract.dbc import DEFAULT_DBC, default_database
+from ecu_fdi.contract.e2e import Protector
+from ecu_fdi.contract.errors import TraceError
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.logio import BadLine, CandumpWriter, parse_candump_line, read_candump, read_trace
 
 
 def sample_frames():

@@ -20,9 +20,9 @@ import can
 import numpy as np
 import pytest
 
-from ecu_fdi.dbc import DEFAULT_DBC, cycle_time_s, default_database
-from ecu_fdi.e2e import Protector
-from ecu_fdi.tick import SENSOR_NODES
+from ecu_fdi.contract.dbc import DEFAULT_DBC, cycle_time_s, default_database
+from ecu_fdi.contract.e2e import Protector
+from ecu_fdi.contract.names import SENSOR_NODES
 from plant_sim.cli import main
 from plant_sim.truth import load_truth
 
@@ -180,7 +180,7 @@ def test_errors_exit_2_with_a_message_and_no_traceback(tmp_path, capsys, args, n
 def test_debug_shows_the_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(SHORT.format(duration=1.0, start=0.2, end=0.6).replace('"Bs1"', '"Bs9"'))
-    from ecu_fdi.errors import ConfigError
+    from ecu_fdi.contract.errors import ConfigError
 
     with pytest.raises(ConfigError):
         main(["run", str(bad), "--debug"])

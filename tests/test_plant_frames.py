@@ -2,7 +2,7 @@
 the DBC cycle time in simulated time, and the sensor model does what it says.
 
 Independent expectations: cantools decodes with the DBC (not our encoder), E2E is checked
-with ``ecu_fdi.e2e.check``, the cycle times come from the DBC attribute, the quantisation
+with ``ecu_fdi.contract.e2e.check``, the cycle times come from the DBC attribute, the quantisation
 bound is half the DBC scale, and the noise statistics are those of N(bias, sigma^2) plus
 uniform quantisation error (variance scale^2 / 12). Seeds are fixed; a failing case is
 reproduced by rerunning the same test.
@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ecu_fdi.dbc import cycle_time_s, default_database
-from ecu_fdi.e2e import E2EStatus, Protector, check, counter_of, e2e_spec
-from ecu_fdi.frame import Frame
-from ecu_fdi.tick import SENSOR_NODES
+from ecu_fdi.contract.dbc import cycle_time_s, default_database
+from ecu_fdi.contract.e2e import E2EStatus, Protector, check, counter_of, e2e_spec
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.names import SENSOR_NODES
 from plant_sim.runner import PlantSession
 from plant_sim.scenario import DEFAULT_SIGMA, scenario_from_table
 from plant_sim.truth import load_truth

@@ -2,7 +2,7 @@
 
 The trace is a real plant log of a short fault scenario (``tests/files/rb_fault.toml``:
 Ks1 -5 % during 2.0-3.5 s of 5.5 s, default noise, fixed seed), written by ``plant-sim run
---no-realtime --log``. ``ecu-fdi replay`` runs once in-process (``ecu_fdi.cli.main``) and
+--no-realtime --log``. ``ecu-fdi replay`` runs once in-process (``ecu_fdi.shell.cli.main``) and
 once as the installed console script in a subprocess (the user's entry point, and a
 second process: determinism must not depend on interpreter state).
 
@@ -11,7 +11,7 @@ the DBC; the report keys from issue 3 section 7; the DTC of Ks1 from the DTC tab
 detection window from the injected fault and the acceptance limits of issue 3 section 8
 (confirmed within 1.0 s of onset, testFailed cleared within 1.5 s after the window,
 estimate within 3 points, default noise); the reference detections from the in-process
-HIL run (``plant_sim.hil.run_virtual``), which must agree within one ECU step.
+HIL run (``plant_sim.bench.hil.run_virtual``), which must agree within one ECU step.
 """
 
 from __future__ import annotations
@@ -25,12 +25,12 @@ import can
 import pytest
 
 import bus_faults as bf
-from ecu_fdi.calibration import load_calibration
-from ecu_fdi.cli import main as ecu_main
-from ecu_fdi.dbc import ECU_NODE, default_database
-from ecu_fdi.dtc import component_dtc
-from ecu_fdi.e2e import E2EStatus, check, counter_of, e2e_spec
-from ecu_fdi.logio import read_candump
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.shell.cli import main as ecu_main
+from ecu_fdi.contract.dbc import ECU_NODE, default_database
+from ecu_fdi.core.dtc import component_dtc
+from ecu_fdi.contract.e2e import E2EStatus, check, counter_of, e2e_spec
+from ecu_fdi.contract.logio import read_candump
 from plant_sim.cli import main as plant_main
 from plant_sim.scenario import load_scenario
 
@@ -165,7 +165,7 @@ def test_report_has_the_keys_of_the_issue_and_the_fault(replayed, plant_log):
 
 # ------------------------------------------------------------------------------ same as the HIL run
 def test_replay_of_the_plant_log_matches_the_in_process_hil_run(replayed):
-    from plant_sim.hil import run_virtual
+    from plant_sim.bench.hil import run_virtual
 
     hil = run_virtual(SCENARIO, channel="rb-replay-hil")
     ref = hil.dtcs.detections()

@@ -6,7 +6,7 @@ arbitrary warp K(t) [1, -1, -1, 1] (invisible to the body); each strut then obey
 F_i = Fs_i + Bs_i v_i with dFs_i/dt = Ks_i v_i, a stable first-order ODE for Fs_i solved
 to 1e-12; the wheel speed is mu_i = v_i + Z_i. The true Ks, Bs may differ from the
 nominal ones (faults). Derivatives are analytic or the ODE's right-hand side. The physics
-of the body equations is written out here independently of ecu_fdi.residuals.
+of the body equations is written out here independently of ecu_fdi.core.residuals.
 """
 
 from __future__ import annotations
@@ -15,18 +15,11 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from ecu_fdi.calibration import load_calibration
-from ecu_fdi.errors import ConfigError
-from ecu_fdi.residuals import (
-    DERIVATIVE_KEYS,
-    ResidualGenerator,
-    corner_force_map,
-    corner_force_residuals,
-    residuals_exact,
-    sensitivities_exact,
-)
-from ecu_fdi.signature import FSM
-from ecu_fdi.tick import CHANNELS, COMPONENTS, CORNERS
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.core.residuals import DERIVATIVE_KEYS, ResidualGenerator, corner_force_map, corner_force_residuals, residuals_exact, sensitivities_exact
+from ecu_fdi.core.signature import FSM
+from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS
 
 DT = 0.005
 T_END = 3.0

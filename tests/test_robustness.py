@@ -34,11 +34,11 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import bus_faults as bf
-from ecu_fdi.calibration import load_calibration
-from ecu_fdi.dbc import ECU_NODE, default_database
-from ecu_fdi.dtc import OVERRUN, dtc_to_str, node_dtc
-from ecu_fdi.frame import Frame
-from ecu_fdi.tick import CHANNEL_INDEX, SENSOR_NODES
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.contract.dbc import ECU_NODE, default_database
+from ecu_fdi.core.dtc import OVERRUN, dtc_to_str, node_dtc
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.names import CHANNEL_INDEX, SENSOR_NODES
 
 DB = default_database()
 CAL = load_calibration()
@@ -381,8 +381,8 @@ def test_foreign_frames_are_counted_and_ignored(stream):
 def run_with_stall(frames: list[Frame], stall_at: float, stall_s: float) -> Outcome:
     """Replay where the ECU misses every tick in [stall_at, stall_at + stall_s), as a live
     ECU does when its process stalls (tools/GC pauses, a loaded host): the frames of the gap
-    are all delivered before the next tick, which is flagged as an overrun (ecu_fdi.live)."""
-    from ecu_fdi.ecu import Ecu, FrameClock
+    are all delivered before the next tick, which is flagged as an overrun (ecu_fdi.shell.live)."""
+    from ecu_fdi.core.ecu import Ecu, FrameClock
 
     ecu = Ecu()
     clock = FrameClock(ecu.dt)
@@ -395,7 +395,7 @@ def run_with_stall(frames: list[Frame], stall_at: float, stall_s: float) -> Outc
             out_frames.extend(ecu.tick(t, overrun=pending_overrun).frames)
             pending_overrun = False
         ecu.on_frame(f)
-    from ecu_fdi.verdict import DtcMonitor
+    from ecu_fdi.shell.verdict import DtcMonitor
 
     mon = DtcMonitor(DB)
     for f in out_frames:

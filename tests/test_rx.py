@@ -1,6 +1,6 @@
 """Receive path: DBC-driven checks, the AUTOSAR E2E state machine, timeouts and what a tick sees.
 
-Frames are built with the sender side (``ecu_fdi.e2e.Protector``) from the shipped DBC. Expected
+Frames are built with the sender side (``ecu_fdi.contract.e2e.Protector``) from the shipped DBC. Expected
 values are the physical values that were encoded (chosen on the DBC grid), expected counts
 come from the AUTOSAR rules applied by hand to the calibration, and the DBC facts used
 (5 ms and 10 ms cycles, ranges) are the ones written in ``dbc/fdi_vehicle.dbc``.
@@ -20,14 +20,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ecu_fdi.calibration import DEFAULT_CALIBRATION, RxConfig
-from ecu_fdi.config import from_table, read_toml
-from ecu_fdi.dbc import DEFAULT_DBC, default_database, load_database
-from ecu_fdi.e2e import COUNTER_SIGNAL, CRC_SIGNAL, Protector
-from ecu_fdi.errors import ConfigError, ContractError
-from ecu_fdi.frame import Frame
-from ecu_fdi.rx import REASONS, Receiver
-from ecu_fdi.tick import CHANNEL_INDEX, CHANNELS, SENSOR_NODES, NodeStatus
+from ecu_fdi.core.calibration import DEFAULT_CALIBRATION, RxConfig
+from ecu_fdi.contract.config import from_table, read_toml
+from ecu_fdi.contract.dbc import DEFAULT_DBC, default_database, load_database
+from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, Protector
+from ecu_fdi.contract.errors import ConfigError, ContractError
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.core.rx import REASONS, Receiver
+from ecu_fdi.contract.names import CHANNEL_INDEX, CHANNELS, SENSOR_NODES
+from ecu_fdi.core.tick import NodeStatus
 
 DB = default_database()
 NODE = {name: i for i, name in enumerate(SENSOR_NODES)}

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ecu_fdi.errors import ConfigError
-from ecu_fdi.tick import COMPONENTS
+from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.contract.names import COMPONENTS
 from plant_sim.inputs import InputSchedule, half_step_times
 from plant_sim.model import INPUT_NAMES
 from plant_sim.scenario import DEFAULT_SIGMA, ISO8608_GD0, ISO8608_BAND, ISO8608_N0, load_scenario

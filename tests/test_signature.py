@@ -5,21 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ecu_fdi.calibration import load_calibration
-from ecu_fdi.signature import (
-    DETECTABLE,
-    FSM,
-    ISOLABLE,
-    RESIDUAL_DEFS,
-    WARP,
-    WARP_COMBINATIONS,
-    candidate_sets,
-    columns_matching,
-    fault_signature_matrix,
-    inputs_of,
-    signature_of,
-)
-from ecu_fdi.tick import CHANNELS, COMPONENTS, RESIDUALS
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.core.signature import DETECTABLE, FSM, ISOLABLE, RESIDUAL_DEFS, WARP, WARP_COMBINATIONS, candidate_sets, columns_matching, fault_signature_matrix, inputs_of, signature_of
+from ecu_fdi.contract.names import CHANNELS, COMPONENTS, RESIDUALS
 
 # READING section 5 (Table 2, corrected): fault -> Res1..Res7, Mb, Ib. Typed in from the page.
 READING_TABLE = {

@@ -31,10 +31,10 @@ import can
 import numpy as np
 import pytest
 
-from ecu_fdi.dbc import cycle_time_s, default_database
-from ecu_fdi.e2e import E2EStatus, Protector, check, counter_of, e2e_spec
-from ecu_fdi.logio import read_candump
-from ecu_fdi.tick import SENSOR_NODES
+from ecu_fdi.contract.dbc import cycle_time_s, default_database
+from ecu_fdi.contract.e2e import E2EStatus, Protector, check, counter_of, e2e_spec
+from ecu_fdi.contract.logio import read_candump
+from ecu_fdi.contract.names import SENSOR_NODES
 
 import vcan_gate
 

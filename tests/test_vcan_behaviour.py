@@ -33,11 +33,11 @@ import can
 import pytest
 
 import vcan_gate
-from ecu_fdi.calibration import load_calibration
-from ecu_fdi.dbc import default_database
-from ecu_fdi.dtc import OVERRUN, node_dtc
-from ecu_fdi.tick import SENSOR_NODES
-from plant_sim import hil
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.core.dtc import OVERRUN, node_dtc
+from ecu_fdi.contract.names import SENSOR_NODES
+from plant_sim.bench import hil
 
 FILES = Path(__file__).resolve().parent / "files"
 SCENARIO = FILES / "vcan_faults.toml"

@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from ecu_fdi.errors import ConfigError
+from ecu_fdi.contract.errors import ConfigError
 from plant_sim.params import N_PARAMS, P_M, P_SFREE, P_XC, P_YC, VEHICLES_DIR, load_vehicle, v_reg_min
 
 

@@ -2,7 +2,7 @@
 """Benchmark: campaign throughput in runs per minute, with 1 and 2 workers.
 
 Runs the same runs of a campaign spec (default ``campaigns/smoke.toml``; ``--runs N``: its
-first N indices) twice through :func:`plant_sim.campaign.execute.run_campaign`: with
+first N indices) twice through :func:`plant_sim.bench.campaign.execute.run_campaign`: with
 ``workers=1`` (in this process, one run after the other) and ``workers=2`` (a local
 process pool). Each figure is the wall time of the whole ``run_campaign`` call:
 
@@ -64,7 +64,7 @@ def parallel_ceiling() -> float:
 
 
 def timed_campaign(spec, indices: list[int], workers: int) -> tuple[float, list[dict]]:
-    from plant_sim.campaign.execute import run_campaign
+    from plant_sim.bench.campaign.execute import run_campaign
 
     t0 = time.perf_counter()
     records = run_campaign(spec, indices, workers=workers)
@@ -72,9 +72,9 @@ def timed_campaign(spec, indices: list[int], workers: int) -> tuple[float, list[
 
 
 def bench(spec_path: Path, runs: int | None) -> dict:
-    from plant_sim.campaign.execute import default_workers
-    from plant_sim.campaign.run import execute
-    from plant_sim.campaign.spec import load_spec
+    from plant_sim.bench.campaign.execute import default_workers
+    from plant_sim.bench.campaign.run import execute
+    from plant_sim.bench.campaign.spec import load_spec
 
     spec = load_spec(spec_path)
     n = spec.n_runs if runs is None else runs
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON to PATH")
     args = ap.parse_args(argv)
 
-    from ecu_fdi.errors import FdiError
+    from ecu_fdi.contract.errors import FdiError
 
     try:
         r = bench(args.spec, args.runs)

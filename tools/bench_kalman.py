@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmark: the ECU's vectorised Kalman bank against filterpy's KalmanFilter, same channels.
 
-Ours: :class:`ecu_fdi.kalman.KalmanBank` with the design and channel count of the ECU's
+Ours: :class:`ecu_fdi.core.kalman.KalmanBank` with the design and channel count of the ECU's
 residual generator under the shipped calibration (20 channels, 200 Hz, 8 Hz rate
 bandwidth), driven by the call path of ``ResidualGenerator.step`` on a tick with every
 input fresh and valid: ``bank.predict(u)`` then ``bank.update(z)``.
@@ -65,8 +65,8 @@ def make_signals(n_ch: int, n_steps: int, dt: float, seed: int = SEED) -> tuple[
 
 def ecu_design():
     """The steady-state design and channel count the ECU's residual generator uses."""
-    from ecu_fdi.calibration import load_calibration
-    from ecu_fdi.residuals import ResidualGenerator
+    from ecu_fdi.core.calibration import load_calibration
+    from ecu_fdi.core.residuals import ResidualGenerator
 
     gen = ResidualGenerator(load_calibration())
     return gen.design, gen.n_channels
@@ -88,7 +88,7 @@ def filterpy_bank(des, z0: np.ndarray, init: str) -> list:
 
 
 def run_ours(des, n_ch: int, z: np.ndarray, u: np.ndarray, record: bool = False):
-    from ecu_fdi.kalman import KalmanBank
+    from ecu_fdi.core.kalman import KalmanBank
 
     bank = KalmanBank(des, n_ch)
     bank.reset(z[0])

@@ -51,7 +51,7 @@ def bench_ours(scenario_path: Path, bus_name: str | None, repeat: int) -> dict:
     if bus_name:
         import can
 
-        from ecu_fdi.frame import to_message
+        from ecu_fdi.contract.frame import to_message
 
         bus = can.Bus(interface=bus_name, channel="bench_plant", ignore_config=True)
         send = bus.send

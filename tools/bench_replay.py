@@ -31,7 +31,7 @@ def make_trace(scenario_path: Path, out: Path) -> int:
     from plant_sim.runner import PlantSession
     from plant_sim.scenario import load_scenario
 
-    from ecu_fdi.logio import CandumpWriter
+    from ecu_fdi.contract.logio import CandumpWriter
 
     session = PlantSession(load_scenario(scenario_path))
     n = 0
@@ -75,9 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON to PATH")
     args = ap.parse_args(argv)
 
-    from ecu_fdi.ecu import Ecu
-    from ecu_fdi.logio import read_trace
-    from ecu_fdi.replay import replay
+    from ecu_fdi.core.ecu import Ecu
+    from ecu_fdi.contract.logio import read_trace
+    from ecu_fdi.shell.replay import replay
 
     tmp = None
     trace = args.trace
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     # Per-step costs: time the core alone on recorded tick inputs, and the filter alone.
     ecu = Ecu()
     inputs = []
-    from ecu_fdi.ecu import FrameClock
+    from ecu_fdi.core.ecu import FrameClock
 
     clock = FrameClock(ecu.dt)
     for f in read_trace(trace):

@@ -41,7 +41,7 @@ ECU_REFS = {
 
 
 def _candump(frames: Iterable) -> str:
-    from ecu_fdi.logio import format_candump
+    from ecu_fdi.contract.logio import format_candump
 
     return "".join(format_candump(f) for f in frames)
 
@@ -59,9 +59,9 @@ def plant_log(scenario: Path) -> str:
 
 def ecu_log(trace: Path) -> str:
     """The ECU's frames replaying the gzipped log ``trace`` (``ecu-fdi replay TRACE --out``)."""
-    from ecu_fdi.ecu import Ecu
-    from ecu_fdi.logio import read_trace
-    from ecu_fdi.replay import replay
+    from ecu_fdi.core.ecu import Ecu
+    from ecu_fdi.contract.logio import read_trace
+    from ecu_fdi.shell.replay import replay
 
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / trace.name.removesuffix(".gz")

@@ -1,0 +1,293 @@
+"""The diagnoser's calibration: its own data, separate from the plant's truth.
+
+A calibration is a TOML file validated on load (``ecu_fdi/core/calibrations/default.toml``
+describes the default vehicle, READING set A). Each table maps to one frozen dataclass
+below; the module that uses a table owns its dataclass's fields and their meaning:
+
+===============  ======================  ==========================================
+table            dataclass               used by
+===============  ======================  ==========================================
+``[ecu]``        :class:`EcuConfig`      core (rate), shell
+``[vehicle]``    :class:`VehicleNominal` residuals (nominal body and suspension)
+``[sensors]``    :class:`SensorConfig`   residuals/evaluation (noise for thresholds)
+``[kalman]``     :class:`KalmanConfig`   kalman (derivative filter design)
+``[rx]``         :class:`RxConfig`       rx (timeouts, E2E state machine)
+``[evaluation]`` :class:`EvalConfig`     evaluation (tests, thresholds, identification)
+``[dem]``        :class:`DemConfig`      dem (debouncing, DTC status handling)
+===============  ======================  ==========================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
+
+from ecu_fdi.contract.config import load_file, require
+
+#: The shipped calibration of the default vehicle (package data: a wheel carries it).
+DEFAULT_CALIBRATION = Path(str(files("ecu_fdi.core").joinpath("calibrations", "default.toml")))
+
+
+@dataclass(frozen=True, slots=True)
+class EcuConfig:
+    rate_hz: float = 200.0  # fixed step of the core
+
+    def validate(self, where: str) -> None:
+        require(10.0 <= self.rate_hz <= 10_000.0, f"{where}.rate_hz", f"expected 10..10000 Hz, got {self.rate_hz}")
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleNominal:
+    """Nominal body and suspension parameters (ISO 8855 body frame, corners FL FR RL RR)."""
+
+    m: float  # sprung (body) mass, kg
+    Ixx: float  # roll inertia, kg m^2
+    Iyy: float  # pitch inertia, kg m^2
+    Izz: float  # yaw inertia, kg m^2
+    a: float  # CoM to front axle, m
+    b: float  # CoM to rear axle, m
+    c: float  # CoM to the left side (corners FL, RL), m
+    d: float  # CoM to the right side (corners FR, RR), m
+    h: float  # CoM height above ground, m
+    R: float  # wheel radius, m
+    Ks: tuple[float, float, float, float]  # spring stiffness per corner, N/m
+    Bs: tuple[float, float, float, float]  # damper rate per corner, N s/m
+    Cx: float = 0.3  # drag coefficient
+    rho: float = 1.2  # air density, kg/m^3
+    A: float = 2.2  # frontal area, m^2
+    g: float = 9.81  # gravity, m/s^2
+
+    def validate(self, where: str) -> None:
+        for name in ("m", "Ixx", "Iyy", "Izz", "a", "b", "c", "d", "h", "R", "g"):
+            require(getattr(self, name) > 0.0, f"{where}.{name}", f"expected > 0, got {getattr(self, name)}")
+        require(all(k > 0 for k in self.Ks), f"{where}.Ks", f"expected 4 values > 0, got {self.Ks}")
+        require(all(k > 0 for k in self.Bs), f"{where}.Bs", f"expected 4 values > 0, got {self.Bs}")
+        require(self.h > self.R, f"{where}.h", f"expected CoM height above the wheel radius {self.R}, got {self.h}")
+
+    @property
+    def corner_xy(self) -> tuple[tuple[float, float], ...]:
+        """Corner positions (x_i, y_i) in the body frame, FL FR RL RR."""
+        return ((self.a, self.c), (self.a, -self.d), (-self.b, self.c), (-self.b, -self.d))
+
+
+@dataclass(frozen=True, slots=True)
+class SensorConfig:
+    """1-sigma noise of each consumed channel (DBC signal name -> sigma in SI units)."""
+
+    sigma: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class KalmanConfig:
+    """Design of the constant-acceleration derivative filter (owned by ecu_fdi.core.kalman).
+
+    One steady-state gain serves every channel (it depends on q/r only), so every
+    residual term passes through the same LTI filter (matched delays, READING 9).
+    """
+
+    # rate-estimate bandwidth: |D[y]| / |dy/dt| = 1/sqrt(2) here (the design finds q/r for it);
+    # the steady-state CA filter peaks at ~1.6 near bandwidth/2 (damping ~0.5), equally on all terms
+    bandwidth_hz: float = 8.0
+    # after a (re)initialisation a residual stays unusable this long; must cover the
+    # filter's settling time (slowest mode decayed to 1e-3: 0.46 s at 8 Hz, 200 Hz)
+    settle_s: float = 0.5
+
+    def validate(self, where: str) -> None:
+        require(0.1 <= self.bandwidth_hz <= 100.0, f"{where}.bandwidth_hz", f"expected 0.1..100 Hz, got {self.bandwidth_hz}")
+        require(0.0 < self.settle_s <= 30.0, f"{where}.settle_s", f"expected 0 < settle_s <= 30 s, got {self.settle_s}")
+
+
+@dataclass(frozen=True, slots=True)
+class RxConfig:
+    """Receive path: timeouts and the AUTOSAR E2E state machine (owned by ecu_fdi.core.rx).
+
+    The state machine fields are AUTOSAR's E2E_SMConfigType (classic, one window):
+    WindowSize, MinOkStateInit, MaxErrorStateInit, MinOkStateValid, MaxErrorStateValid,
+    MinOkStateInvalid, MaxErrorStateInvalid. Counts are per message over its last
+    ``window_size`` frame statuses; see ``ecu_fdi/rx.py`` for the semantics.
+    """
+
+    timeout_cycles: float = 4.0  # timeout after this many DBC cycle times without a valid frame
+    first_timeout_s: float = 0.5  # never seen this long after the first tick: timeout (ComFirstTimeout); 0 = off
+    window_size: int = 8  # WindowSize: frame statuses the OK/ERROR counts look back over
+    min_ok_state_init: int = 3  # MinOkStateInit: OKs in the window for INIT -> VALID
+    max_error_state_init: int = 1  # MaxErrorStateInit: more ERRORs than this: INIT -> INVALID
+    min_ok_state_valid: int = 1  # MinOkStateValid: fewer OKs than this: VALID -> INVALID
+    max_error_state_valid: int = 2  # MaxErrorStateValid: more ERRORs than this: VALID -> INVALID
+    min_ok_state_invalid: int = 5  # MinOkStateInvalid: OKs needed for INVALID -> VALID
+    max_error_state_invalid: int = 0  # MaxErrorStateInvalid: at most this many ERRORs for INVALID -> VALID
+
+    def validate(self, where: str) -> None:
+        require(self.timeout_cycles > 1.0, f"{where}.timeout_cycles",
+                f"expected > 1 (a shorter timeout fires between two on-time frames), got {self.timeout_cycles}")
+        require(self.first_timeout_s >= 0.0, f"{where}.first_timeout_s", f"expected >= 0 s, got {self.first_timeout_s}")
+        require(1 <= self.window_size <= 64, f"{where}.window_size", f"expected 1..64, got {self.window_size}")
+        for name in ("min_ok_state_init", "max_error_state_init", "min_ok_state_valid", "max_error_state_valid",
+                     "min_ok_state_invalid", "max_error_state_invalid"):
+            require(getattr(self, name) >= 0, f"{where}.{name}", f"expected >= 0, got {getattr(self, name)}")
+        # AUTOSAR E2E_SMConfigType constraints: leaving VALID is the hardest, re-entering it the hardest to earn.
+        require(self.min_ok_state_valid >= 1, f"{where}.min_ok_state_valid",
+                f"expected >= 1, got {self.min_ok_state_valid}")
+        require(self.min_ok_state_valid <= self.min_ok_state_init <= self.min_ok_state_invalid,
+                f"{where}.min_ok_state_init",
+                "expected min_ok_state_valid <= min_ok_state_init <= min_ok_state_invalid, got "
+                f"{self.min_ok_state_valid}, {self.min_ok_state_init}, {self.min_ok_state_invalid}")
+        require(self.max_error_state_valid >= self.max_error_state_init >= self.max_error_state_invalid,
+                f"{where}.max_error_state_init",
+                "expected max_error_state_valid >= max_error_state_init >= max_error_state_invalid, got "
+                f"{self.max_error_state_valid}, {self.max_error_state_init}, {self.max_error_state_invalid}")
+        for state in ("init", "valid", "invalid"):
+            ok, err = getattr(self, f"min_ok_state_{state}"), getattr(self, f"max_error_state_{state}")
+            require(ok + err <= self.window_size, f"{where}.min_ok_state_{state}",
+                    f"expected min_ok_state_{state} + max_error_state_{state} <= window_size {self.window_size}, "
+                    f"got {ok} + {err}")
+
+
+@dataclass(frozen=True, slots=True)
+class EvalConfig:
+    """Residual evaluation, isolation and identification (owned by ecu_fdi.core.evaluation).
+
+    Residual order Res1..Res7 (Res1..4 in m/s, Res5..7 in N); component order Ks1..Ks4,
+    Bs1..Bs4. ``sigma`` and ``corr_ticks`` describe the healthy residual noise; fit them
+    from nominal runs with ``ecu_fdi.core.evaluation.fit_noise`` (see its docstring).
+    """
+
+    # sliding windows of the residual tests (multi-window GLR: short = fast when the noise
+    # is low, long = sensitive when it is high); a row alarms when any window's test fails
+    windows_s: tuple[float, ...] = (0.2, 0.5, 1.0)
+    # the tests use every tick's sample; their verdicts are refreshed every decision_s (block processing,
+    # windows are rounded to whole blocks): 50 ms costs a fifth of per-tick decisions and ~0.03 s of latency
+    decision_s: float = 0.05
+    # false-alarm probability per tick and residual, split over the windows (Bonferroni)
+    alpha: float = 1e-5
+    # minimum relevant relative change per component (covers the nominal parameter tolerance)
+    theta_min: tuple[float, float, float, float, float, float, float, float] = (0.02,) * 8
+    # scales both limits of an alarm, the GLR critical value (T / crit > factor) and the relevance
+    # (|theta_hat| / theta_min > factor): 1 is the design; campaigns sweep it for ROC curves
+    threshold_factor: float = 1.0
+    # an alarm is held while the statistic and the estimate stay above this fraction of their limits...
+    release_ratio: float = 0.8
+    # ...unless the short window no longer fires and favours "no change" over the identified change
+    # by this log-likelihood ratio (the fault has gone; the long windows only hold old evidence)
+    release_llr: float = 4.0
+    # healthy residual noise floor (1 sigma per sample, residual units); the online estimate only raises it
+    sigma: tuple[float, float, float, float, float, float, float] = (1e-4, 1e-4, 1e-4, 1e-4, 3.0, 3.0, 3.0)
+    # noise colour: variance inflation of a regressor-weighted sum (1 = white; fit_noise measures it)
+    corr_ticks: tuple[float, float, float, float, float, float, float] = (11.0,) * 4 + (8.0,) * 3
+    # relative uncertainty of each residual's dominant nominal term (adds (k * scale)^2 to the variance)
+    model_uncertainty: tuple[float, float, float, float, float, float, float] = (0.0,) * 7
+    # a component's regressor counts in a window only if its corner's compression speed has this RMS, m/s
+    min_speed_rms: float = 0.02
+    # two regressors of a row with a squared correlation above this: the less excited one is dropped
+    max_collinearity: float = 0.95
+    # a window is complete when at least this fraction of its ticks had a usable residual
+    min_fill: float = 0.9
+    # online robust estimate of the noise level while healthy (raises sigma, never lowers it)
+    sigma_online: bool = True
+    sigma_tau_s: float = 2.0  # its memory
+    sigma_warmup_s: float = 0.5  # tests stay not completed until it has seen this much usable data
+    huber_k: float = 3.0  # squared normalised errors are clipped at huber_k^2 times the current level
+    band_z: float = 3.0  # displayed threshold: z of the noise band and of the estimate's uncertainty
+    # identification: least squares since the test started failing, growing, then capped
+    id_window_max_s: float = 2.0
+    id_min_s: float = 0.02  # isolation waits for this much identification data
+    id_settle_s: float = 0.15  # this long after the alarm, the identification restarts if the latest data disagree; 0 = never
+    id_misfit: float = 4.0  # ...or if its fit error exceeds the noise model's this many times (an onset transient)
+    id_hold_s: float = 1.0  # the estimate is kept (frozen) this long after the alarm falls, across alarm gaps
+    id_prior: float = 0.3  # prior 1-sigma of a relative change (regularises unexcited dampers)
+    id_z: float = 3.0  # a joint damper estimate is significant above id_z sigma and theta_min
+    id_consistency_alpha: float = 1e-3  # latest data inconsistent with the estimate at this level are not fed to it
+    id_stale_llr: float = 2.0  # ...nor, without a firing short window, data favouring "no change" by this log-likelihood
+    id_reanchor_s: float = 0.8  # inconsistent this long while the fault still shows: the estimate restarts
+    # isolating one damper waits while another resolvable damper has |theta| + exclude_z sigma >= theta_min
+    # (0: its estimate is not below the tolerance; -0.5: it is half a sigma beyond it; -1: a sigma beyond)
+    exclude_z: float = -0.5
+    exclude_sigma_ratio: float = 2.0  # ...and only an estimate with sigma <= this times theta_min can show it unchanged
+    # a damper counts (can block) if its identification reaches sigma <= this times theta_min within id_window_max_s
+    resolve_ratio: float = 0.75
+    isolation_timeout_s: float = 1.0  # a conflicting signature becomes "not isolable" after this long
+    # a damper may be isolated from part of its column when the joint estimate names it alone
+    isolate_partial: bool = True
+
+    def validate(self, where: str) -> None:
+        require(len(self.windows_s) >= 1 and all(0.0 < w <= 30.0 for w in self.windows_s), f"{where}.windows_s",
+                f"expected 1 or more windows of 0..30 s, got {self.windows_s}")
+        require(list(self.windows_s) == sorted(set(self.windows_s)), f"{where}.windows_s",
+                f"expected strictly increasing windows, got {self.windows_s}")
+        require(0.0 < self.decision_s <= min(self.windows_s), f"{where}.decision_s",
+                f"expected 0 < decision_s <= the shortest window {min(self.windows_s)} s, got {self.decision_s}")
+        require(0.0 < self.alpha < 0.5, f"{where}.alpha", f"expected 0 < alpha < 0.5, got {self.alpha}")
+        require(all(0.0 <= t < 1.0 for t in self.theta_min), f"{where}.theta_min", f"expected 0..1, got {self.theta_min}")
+        require(0.0 < self.release_ratio <= 1.0, f"{where}.release_ratio", f"expected 0 < r <= 1, got {self.release_ratio}")
+        require(0.1 <= self.threshold_factor <= 10.0, f"{where}.threshold_factor", f"expected 0.1..10, got {self.threshold_factor}")
+        require(all(s > 0.0 for s in self.sigma), f"{where}.sigma", f"expected 7 values > 0, got {self.sigma}")
+        require(all(g >= 1.0 for g in self.corr_ticks), f"{where}.corr_ticks", f"expected 7 values >= 1, got {self.corr_ticks}")
+        require(all(k >= 0.0 for k in self.model_uncertainty), f"{where}.model_uncertainty",
+                f"expected 7 values >= 0, got {self.model_uncertainty}")
+        require(self.min_speed_rms > 0.0, f"{where}.min_speed_rms", f"expected > 0 m/s, got {self.min_speed_rms}")
+        require(0.0 < self.max_collinearity < 1.0, f"{where}.max_collinearity", f"expected 0..1, got {self.max_collinearity}")
+        require(0.0 < self.min_fill <= 1.0, f"{where}.min_fill", f"expected 0 < f <= 1, got {self.min_fill}")
+        require(-self.id_z < self.exclude_z <= self.id_z, f"{where}.exclude_z",
+                f"expected -id_z < exclude_z <= id_z ({self.id_z}), got {self.exclude_z}")
+        require(self.resolve_ratio > 0.0, f"{where}.resolve_ratio", f"expected > 0, got {self.resolve_ratio}")
+        require(self.exclude_sigma_ratio > 0.0, f"{where}.exclude_sigma_ratio", f"expected > 0, got {self.exclude_sigma_ratio}")
+        require(0.0 < self.id_consistency_alpha < 0.5, f"{where}.id_consistency_alpha",
+                f"expected 0 < alpha < 0.5, got {self.id_consistency_alpha}")
+        for name in ("sigma_tau_s", "huber_k", "band_z", "id_window_max_s", "id_min_s", "id_prior", "id_z",
+                     "id_reanchor_s", "id_stale_llr", "release_llr", "id_misfit"):
+            require(getattr(self, name) > 0.0, f"{where}.{name}", f"expected > 0, got {getattr(self, name)}")
+        for name in ("sigma_warmup_s", "id_hold_s", "isolation_timeout_s", "id_settle_s"):
+            require(getattr(self, name) >= 0.0, f"{where}.{name}", f"expected >= 0 s, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, slots=True)
+class DemConfig:
+    """Dem-style debouncing and DTC status handling (owned by ecu_fdi.core.dem).
+
+    Debounce times are converted to tick counts once (``int(T / dt)``, at least 1): a test
+    is qualified failed after ``*_fail_s`` of consecutive failed reports and qualified
+    passed after ``*_pass_s`` of passed ones (from 0 with jump-down).
+    """
+
+    suspension_fail_s: float = 0.02  # component and not-isolable DTCs (the evaluation already decides per 50 ms block)
+    suspension_pass_s: float = 0.5  # bridges a brief gap in the alarm (the onset transient of an abrupt spring change)
+    comm_fail_s: float = 0.02  # lost communication: the receive path already waited for its timeout
+    comm_pass_s: float = 0.1
+    ecu_fail_s: float = 0.0  # overrun: a single overrun tick qualifies
+    ecu_pass_s: float = 1.0
+    jump_down: bool = True  # a passed report on a positive counter restarts it from 0 (fast healing)
+    jump_up: bool = True  # a failed report on a negative counter restarts it from 0 (fast confirmation)
+    confirm_cycles: int = 1  # operation cycles with a failure before confirmedDTC
+    aging_cycles: int = 40  # passed operation cycles before a confirmed DTC ages out
+    healing_cycles: int = 3  # passed operation cycles before the warning indicator goes off
+    comm_startup_s: float = 0.5  # comm tests start when a node was once OK or after this long (a node never heard of)
+
+    def validate(self, where: str) -> None:
+        for name in ("suspension_fail_s", "suspension_pass_s", "comm_fail_s", "comm_pass_s", "ecu_fail_s",
+                     "ecu_pass_s", "comm_startup_s"):
+            require(0.0 <= getattr(self, name) <= 600.0, f"{where}.{name}", f"expected 0..600 s, got {getattr(self, name)}")
+        for name in ("confirm_cycles", "aging_cycles", "healing_cycles"):
+            require(1 <= getattr(self, name) <= 255, f"{where}.{name}", f"expected 1..255, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, slots=True)
+class Calibration:
+    ecu: EcuConfig
+    vehicle: VehicleNominal
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    kalman: KalmanConfig = field(default_factory=KalmanConfig)
+    rx: RxConfig = field(default_factory=RxConfig)
+    evaluation: EvalConfig = field(default_factory=EvalConfig)
+    dem: DemConfig = field(default_factory=DemConfig)
+    name: str = "calibration"
+
+
+def load_calibration(path: str | Path | None = None) -> Calibration:
+    """Load and validate a calibration TOML (default: the shipped one)."""
+    path = Path(path) if path is not None else DEFAULT_CALIBRATION
+    return load_file(Calibration, path)

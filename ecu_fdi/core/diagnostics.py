@@ -1,0 +1,163 @@
+"""The monitor rules: one tick of Evaluator + Isolator + Dem, and which DTC test fails when.
+
+The evaluator (``evaluation.py``) says which residual tests fail and by how much; the
+isolator (``isolation.py``) names the component or a candidate set; this module turns
+both, the receive path's node status and the shell's overrun flag into one report per
+DTC of the table (``dtc.py``) for the Dem (``dem.py``). ``docs/method.md`` ("From
+alarms to DTCs") gives the reasons.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ecu_fdi.contract.names import COMPONENTS, SENSOR_NODES
+from ecu_fdi.contract.uds import CONFIRMED_DTC
+from ecu_fdi.core.calibration import Calibration
+from ecu_fdi.core.dem import Dem, TestResult, ticks
+from ecu_fdi.core.dtc import DTC_TABLE, NOT_ISOLABLE, OVERRUN, component_dtc, node_dtc
+from ecu_fdi.core.evaluation import N_COMP, Evaluator
+from ecu_fdi.core.isolation import Isolation, Isolator
+from ecu_fdi.core.signature import FSM
+from ecu_fdi.core.tick import DtcEvent, NodeStatus
+
+
+@dataclass(frozen=True, slots=True)
+class DiagResult:
+    """Everything the core needs from the diagnosis of one tick."""
+
+    alarms: np.ndarray  # (7,) bool
+    completed: np.ndarray  # (7,) bool
+    thresholds: np.ndarray  # (7,) residual units
+    stat: np.ndarray  # (7,) normalised test statistic (>1 significant), NaN if not completed
+    estimates: np.ndarray  # (8,) identified relative change, NaN if none
+    est_sigma: np.ndarray  # (8,)
+    isolation: Isolation
+    events: tuple[DtcEvent, ...]  # DTC status changes at this tick
+
+
+_FAILED, _PASSED, _NC = int(TestResult.FAILED), int(TestResult.PASSED), int(TestResult.NOT_COMPLETED)
+
+
+class Diagnostics:
+    """Evaluator + Isolator + Dem for one tick, with the monitor rules of each DTC.
+
+    * component DTC: fails while the isolation names the component; passes while all its
+      residual tests are completed (with it excited) and none alarms; else not completed;
+    * not-isolable DTC: fails while the isolation reports a (decided) candidate set;
+      passes while it is decided otherwise and some test completed;
+    * comm DTCs of a node: 0x87 fails while the node is MISSING, 0x81 while INVALID; both
+      pass while it is OK (an enable condition holds them not completed until the node was
+      OK once or ``comm_startup_s`` passed). A node that stops never makes a suspension DTC:
+      its residuals become unusable, so their tests are not completed;
+    * overrun DTC: fails on an overrun tick, passes otherwise.
+    """
+
+    def __init__(self, cal: Calibration, fsm: np.ndarray = FSM) -> None:
+        self.cal = cal
+        self.evaluator = Evaluator(cal, fsm)
+        self.isolator = Isolator(cal.evaluation, cal.ecu.dt, fsm)
+        self.dem = Dem(cal.dem, cal.ecu.dt, DTC_TABLE)
+        idx = self.dem.index
+        self._comp_slot = np.array([idx[component_dtc(c).dtc] for c in COMPONENTS], dtype=np.intp)
+        self._comp_single = [(c,) for c in COMPONENTS]
+        self._not_isolable = idx[NOT_ISOLABLE.dtc]
+        self._overrun = idx[OVERRUN.dtc]
+        self._missing = np.array([idx[node_dtc(n, "missing").dtc] for n in SENSOR_NODES], dtype=np.intp)
+        self._invalid = np.array([idx[node_dtc(n, "invalid").dtc] for n in SENSOR_NODES], dtype=np.intp)
+        self._comp_rows = self.evaluator.comp_rows
+        springs = [int(c) for c in self.evaluator.spring_comp]
+        # identification group of each component: one per spring, one for the four dampers
+        self._comp_group = [springs.index(k) if k in springs else self.evaluator.n_groups - 1 for k in range(len(COMPONENTS))]  # (8, 7) residuals of each component
+        self._startup = ticks(cal.dem.comm_startup_s, cal.ecu.dt) if cal.dem.comm_startup_s > 0 else 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the evaluation state; the Dem keeps its memory (use ``dem.clear()`` for that)."""
+        self.evaluator.reset()
+        self.isolator.reset()
+        self.tick = 0
+        self._seen_ok = np.zeros(len(SENSOR_NODES), dtype=bool)
+        self._results = np.zeros(self.dem.n, dtype=np.int8)
+        self._comm_key: tuple | None = None
+        self._comp_key: tuple | None = None
+        self._nis_cands: tuple[str, ...] | None = None
+        self.dem.idle = False
+
+    def step(self, r: np.ndarray, S: np.ndarray, usable: np.ndarray, scale: np.ndarray | None,
+             node_status: np.ndarray, overrun: bool = False) -> DiagResult:
+        ev = self.evaluator.step(r, S, usable, scale)
+        iso = self.isolator.step(ev.alarms, ev.completed, ev.estimates, ev.est_sigma, ev.id_ready,
+                                 ev.component_completed, ev.sigma_reach, ev.version)
+        res = self._results
+        dirty = False  # did any monitor's result change since the last tick?
+        est: dict[int, float] | None = None
+        cands: dict[int, tuple[str, ...]] | None = None
+        named = iso.component if iso.decided else None
+        # component DTCs (recomputed only when the evaluation or the isolation changed)
+        key = (ev.version, named)
+        if key != self._comp_key:
+            self._comp_key = key
+            dirty = True
+            passing = ev.component_completed & ~(self._comp_rows & ev.alarms).any(axis=1)
+            res[self._comp_slot] = np.where(passing, _PASSED, _NC)
+            if named is not None:
+                k = COMPONENTS.index(named)
+                slot = int(self._comp_slot[k])
+                res[slot] = _FAILED
+                # The estimate goes out once its identification window is past the onset
+                # transient (id_settle_s); before that the DTC carries "not available".
+                g = self._comp_group[k]
+                settled = self.evaluator.id_age[g] >= self.evaluator.id_settle
+                est, cands = {slot: iso.est_change if settled else math.nan}, {slot: self._comp_single[k]}
+        # not isolable
+        if iso.ambiguous:
+            value = _FAILED
+            if iso.candidates != self._nis_cands:
+                self._nis_cands = iso.candidates
+                cands = {**(cands or {}), self._not_isolable: iso.candidates}
+                dirty = True
+        else:
+            value = _PASSED if iso.decided and ev.completed.any() else _NC
+        if res[self._not_isolable] != value:
+            res[self._not_isolable] = value
+            dirty = True
+        # communication: 0x87 fails while MISSING, 0x81 while INVALID, both pass while OK
+        ns = np.asarray(node_status)
+        enabled = self.tick >= self._startup
+        key = (ns.tobytes(), enabled)
+        if key != self._comm_key:
+            self._comm_key = key
+            dirty = True
+            ok = ns == NodeStatus.OK
+            self._seen_ok |= ok
+            on = self._seen_ok | enabled
+            res[self._missing] = np.where(on, np.where(ns == NodeStatus.MISSING, _FAILED, _PASSED), _NC)
+            res[self._invalid] = np.where(on, np.where(ns == NodeStatus.INVALID, _FAILED, np.where(ok, _PASSED, _NC)), _NC)
+        value = _FAILED if overrun else _PASSED
+        if res[self._overrun] != value:
+            res[self._overrun] = value
+            dirty = True
+        # the Dem only runs when a result changed or its counters are still moving
+        events = self.dem.process(res, est, cands) if dirty or not self.dem.idle else ()
+        self.tick += 1
+        return DiagResult(ev.alarms, ev.completed, ev.thresholds, ev.stat, ev.estimates, ev.est_sigma, iso, events)
+
+    def active(self) -> list[tuple[int, int, float, tuple[str, ...]]]:
+        """``(dtc, status, est_change, candidates)`` of the DTCs with testFailed set."""
+        return self.dem.active()
+
+    def component_flags(self, active: list[tuple[int, int, float, tuple[str, ...]]] | None = None) -> tuple[bool, ...]:
+        """Per component: an active confirmed DTC names it or lists it as a candidate (FDI_Status).
+
+        ``active``: the list :meth:`active` returned this tick, if the caller has it already.
+        """
+        flags = [False] * N_COMP
+        for dtc, status, _est, cands in self.dem.active() if active is None else active:
+            if status & CONFIRMED_DTC:
+                for c in cands:
+                    flags[COMPONENTS.index(c)] = True
+        return tuple(flags)

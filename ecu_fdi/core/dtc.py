@@ -1,0 +1,222 @@
+"""The DTC table: every condition the diagnoser reports, as data (STYLE point 6).
+
+One row per DTC maps the condition (component, sensor node or ECU) to its 3-byte DTC,
+its severity and its text, with a comment on the cause. Everything else (the Dem, the
+glue that decides which test fails, ``ecu-fdi dtcs``) reads this table.
+
+Code layout (SAE J2012 / ISO 15031-6, as carried by UDS ReadDTCInformation): the first
+two bytes are the base code, the third the failure-type byte (FTB, J2012-DA):
+
+* bits 15-14 of the base: system letter ``P`` 00, ``C`` 01, ``B`` 10, ``U`` 11;
+* bits 13-12: first digit (0 SAE, 1 manufacturer, 2/3 SAE or manufacturer ranges);
+* bits 11-0: three hex digits. ``0x5A1092`` is ``C1A10-92``.
+
+Choices:
+
+* Suspension components get manufacturer chassis codes C1A1x (springs FL..RR) and C1A2x
+  (dampers FL..RR), FTB 0x92 "performance or incorrect operation": the part works, but
+  its parameter left its tolerance. C1A30-92 reports a suspension fault that the
+  signature cannot pin on one component (the DTC frame's candidate mask lists the set).
+* Lost communication per sensor node: the SAE name exists for the body motion unit
+  (U0125 "multi-axis acceleration sensor module": an IMU/INS); for the corner modules
+  and the powertrain/steering node there is no SAE node name, so they take the
+  manufacturer range U1A1x. FTB 0x87 "missing message" (timeout, never received) and
+  0x81 "invalid serial data received" (E2E state INVALID: bad CRC or counter).
+* ECU overrun: U3000 "control module" with FTB 0x48 "supervision software failure": it
+  is the cycle's deadline supervision (AUTOSAR WdgM deadline monitoring) that detects a
+  missed deadline; 0x47 "watchdog / safety uC failure" would claim the watchdog itself
+  failed, which it did not.
+
+Severity is the UDS DTCSeverityMask class (ISO 14229-1 D.3). A suspension fault is
+"check at next halt" (handling and braking distance degrade, the car stays drivable) and
+requests the warning indicator; loss of a sensor node only blinds the diagnosis, and an
+overrun costs one cycle's verdicts, so both are "maintenance only" without the lamp.
+"""
+
+from __future__ import annotations
+
+import enum
+import re
+from dataclasses import dataclass
+
+from ecu_fdi.contract.errors import FdiError
+from ecu_fdi.contract.names import COMPONENTS, CORNERS, SENSOR_NODES
+
+_LETTERS = "PCBU"
+
+FTB_PERFORMANCE = 0x92  # performance or incorrect operation
+FTB_MISSING_MESSAGE = 0x87  # missing message (timeout)
+FTB_INVALID_DATA = 0x81  # invalid serial data received
+FTB_SUPERVISION_SW = 0x48  # supervision software failure
+
+
+class Severity(enum.IntEnum):
+    """UDS DTCSeverityMask classes (ISO 14229-1 D.3): the value is the mask bit."""
+
+    MAINTENANCE_ONLY = 0x20
+    CHECK_AT_NEXT_HALT = 0x40
+    CHECK_IMMEDIATELY = 0x80
+
+    @property
+    def text(self) -> str:
+        return self.name.lower().replace("_", " ")
+
+
+class Kind(enum.Enum):
+    """What a DTC's test monitors; also its Dem debounce class."""
+
+    COMPONENT = "component"  # one spring or damper out of tolerance
+    NOT_ISOLABLE = "not_isolable"  # a suspension fault with a candidate set
+    COMM = "comm"  # a sensor node's messages missing or invalid
+    ECU = "ecu"  # the diagnoser's own supervision
+
+
+@dataclass(frozen=True, slots=True)
+class DtcDef:
+    """One row of the DTC table."""
+
+    dtc: int  # 24-bit DTC: 2-byte base + failure-type byte
+    kind: Kind
+    subject: str  # component (COMPONENTS), sensor node (SENSOR_NODES) or "ECU"
+    severity: Severity
+    warning_indicator: bool  # sets UDS bit 7 (warningIndicatorRequested) once confirmed
+    text: str  # what the workshop reads
+    cause: str  # why the test fails
+
+    @property
+    def code(self) -> str:
+        return dtc_to_str(self.dtc)
+
+
+class DtcError(FdiError):
+    """A DTC text or number that is malformed or not in the table."""
+
+
+def make_dtc(letter: str, digits: str, ftb: int) -> int:
+    """Compose a DTC from its J2012 parts: ``make_dtc("C", "1A10", 0x92) == 0x5A1092``."""
+    return str_to_dtc(f"{letter}{digits}-{ftb:02X}")
+
+
+def dtc_to_str(dtc: int) -> str:
+    """SAE J2012 text of a 3-byte DTC: ``0x5A1092 -> "C1A10-92"``."""
+    if not isinstance(dtc, int) or not 0 <= dtc <= 0xFFFFFF:
+        raise DtcError(f"DTC: expected an integer 0..0xFFFFFF, got {dtc!r}")
+    base = dtc >> 8
+    # letter from bits 15-14, first digit from bits 13-12, then three hex digits
+    return f"{_LETTERS[base >> 14]}{(base >> 12) & 0x3}{base & 0xFFF:03X}-{dtc & 0xFF:02X}"
+
+
+_DTC_RE = re.compile(r"^([PCBU])([0-3])([0-9A-F]{3})-([0-9A-F]{2})$")
+
+
+def str_to_dtc(text: str) -> int:
+    """Inverse of :func:`dtc_to_str`: ``"C1A10-92" -> 0x5A1092`` (case-insensitive)."""
+    m = _DTC_RE.match(text.strip().upper()) if isinstance(text, str) else None
+    if m is None:
+        raise DtcError(f"DTC text: expected a letter PCBU, a digit 0-3, three hex digits, '-' and the failure-type byte "
+                       f"(e.g. 'C1A10-92'), got {text!r}")
+    letter, first, rest, ftb = m.groups()
+    base = (_LETTERS.index(letter) << 14) | (int(first) << 12) | int(rest, 16)
+    return (base << 8) | int(ftb, 16)
+
+
+_CORNER_TEXT = {"FL": "front left", "FR": "front right", "RL": "rear left", "RR": "rear right"}
+
+
+def _table() -> tuple[DtcDef, ...]:
+    rows: list[DtcDef] = []
+    for i, corner in enumerate(CORNERS):
+        rows.append(DtcDef(
+            make_dtc("C", f"1A1{i}", FTB_PERFORMANCE), Kind.COMPONENT, f"Ks{i + 1}", Severity.CHECK_AT_NEXT_HALT, True,
+            f"Suspension spring {corner} ({_CORNER_TEXT[corner]}): stiffness out of tolerance",
+            f"Res{i + 1} (spring force rate vs compression speed) shows a stiffness change beyond the "
+            "nominal tolerance: broken coil, sagged or wrong spring"))
+    for i, corner in enumerate(CORNERS):
+        rows.append(DtcDef(
+            make_dtc("C", f"1A2{i}", FTB_PERFORMANCE), Kind.COMPONENT, f"Bs{i + 1}", Severity.CHECK_AT_NEXT_HALT, True,
+            f"Suspension damper {corner} ({_CORNER_TEXT[corner]}): damping rate out of tolerance",
+            "the damper residuals (body forces vs suspension forces) show a damping change beyond the "
+            "nominal tolerance: oil loss, worn valve, seized or wrong damper"))
+    rows.append(DtcDef(
+        make_dtc("C", "1A30", FTB_PERFORMANCE), Kind.NOT_ISOLABLE, "SUSPENSION", Severity.CHECK_AT_NEXT_HALT, True,
+        "Suspension fault not isolable (see candidates)",
+        "residuals fire in a pattern no single component explains (several faults, e.g. two dampers "
+        "with the signature of one, or a partial signature); the candidate mask lists the suspects"))
+    comm_base = {"CORNER_FL": "1A10", "CORNER_FR": "1A11", "CORNER_RL": "1A12", "CORNER_RR": "1A13", "BMU": "0125",
+                 "PTS": "1A14"}
+    comm_name = {"CORNER_FL": "corner sensor module FL", "CORNER_FR": "corner sensor module FR",
+                 "CORNER_RL": "corner sensor module RL", "CORNER_RR": "corner sensor module RR",
+                 "BMU": "body motion unit (multi-axis acceleration sensor module)",
+                 "PTS": "powertrain and steering node"}
+    for node in SENSOR_NODES:
+        rows.append(DtcDef(
+            make_dtc("U", comm_base[node], FTB_MISSING_MESSAGE), Kind.COMM, node, Severity.MAINTENANCE_ONLY, False,
+            f"Lost communication with {comm_name[node]}: missing message",
+            "a message of the node timed out or never arrived (deadline monitoring); the residuals that "
+            "use its signals are suspended"))
+        rows.append(DtcDef(
+            make_dtc("U", comm_base[node], FTB_INVALID_DATA), Kind.COMM, node, Severity.MAINTENANCE_ONLY, False,
+            f"Invalid data received from {comm_name[node]}",
+            "frames of the node arrive but fail the end-to-end checks (CRC, alive counter), so its E2E "
+            "state is INVALID; the residuals that use its signals are suspended"))
+    rows.append(DtcDef(
+        make_dtc("U", "3000", FTB_SUPERVISION_SW), Kind.ECU, "ECU", Severity.MAINTENANCE_ONLY, False,
+        "Control module: cycle deadline overrun",
+        "the live shell's deadline supervision saw a cycle finish after its deadline (CPU overload); "
+        "that cycle's verdicts may be late"))
+    return tuple(rows)
+
+
+#: The DTC table, in a fixed order (Dem slots follow it).
+DTC_TABLE: tuple[DtcDef, ...] = _table()
+
+_BY_CODE = {d.dtc: d for d in DTC_TABLE}
+_BY_COMPONENT = {d.subject: d for d in DTC_TABLE if d.kind is Kind.COMPONENT}
+_BY_NODE = {(d.subject, d.dtc & 0xFF): d for d in DTC_TABLE if d.kind is Kind.COMM}
+
+#: The not-isolable suspension DTC and the ECU overrun DTC.
+NOT_ISOLABLE: DtcDef = next(d for d in DTC_TABLE if d.kind is Kind.NOT_ISOLABLE)
+OVERRUN: DtcDef = next(d for d in DTC_TABLE if d.kind is Kind.ECU)
+
+
+def by_code(dtc: int | str) -> DtcDef:
+    """The table row of a DTC, given as its number or its text."""
+    code = str_to_dtc(dtc) if isinstance(dtc, str) else dtc
+    try:
+        return _BY_CODE[code]
+    except KeyError:
+        shown = dtc_to_str(code) if isinstance(code, int) and 0 <= code <= 0xFFFFFF else repr(code)
+        raise DtcError(f"DTC: expected one of the DTC table, got {shown}") from None
+
+
+def component_dtc(component: str) -> DtcDef:
+    """The DTC of a spring or damper (``Ks1`` .. ``Bs4``)."""
+    try:
+        return _BY_COMPONENT[component]
+    except KeyError:
+        raise DtcError(f"component: expected one of {', '.join(COMPONENTS)}, got {component!r}") from None
+
+
+def node_dtc(node: str, failure: str) -> DtcDef:
+    """The communication DTC of a sensor node; ``failure`` is ``"missing"`` (0x87) or ``"invalid"`` (0x81)."""
+    ftb = {"missing": FTB_MISSING_MESSAGE, "invalid": FTB_INVALID_DATA}.get(failure)
+    if ftb is None:
+        raise DtcError(f"failure: expected 'missing' or 'invalid', got {failure!r}")
+    try:
+        return _BY_NODE[(node, ftb)]
+    except KeyError:
+        raise DtcError(f"sensor node: expected one of {', '.join(SENSOR_NODES)}, got {node!r}") from None
+
+
+def format_table() -> str:
+    """The DTC table as text (what ``ecu-fdi dtcs`` prints)."""
+    head = ("DTC", "hex", "subject", "severity", "lamp", "text")
+    rows = [(d.code, f"0x{d.dtc:06X}", d.subject, d.severity.text, "yes" if d.warning_indicator else "no", d.text)
+            for d in DTC_TABLE]
+    widths = [max(len(r[i]) for r in (head, *rows)) for i in range(len(head) - 1)]
+    lines = []
+    for r, d in zip((head, *rows), (None, *DTC_TABLE), strict=True):
+        lines.append("  ".join(c.ljust(w) for c, w in zip(r[:-1], widths, strict=True)) + "  " + r[-1])
+        if d is not None:
+            lines.append(" " * (sum(widths) + 2 * len(widths)) + "cause: " + d.cause)
+    return "\n".join(lines)

@@ -1,0 +1,233 @@
+"""Fault isolation: from the residual alarm signature and the identification to a component.
+
+Inputs per tick (from :class:`ecu_fdi.core.evaluation.Evaluator`): the 7 alarm bits, the 7
+completed bits, and per component the identified relative change, its standard deviation
+and whether its identification has enough data. The fault signature matrix is data
+(:data:`ecu_fdi.core.signature.FSM`, derived from the residual definitions).
+
+Matching. A residual whose test is not completed is unknown, not "passed", so a column
+*matches* when it agrees with the alarm bits on every completed residual and covers every
+alarm (on a fully completed signature this is :func:`ecu_fdi.core.signature.columns_matching`);
+a column *explains part* of the signature when all its residuals are alarmed or unknown.
+
+Decision (never a guessed component):
+
+* no alarm: healthy;
+* spring alarms only: one matching column isolates that spring; otherwise (two springs)
+  the candidate set of the columns that explain part of it;
+* a damper residual alarms: the four dampers are identified JOINTLY from Res5..Res7
+  (significant = ``|theta| > theta_min`` and ``|theta| > id_z sigma``; beyond tolerance =
+  ``|theta| - id_z sigma > theta_min``):
+  - one matching column AND that damper significant AND no other damper beyond tolerance
+    AND every other damper that the identification resolves at the tolerance shown
+    unchanged (:meth:`Isolator.unresolved`): isolated;
+  - two or more dampers beyond tolerance whose columns together fire exactly the alarms
+    (a double damper fault: Bs1+Bs2 has Bs1's binary signature), or several matching
+    columns, or alarmed springs plus significant dampers that together explain every
+    alarm: a candidate set;
+  - with ``isolate_partial``: the same, when the alarms are a part of the one significant
+    damper's column (the binary tests of Bs1's three residuals cross their limits later
+    than the joint estimate that pools them; never when the alarms leave its column);
+  - an isolated damper stays isolated while it stays significant, no other damper is
+    beyond tolerance and the alarms stay within its column (the three damper tests fall at
+    slightly different ticks when the fault ends);
+  - otherwise the evidence still conflicts (residual tests do not cross their limits at
+    the same tick; a partial signature names the wrong single column for a few ticks):
+    *undecided*, which the DTC monitors treat as "not completed". Undecided for longer
+    than ``isolation_timeout_s``, it becomes a candidate set: the suspects plus every
+    component of the alarmed residuals (so never fewer than two).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ecu_fdi.core.calibration import EvalConfig
+from ecu_fdi.core.signature import FSM
+from ecu_fdi.contract.names import COMPONENTS
+
+
+@dataclass(frozen=True, slots=True)
+class Isolation:
+    """The isolation verdict of one tick."""
+
+    component: str | None  # the isolated component, or None
+    candidates: tuple[str, ...]  # (component,) when isolated; the suspects otherwise; () when healthy
+    est_change: float  # identified relative change of the isolated component, NaN otherwise
+    decided: bool = True  # False while the evidence still builds up or conflicts
+
+    @property
+    def healthy(self) -> bool:
+        return self.decided and not self.candidates
+
+    @property
+    def ambiguous(self) -> bool:
+        """A decided candidate set: the not-isolable DTC fails."""
+        return self.decided and self.component is None and bool(self.candidates)
+
+
+HEALTHY = Isolation(None, (), math.nan, True)
+
+
+def consistent_columns(alarms: np.ndarray, completed: np.ndarray, fsm: np.ndarray = FSM) -> tuple[np.ndarray, np.ndarray]:
+    """``(match, explains)`` per column (bool, one per component).
+
+    ``match[k]``: column k equals the alarms on every completed residual and covers all
+    alarms. ``explains[k]``: column k fires at least one alarm and each of its residuals
+    is alarmed or unknown (not completed).
+    """
+    a = np.asarray(alarms, dtype=bool)[:, None]
+    known = np.asarray(completed, dtype=bool)[:, None] | a  # an alarm is a completed test
+    agree = ~known | (fsm == a)
+    match = agree.all(axis=0) & (fsm | ~a).all(axis=0) & (fsm & a).any(axis=0)
+    explains = (fsm & a).any(axis=0) & (~fsm | a | ~known).all(axis=0)
+    return match, explains
+
+
+class Isolator:
+    """Per-tick isolation with the undecided timer (see the module docstring)."""
+
+    def __init__(self, cfg: EvalConfig, dt: float, fsm: np.ndarray = FSM) -> None:
+        self.fsm = np.asarray(fsm, dtype=bool)
+        n_res, n_comp = self.fsm.shape
+        self.theta_min = np.asarray(cfg.theta_min, dtype=float)
+        self.z = float(cfg.id_z)
+        self.exclude_z = float(cfg.exclude_z)
+        self.exclude_sigma = cfg.exclude_sigma_ratio * self.theta_min  # an estimate this uncertain shows nothing
+        self.resolve = cfg.resolve_ratio * self.theta_min  # the identification resolves a damper that reaches this sigma
+        self.partial = bool(cfg.isolate_partial)
+        self.timeout_ticks = int(cfg.isolation_timeout_s / dt + 1e-9)
+        # dampers: the components whose residuals hold more than one component (identified jointly)
+        shared = self.fsm[self.fsm.sum(axis=1) > 1].any(axis=0)
+        self.damper = shared
+        self.damper_rows = (self.fsm & shared).any(axis=1)
+        self.spring = ~shared
+        self.undecided_ticks = 0
+        self.held: int | None = None  # the component isolated last, while the evidence stays consistent
+        self._version: int | None = None
+        self._raw = None
+
+    def reset(self) -> None:
+        self.undecided_ticks = 0
+        self.held = None
+        self._version = None
+        self._raw = None
+
+    def significant(self, estimates: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        """Components whose identified change is beyond the tolerance and beyond id_z sigma (NaN: not)."""
+        mag = np.abs(estimates)
+        return (mag > self.theta_min) & (mag > self.z * sigma)
+
+    def beyond_tolerance(self, estimates: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        """Components changed beyond the tolerance with confidence: ``|theta| - id_z sigma > theta_min``."""
+        return np.abs(estimates) - self.z * sigma > self.theta_min
+
+    def unresolved(self, estimates: np.ndarray, sigma: np.ndarray, sig: np.ndarray, excited: np.ndarray,
+                   reach: np.ndarray) -> np.ndarray:
+        """Dampers that block isolating another one: the identification resolves them at the
+        tolerance within its window (excited, ``sigma_reach <= resolve_ratio theta_min``: a
+        change of theirs would show) and not shown unchanged: ``|theta| + exclude_z sigma < theta_min`` with
+        ``sigma <= exclude_sigma_ratio theta_min`` (an estimate more uncertain than that shows nothing).
+        A damper whose corner barely moves cannot be what the residuals show: it never blocks."""
+        mag = np.abs(estimates)
+        shown_unchanged = (mag + self.exclude_z * sigma < self.theta_min) & (sigma <= self.exclude_sigma)
+        return self.damper & ~sig & excited & (reach <= self.resolve) & ~shown_unchanged
+
+    def step(self, alarms: np.ndarray, completed: np.ndarray, estimates: np.ndarray, est_sigma: np.ndarray,
+             id_ready: np.ndarray, excited: np.ndarray | None = None, sigma_reach: np.ndarray | None = None,
+             version: int | None = None) -> Isolation:
+        """This tick's verdict. ``excited`` (8,): the component's corner moves enough for its
+        tests; ``sigma_reach`` (8,): the sigma its identification reaches over the capped window
+        (defaults: all excited, reach = est_sigma). ``version`` (EvalResult.version): equal to
+        the last call's, the inputs are unchanged and only the undecided timer runs."""
+        if version is not None and version == self._version:
+            raw = self._raw
+        else:
+            excited = np.ones(len(COMPONENTS), dtype=bool) if excited is None else np.asarray(excited, dtype=bool)
+            reach = est_sigma if sigma_reach is None else sigma_reach
+            raw = self._decide(np.asarray(alarms, dtype=bool), completed, estimates, est_sigma, id_ready, excited, reach)
+            self._version, self._raw = version, raw
+        if raw is None:
+            self.undecided_ticks = 0
+            self.held = None
+            return HEALTHY
+        decided, component, suspects, est = raw
+        if not decided:
+            self.undecided_ticks += 1
+            if self.undecided_ticks <= self.timeout_ticks:
+                return Isolation(None, suspects, math.nan, False)
+            # conflicting for too long: the suspects, and every component of the alarmed residuals
+            self.held = None
+            return Isolation(None, self._timeout_suspects(alarms, suspects), math.nan, True)
+        self.undecided_ticks = 0
+        if component is not None:
+            self.held = COMPONENTS.index(component)
+            return Isolation(component, (component,), est, True)
+        self.held = None
+        return Isolation(None, suspects, math.nan, True)
+
+    def _timeout_suspects(self, alarms, suspects: tuple[str, ...]) -> tuple[str, ...]:
+        mask = self.fsm[np.asarray(alarms, dtype=bool)].any(axis=0)
+        return _names(mask | np.isin(COMPONENTS, suspects))
+
+    def _decide(self, alarms, completed, estimates, est_sigma, id_ready, excited, reach):
+        """``None`` (no alarm) or ``(decided, component, suspects, est_change)``."""
+        if not alarms.any():
+            return None
+        match, explains = consistent_columns(alarms, completed, self.fsm)
+        n_match = int(match.sum())
+        decided, component, suspects = True, None, match | explains
+        if alarms[self.damper_rows].any():
+            if not id_ready[self.damper].all():
+                decided = False
+            else:
+                sig = self.significant(estimates, est_sigma) & self.damper
+                strong = self.beyond_tolerance(estimates, est_sigma) & self.damper
+                suspects = suspects | sig
+                # alarmed springs and significant dampers that together fire exactly the alarms
+                together = (self.fsm[:, (alarms[:, None] & self.fsm & self.spring).any(axis=0) | sig]).any(axis=1)
+                known = np.asarray(completed, dtype=bool) | alarms
+                explained = bool(np.array_equal(together[known], alarms[known]))
+                held = self.held if self.held is not None and self.damper[self.held] else None
+                # dampers beyond tolerance whose columns together fire exactly the alarms
+                strong_fit = bool(np.array_equal(self.fsm[:, strong].any(axis=1)[known], alarms[known]))
+                if (strong.sum() >= 2 and strong_fit) or n_match >= 2:
+                    pass  # a double damper fault, or a signature several columns match: candidate set
+                elif (held is not None and sig[held] and strong.sum() <= int(strong[held])
+                      and not (alarms & ~self.fsm[:, held]).any()):
+                    # the isolated damper, while the evidence stays consistent (a fading signature,
+                    # another damper's estimate wandering near the tolerance): only a second damper
+                    # beyond tolerance or an alarm outside its column revokes it
+                    component = COMPONENTS[held]
+                elif n_match == 1 and (match & sig).any() and not (strong & ~match).any():
+                    blockers = self.unresolved(estimates, est_sigma, match, excited, reach)
+                    if blockers.any():
+                        decided, suspects = False, suspects | blockers  # another damper may be changed too: wait
+                    else:
+                        component = COMPONENTS[int(np.flatnonzero(match)[0])]
+                elif (self.partial and sig.sum() == 1 and not (strong & ~sig).any()
+                      and not (alarms & ~self.fsm[:, sig].any(axis=1)).any()
+                      and not self.unresolved(estimates, est_sigma, sig, excited, reach).any()):
+                    # the joint estimate names one damper and the alarms lie within its column: the
+                    # rest of its tests are just slower (Bs1 shows in three residuals, each weaker than
+                    # the joint estimate that pools them)
+                    component = COMPONENTS[int(np.flatnonzero(sig)[0])]
+                elif n_match == 0 and explained and sig.any():
+                    pass  # alarmed springs plus significant dampers explain it: a multiple fault, candidate set
+                else:
+                    decided = False
+        else:
+            springs = alarms[:, None] & self.fsm & self.spring
+            if not id_ready[springs.any(axis=0)].all():
+                decided = False
+            elif n_match == 1:
+                component = COMPONENTS[int(np.flatnonzero(match)[0])]
+        est = float(estimates[COMPONENTS.index(component)]) if component is not None else math.nan
+        return decided, component, _names(suspects), est
+
+
+def _names(mask: np.ndarray) -> tuple[str, ...]:
+    return tuple(c for c, m in zip(COMPONENTS, mask, strict=True) if m)

@@ -1,0 +1,480 @@
+"""Residuals Res1..Res7 of the Diagnostic Bond Graph, exact and streaming (READING 4, 6, 9).
+
+Convention: ISO 8855 body frame at the sprung-mass CoM (x forward, y left, z up); corners
+FL (a, c), FR (a, -d), RL (-b, c), RR (-b, -d); spring force Fs_i positive in
+compression (it pushes the body up); mu_i the wheel-centre speed along body z.
+
+Relations (derived in this convention)::
+
+    Z_i  = vz + y_i wx - x_i wy                    body corner speed along body z
+    v_i  = mu_i - Z_i                               compression speed
+    Res_i = (1/Ks_i) dFs_i/dt - v_i,  i = 1..4      spring C element in derivative causality
+
+    Fx = m(vx' + wy vz - wz vy)   Fy = m(vy' + wz vx - wx vz)   Fz = m(vz' + wx vy - wy vx)
+    Tx = Ixx wx' + (Izz - Iyy) wy wz               Ty = Iyy wy' + (Ixx - Izz) wz wx
+    W  = m g (sin th, -sin ph cos th, -cos ph cos th)   body-frame weight
+    Fa = 1/2 rho Cx A vx|vx|                        drag, at the CoM along -x
+
+The suspension forces act on the body along body z at (x_i, y_i); the tyre forces reach
+it at height -h (lateral) and -(h - R) (longitudinal, at the wheel centre, with the motor
+reaction -T_i about y). Eliminating the unmeasured tyre forces from Newton-Euler::
+
+    Fz' = Fz - Wz                               =  sum F_i
+    Tx' = Tx - h (Fy - Wy)                      =  sum y_i F_i
+    Ty' = Ty + (h - R)(Fx - Wx + Fa) + sum T_i  = -sum x_i F_i
+
+with F_i = Fs_i + Bs_i v_i the upward suspension force. The map M (rows [1], [y_i],
+[-x_i]) has rank 3 and null space the warp [1, -1, -1, 1]; F' = pinv(M) [Fz', Tx', Ty']
+is the minimum-norm corner force, ResA..D_i = F'_i - Fs_i - Bs_i v_i = -K warp_i when
+healthy, and the warp-free combinations Res5 = A + B, Res6 = A + C, Res7 = -A + D
+(``ecu_fdi.core.signature.WARP_COMBINATIONS``) are the damper residuals.
+
+Matched delays (READING 9). Every residual is ``r_j = p_j' + q_j``: derivative-type terms
+p_j (Fs_i/Ks_i; the momenta m vz, Ixx wx - h m vy, Iyy wy + (h - R) m vx mapped through
+pinv(M)) and value-type terms q_j (products, weight, drag, torque, spring force, v_i,
+Bs_i v_i). The generator forms ``y_j = p_j + integral(q_j)`` (running integral at the tick
+rate, Adams-Moulton, see :class:`ResidualGenerator`) and
+takes the rate estimate D[y_j] of the shared steady-state Kalman filter: every term of
+every residual goes through the SAME LTI filter and arrives with the same delay. When
+healthy y_j is constant, so D[y_j] -> 0 at any bandwidth. The sensitivity regressors of
+READING 6 are filtered identically, D[integral(v_i)], on channels that share the
+residual's update mask and (re)initialisation, so that under a constant relative change
+theta ``r = S theta`` holds filter-exactly.
+
+The running integral I never grows in the state: each tick its increment dI enters the
+filter as a known input on the value state (predict with u = -dI, update with z = p).
+Since F [c, 0, 0]' = [c, 0, 0]', this filter's state is exactly that of the filter on
+y = p + I with the value shifted by -I; rate and acceleration are identical, and the
+numbers stay small however long the car drives.
+
+Channels of the filter bank (20, one numpy update): y of Res1..Res7, int v_i for each
+spring, int v_k for each damper residual's corners (6), and the three matched
+generalised forces [Fz', Tx', Ty'] that feed the damper scales.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ecu_fdi.core.calibration import Calibration, VehicleNominal
+from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.core.kalman import KalmanBank, SteadyState, design
+from ecu_fdi.core.signature import BODY_DERIVATIVE_CHANNELS, BODY_VALUE_CHANNELS, RESIDUAL_DEFS, channel_mask
+from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS, RESIDUALS
+
+N_RES = len(RESIDUALS)
+N_COMP = len(COMPONENTS)
+
+# ResidualGenerator._terms unpacks a tick's values positionally, in this order
+_UNPACK_ORDER = (
+    *(f"SpringForce_{c}" for c in CORNERS), *(f"WheelSpeedZ_{c}" for c in CORNERS),
+    "BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY", "BodyRateZ", "BodyRoll", "BodyPitch",
+    *(f"MotorTorque_{c}" for c in CORNERS),
+)  # fmt: skip
+if CHANNELS != _UNPACK_ORDER:
+    raise ImportError(f"ecu_fdi.core.residuals: expected ecu_fdi.contract.names.CHANNELS = {_UNPACK_ORDER}, got {CHANNELS}")
+
+#: Derivative keys accepted by :func:`residuals_exact` (d/dt of these channels).
+DERIVATIVE_KEYS = (*(f"SpringForce_{c}" for c in CORNERS), "BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY")
+
+
+# -- the model ---------------------------------------------------------------------------
+
+
+def corner_force_map(nominal: VehicleNominal) -> tuple[np.ndarray, np.ndarray]:
+    """``(M, P)``: M (3x4) maps corner forces to [Fz', Tx', Ty'], P = pinv(M) (4x3)."""
+    xy = np.array(nominal.corner_xy)
+    # rows: vertical force sum F_i, roll moment sum y_i F_i, pitch moment -sum x_i F_i
+    M = np.vstack([np.ones(4), xy[:, 1], -xy[:, 0]])
+    return M, np.linalg.pinv(M)
+
+
+def damper_combinations() -> np.ndarray:
+    """(3x4) coefficients of Res5..Res7 over ResA..ResD (from the residual definitions)."""
+    return np.array([rd.coefficients for rd in RESIDUAL_DEFS if rd.kind == "damper"])
+
+
+def _get(d: dict, key: str, what: str) -> np.ndarray:
+    try:
+        return np.asarray(d[key], dtype=float)
+    except KeyError:
+        raise KeyError(f"{what}: expected key {key!r}, got keys {sorted(d)}") from None
+
+
+def compression_speeds(sig: dict, nominal: VehicleNominal) -> np.ndarray:
+    """v_i = mu_i - (vz + y_i wx - x_i wy), shape (..., 4)."""
+    vz, wx, wy = (_get(sig, k, "sig") for k in ("BodyVz", "BodyRateX", "BodyRateY"))
+    out = []
+    for i, (x, y) in enumerate(nominal.corner_xy):
+        # Z_i: body corner speed along body z; v_i > 0 when the wheel approaches the body
+        out.append(_get(sig, f"WheelSpeedZ_{CORNERS[i]}", "sig") - (vz + y * wx - x * wy))
+    return np.stack(out, axis=-1)
+
+
+def generalised_forces(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.ndarray:
+    """[Fz', Tx', Ty'] that the body motion requires from the suspension, shape (..., 3)."""
+    n = nominal
+    vx, vy, vz, wx, wy, wz, ph, th = (
+        _get(sig, k, "sig") for k in ("BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY", "BodyRateZ", "BodyRoll", "BodyPitch")
+    )
+    dvx, dvy, dvz, dwx, dwy = (_get(deriv, k, "deriv") for k in ("BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY"))
+    torque = sum(_get(sig, f"MotorTorque_{c}", "sig") for c in CORNERS)
+    # Euler's equations in the body frame (total force and moment on the sprung mass)
+    Fx = n.m * (dvx + wy * vz - wz * vy)
+    Fy = n.m * (dvy + wz * vx - wx * vz)
+    Fz = n.m * (dvz + wx * vy - wy * vx)
+    Tx = n.Ixx * dwx + (n.Izz - n.Iyy) * wy * wz
+    Ty = n.Iyy * dwy + (n.Ixx - n.Izz) * wz * wx
+    # body-frame weight (ISO 8855, z up) and aerodynamic drag along -x
+    Wx = n.m * n.g * np.sin(th)
+    Wy = -n.m * n.g * np.sin(ph) * np.cos(th)
+    Wz = -n.m * n.g * np.cos(ph) * np.cos(th)
+    Fa = 0.5 * n.rho * n.Cx * n.A * vx * np.abs(vx)
+    # suspension share: vertical force, roll moment without the lateral tyre forces at -h,
+    # pitch moment without the longitudinal tyre forces at -(h-R) and the motor reactions
+    Fz_s = Fz - Wz
+    Tx_s = Tx - n.h * (Fy - Wy)
+    Ty_s = Ty + (n.h - n.R) * (Fx - Wx + Fa) + torque
+    return np.stack(np.broadcast_arrays(Fz_s, Tx_s, Ty_s), axis=-1)
+
+
+def corner_force_residuals(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.ndarray:
+    """ResA..ResD = F'_i - Fs_i - Bs_i v_i with exact derivatives, shape (..., 4).
+
+    Healthy, these equal -K(t) [1, -1, -1, 1] (the warp), not zero.
+    """
+    _, P = corner_force_map(nominal)
+    Fp = generalised_forces(sig, deriv, nominal) @ P.T
+    v = compression_speeds(sig, nominal)
+    Fs = np.stack([_get(sig, f"SpringForce_{c}", "sig") for c in CORNERS], axis=-1)
+    # F'_i minus the suspension force the nominal spring and damper transmit
+    return Fp - Fs - np.asarray(nominal.Bs) * v
+
+
+def residuals_exact(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.ndarray:
+    """Res1..Res7 from signals and given (exact) derivatives; (7,) or (N, 7).
+
+    ``sig`` maps channel names (``ecu_fdi.contract.names.CHANNELS``) to scalars or (N,) arrays;
+    ``deriv`` maps :data:`DERIVATIVE_KEYS` to the time derivatives of those channels.
+    """
+    v = compression_speeds(sig, nominal)
+    dFs = np.stack([_get(deriv, f"SpringForce_{c}", "deriv") for c in CORNERS], axis=-1)
+    # spring ARRs: spring deflection rate from its force derivative minus the compression speed
+    res_spring = dFs / np.asarray(nominal.Ks) - v
+    # damper ARRs: warp-free combinations of the corner-force residuals
+    res_damper = corner_force_residuals(sig, deriv, nominal) @ damper_combinations().T
+    return np.concatenate([res_spring, res_damper], axis=-1)
+
+
+def sensitivities_exact(sig: dict, nominal: VehicleNominal) -> np.ndarray:
+    """S (7x8) or (N, 7, 8): d Res / d theta for relative changes of Ks1..4, Bs1..4 (READING 6).
+
+    A true stiffness Ks_i (1 + theta) gives dFs_i/dt = Ks_i (1 + theta) v_i, so Res_i = theta v_i;
+    a true damper Bs_i (1 + theta) adds Bs_i theta v_i to ResX_i and enters Res5..7 with
+    the combination coefficients.
+    """
+    v = compression_speeds(sig, nominal)
+    C = damper_combinations()
+    S = np.zeros(v.shape[:-1] + (N_RES, N_COMP))
+    for i in range(4):
+        S[..., i, i] = v[..., i]
+        S[..., 4:, 4 + i] = C[:, i] * nominal.Bs[i] * v[..., i, None]
+    return S
+
+
+# -- the streaming generator -----------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ResidualSample:
+    """One tick of the generator. The arrays are the generator's buffers (read-only views),
+    overwritten by the next ``step``; use :meth:`copy` to keep them.
+
+    ``r``: matched residuals (m/s for Res1..4, N for Res5..7). ``S``: matched sensitivity,
+    r ~ S theta for relative changes theta of (Ks1..4, Bs1..4). ``usable``: inputs valid
+    and filters settled. ``scale``: magnitude of the residual's dominant nominal term
+    (|v_i| for springs; sum over its corners of |c_k| (|Bs_k v_k| + |F'_k|) for dampers).
+    """
+
+    r: np.ndarray  # (7,)
+    S: np.ndarray  # (7, 8)
+    usable: np.ndarray  # (7,) bool
+    scale: np.ndarray  # (7,)
+
+    def copy(self) -> ResidualSample:
+        return ResidualSample(self.r.copy(), self.S.copy(), self.usable.copy(), self.scale.copy())
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+#: Adams-Moulton 3-step weights (4th order) of the running integral, newest sample first:
+#: int_{t_k-dt}^{t_k} q dt ~ dt (9 q_k + 19 q_k-1 - 5 q_k-2 + q_k-3) / 24. See ResidualGenerator.
+AM3_WEIGHTS = (9.0 / 24.0, 19.0 / 24.0, -5.0 / 24.0, 1.0 / 24.0)
+
+
+class ResidualGenerator:
+    """Streaming Res1..Res7 with matched delays, their sensitivities and usability.
+
+    ``step(values, fresh, valid)`` takes one tick's latest valid samples in
+    ``ecu_fdi.contract.names.CHANNELS`` order (the receive path holds each value, zero-order hold),
+    which samples are new this tick and which channels are valid. No I/O, no clock.
+
+    * A filter channel whose derivative-type inputs have no fresh sample this tick only
+      predicts; its value-type terms still integrate, with the held values.
+    * A channel is down while any input of its residual is invalid (or not finite); when
+      all are back it re-initialises (filter state [p, rate0, 0], integral history = the
+      current q) and its residual stays unusable for ``[kalman].settle_s``; likewise at
+      start-up. rate0 is q for the pure-integral regressor channels (their rate is known)
+      and 0 for the others (a healthy residual's y is constant).
+    * Channels of one residual share inputs, update mask and (re)initialisation, so the
+      residual and its regressors stay filter-matched.
+
+    Quadrature: the running integral uses the 4th-order Adams-Moulton 3-step rule, not the
+    trapezoid. Healthy, y_j = p_j + int q_j is constant up to the quadrature error, and
+    its rate is what a healthy residual shows: ~(w dt)^2/12 of the signal for the
+    trapezoid, ~19/720 (w dt)^4 for AM3. Measured at 200 Hz on content at 17..53 rad/s
+    (tests/test_residuals.py): spring residual rms 0.26 % of v rms with the trapezoid,
+    0.004 % with AM3; on the plant (tests/test_paper_consistency.py) 2e-6..2e-5 of the
+    signal. The rule is one FIR applied to the value-type terms of every channel alike,
+    so the matching is unaffected.
+
+    Stale ticks: the zero-order hold of a value-type input whose sample is missing is not
+    matched by anything; it costs ~dt v' per missed tick. With 5 % of one corner's ticks
+    missing the Ks estimate moves by 0.1..0.55 pp (15 %: 0.6..1.2 pp). The receive path
+    should therefore tick half a cycle after the frames so that each tick sees one sample.
+
+    Cost: ~16 us a step with every input fresh and valid, ~19 us with a stale input, ~36 us
+    while an input is invalid (the up/down bookkeeping), on the 2-core reference machine.
+
+    Channel order in the bank: y of Res1..Res7 (0..6), spring regressors int v_i (7..10),
+    damper regressors int v_k per damper residual and corner (11..16), the generalised
+    forces g + int b (17..19).
+    """
+
+    def __init__(self, cal: Calibration):
+        self.cal = cal
+        self.dt = cal.ecu.dt
+        self.design: SteadyState = design(self.dt, cal.kalman.bandwidth_hz)
+        need = self.design.settling_time(1e-3)
+        if cal.kalman.settle_s < need:
+            raise ConfigError(
+                f"[kalman].settle_s: expected >= {need:.3f} s (settling of the {cal.kalman.bandwidth_hz} Hz "
+                f"filter at {cal.ecu.rate_hz} Hz to 1e-3), got {cal.kalman.settle_s}"
+            )
+        self.settle_ticks = int(math.ceil(cal.kalman.settle_s / self.dt - 1e-9))
+        self._build(cal.vehicle)
+        nc = self.n_channels
+        self.bank = KalmanBank(self.design, nc)
+        # preallocated work buffers
+        self._vals = np.zeros(len(CHANNELS))
+        self._ok_in = np.zeros(len(CHANNELS), dtype=bool)
+        self._notin = np.zeros(len(CHANNELS), dtype=bool)
+        self._bad = np.zeros(nc, dtype=bool)
+        self._ok = np.zeros(nc, dtype=bool)
+        self._upd = np.zeros(nc, dtype=bool)
+        self._new = np.zeros(nc, dtype=bool)
+        self._was_ok = np.zeros(nc, dtype=bool)
+        self._age = np.zeros(nc, dtype=np.int64)
+        self._settled = np.zeros(nc, dtype=bool)
+        self._u = np.zeros(self._A.shape[1])
+        self._pq = np.zeros(2 * nc)
+        self._p = self._pq[:nc]
+        self._q = self._pq[nc:]
+        self._qhist = np.zeros((4, nc))
+        self._u_int = np.zeros(nc)
+        self._rate0 = np.zeros(nc)
+        self._absw = np.zeros(nc + 4)
+        self._r = np.zeros(N_RES)
+        self._S = np.zeros((N_RES, N_COMP))
+        self._S_flat = self._S.reshape(-1)
+        self._usable = np.zeros(N_RES, dtype=bool)
+        self._scale = np.zeros(N_RES)
+        self._sample = ResidualSample(_readonly(self._r), _readonly(self._S), _readonly(self._usable), _readonly(self._scale))
+        self.reset()
+
+    # -- construction ---------------------------------------------------------------------
+
+    def _build(self, n: VehicleNominal) -> None:
+        """Channel layout, the linear maps to p and q, input dependencies and output maps."""
+        M, P = corner_force_map(n)
+        self.M, self.P = M, P
+        C = damper_combinations()
+        Ks, Bs = np.asarray(n.Ks), np.asarray(n.Bs)
+        self._xy = tuple((float(x), float(y)) for x, y in n.corner_xy)
+        self._par = (n.m, n.Ixx, n.Iyy, n.Izz, n.h, n.R, n.g, 0.5 * n.rho * n.Cx * n.A)
+
+        springs = [rd for rd in RESIDUAL_DEFS if rd.kind == "spring"]
+        dampers = [rd for rd in RESIDUAL_DEFS if rd.kind == "damper"]
+        body_inputs = BODY_DERIVATIVE_CHANNELS + BODY_VALUE_CHANNELS
+        # per channel: residual row (-1: none), inputs, derivative-type inputs, p row, q row, rate known
+        chans: list[tuple[int, tuple[str, ...], tuple[str, ...], np.ndarray, np.ndarray, bool]] = []
+        e4, e3, z4, z3, z7 = np.eye(4), np.eye(3), np.zeros(4), np.zeros(3), np.zeros(7)
+        # p rows act on u_p = [Fs(4), g(3)], q rows on u_q = [v(4), b(3), Fs(4)]
+        for i, rd in enumerate(springs):
+            # y_i = Fs_i / Ks_i + int(-v_i)
+            chans.append((i, rd.channels, rd.derivative_channels, np.r_[e4[i] / Ks[i], z3], np.r_[-e4[i], z3, z4], False))
+        for j, rd in enumerate(dampers):
+            cP = C[j] @ P
+            # y_j = c.P g + int(c.P b - c.Fs - c.(Bs v))  (c: the warp-free combination of ResA..D)
+            chans.append((4 + j, rd.channels, rd.derivative_channels, np.r_[z4, cP], np.r_[-C[j] * Bs, cP, -C[j]], False))
+        s_map: list[tuple[int, int, float, int]] = []  # (S row, S column, coefficient, channel)
+        for i, rd in enumerate(springs):
+            # regressor int v_i: dRes_i/dtheta(Ks_i) = v_i
+            s_map.append((i, i, 1.0, len(chans)))
+            chans.append((i, rd.channels, rd.derivative_channels, z7, np.r_[e4[i], z3, z4], True))
+        for j, rd in enumerate(dampers):
+            for k in rd.corners:
+                # regressor int v_k: dRes_j/dtheta(Bs_k) = c_k Bs_k v_k
+                s_map.append((4 + j, 4 + k, float(C[j, k] * Bs[k]), len(chans)))
+                chans.append((4 + j, rd.channels, rd.derivative_channels, z7, np.r_[e4[k], z3, z4], True))
+        self._ch_force = len(chans)
+        for m in range(3):
+            # matched generalised forces [Fz', Tx', Ty'] = D[g + int(b)], for the damper scales
+            chans.append((-1, body_inputs, BODY_DERIVATIVE_CHANNELS, np.r_[z4, e3[m]], np.r_[z4, e3[m], z4], False))
+        self.n_channels = nc = len(chans)
+        # one block map [p; q] = [[Ap, 0], [0, Aq]] [u_p; u_q]
+        Ap = np.vstack([c[3] for c in chans])
+        Aq = np.vstack([c[4] for c in chans])
+        self._A = np.block([[Ap, np.zeros((nc, Aq.shape[1]))], [np.zeros((nc, Ap.shape[1])), Aq]])
+        self._rate_known = np.array([c[5] for c in chans], dtype=float)
+        self._dep = np.vstack([channel_mask(c[1]) for c in chans])  # (nc, 20) inputs
+        self._ddep = np.vstack([channel_mask(c[2]) for c in chans])  # (nc, 20) derivative-type inputs
+        self._need = np.zeros((N_RES, nc), dtype=bool)  # residual j needs these channels settled
+        for ch, c in enumerate(chans):
+            if c[0] >= 0:
+                self._need[c[0], ch] = True
+        # S.flat = Smap @ rate
+        self._Smap = np.zeros((N_RES * N_COMP, nc))
+        for row, col, coef, ch in s_map:
+            self._Smap[row * N_COMP + col, ch] = coef
+        # scale = Gscale @ [|rate| (nc), |F'| (4)]: springs |v_i|; dampers sum |c_k| (Bs_k |v_k| + |F'_k|)
+        G = np.zeros((N_RES, nc + 4))
+        for row, _col, coef, ch in s_map:
+            G[row, ch] = abs(coef)
+        G[4:, nc:] = np.abs(C)
+        self._Gscale = G
+        # Adams-Moulton weights per ring position, scaled by -dt: u = -(increment of int q)
+        w = -self.dt * np.asarray(AM3_WEIGHTS)
+        # row s: the weights when the newest q sits in ring slot s (q_k-i in slot s - i mod 4)
+        self._w_ring = np.array([[w[(s - i) % 4] for i in range(4)] for s in range(4)])
+
+    # -- runtime --------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget everything: every channel re-initialises at its next valid tick."""
+        self.bank.reset(0.0)
+        self._was_ok[:] = False
+        self._age[:] = 0
+        self._qhist[:] = 0.0
+        self._slot = 0
+        self._steady = False  # every channel up and settled at the previous tick
+        self._r[:] = 0.0
+        self._S[:] = 0.0
+        self._usable[:] = False
+        self._scale[:] = 0.0
+
+    def _terms(self, vals: np.ndarray) -> None:
+        """Fill u = [Fs(4), g(3), v(4), b(3), Fs(4)] from one tick's values."""
+        (fs1, fs2, fs3, fs4, mu1, mu2, mu3, mu4, vx, vy, vz, wx, wy, wz, ph, th, t1, t2, t3, t4) = vals.tolist()
+        m, Ixx, Iyy, Izz, h, R, g, ka = self._par
+        (x1, y1), (x2, y2), (x3, y3), (x4, y4) = self._xy
+        # compression speeds v_i = mu_i - (vz + y_i wx - x_i wy)
+        v1 = mu1 - (vz + y1 * wx - x1 * wy)
+        v2 = mu2 - (vz + y2 * wx - x2 * wy)
+        v3 = mu3 - (vz + y3 * wx - x3 * wy)
+        v4 = mu4 - (vz + y4 * wx - x4 * wy)
+        # body-frame weight (ISO 8855, z up)
+        cth = math.cos(th)
+        Wx = m * g * math.sin(th)
+        Wy = -m * g * math.sin(ph) * cth
+        Wz = -m * g * math.cos(ph) * cth
+        # derivative-type momenta: Fz' ~ d(m vz), Tx' ~ d(Ixx wx - h m vy), Ty' ~ d(Iyy wy + (h-R) m vx)
+        g1 = m * vz
+        g2 = Ixx * wx - h * m * vy
+        g3 = Iyy * wy + (h - R) * m * vx
+        # value-type parts of Fz', Tx', Ty': transport/gyroscopic terms, weight, drag, motor reaction
+        b1 = m * (wx * vy - wy * vx) - Wz
+        b2 = (Izz - Iyy) * wy * wz - h * (m * (wz * vx - wx * vz) - Wy)
+        b3 = (Ixx - Izz) * wz * wx + (h - R) * (m * (wy * vz - wz * vy) - Wx + ka * vx * abs(vx)) + (t1 + t2 + t3 + t4)
+        self._u[:] = (fs1, fs2, fs3, fs4, g1, g2, g3, v1, v2, v3, v4, b1, b2, b3, fs1, fs2, fs3, fs4)
+
+    def step(self, values: np.ndarray, fresh: np.ndarray, valid: np.ndarray) -> ResidualSample:
+        """One tick: values (20,) latest valid samples, fresh (20,) new this tick, valid (20,) bool."""
+        ok_in = self._ok_in
+        # an input counts only if valid and finite
+        np.isfinite(values, out=ok_in)
+        ok_in &= valid
+        all_in = bool(ok_in.all())
+        if all_in:
+            self._terms(values)
+        else:
+            # inputs that do not count read as 0; every channel using them is down
+            np.copyto(self._vals, 0.0)
+            np.copyto(self._vals, values, where=ok_in)
+            self._terms(self._vals)
+        pq, p, q = self._pq, self._p, self._q
+        np.matmul(self._A, self._u, out=pq)
+        # increment of the value-type integral (Adams-Moulton), entering as known input -dI
+        slot = self._slot = (self._slot + 1) & 3
+        self._qhist[slot] = q
+        np.matmul(self._w_ring[slot], self._qhist, out=self._u_int)
+        bank = self.bank
+        # the filter on y = p + int(q): predict with the known input, update with z = p where fresh
+        bank.predict(self._u_int)
+        if all_in and fresh.all():
+            bank.update(p)
+        else:
+            np.logical_or(~fresh, ~ok_in, out=self._notin)
+            np.matmul(self._ddep, self._notin, out=self._upd)
+            np.logical_not(self._upd, out=self._upd)
+            bank.update(p, self._upd)
+        if all_in and self._steady:
+            pass  # every channel stays up and settled
+        else:
+            self._status(ok_in, all_in)
+        rate = bank.x[1]
+        np.copyto(self._r, rate[:N_RES])
+        np.matmul(self._Smap, rate, out=self._S_flat)
+        absw = self._absw
+        np.abs(rate, out=absw[: self.n_channels])
+        # corner forces F' = pinv(M) [Fz', Tx', Ty'] (matched)
+        np.matmul(self.P, rate[self._ch_force :], out=absw[self.n_channels :])
+        np.abs(absw, out=absw)
+        np.matmul(self._Gscale, absw, out=self._scale)
+        return self._sample
+
+    def _status(self, ok_in: np.ndarray, all_in: bool) -> None:
+        """Channel up/down, re-initialisation, settling and residual usability."""
+        ok = self._ok
+        if all_in:
+            ok[:] = True
+        else:
+            np.logical_not(ok_in, out=self._notin)
+            np.matmul(self._dep, self._notin, out=self._bad)
+            np.logical_not(self._bad, out=ok)
+        # channels back up this tick: re-initialise at [p, rate0, 0] and fill the integral history
+        np.logical_and(ok, ~self._was_ok, out=self._new)
+        new = self._new
+        if new.any():
+            bank = self.bank
+            bank.reset(self._p, where=new)
+            np.multiply(self._q, self._rate_known, out=self._rate0)
+            np.copyto(bank.x[1], self._rate0, where=new)
+            np.copyto(self._qhist, self._q, where=new)
+            self._age[new] = 0
+        np.copyto(self._was_ok, ok)
+        self._age += 1
+        self._age[~ok] = 0
+        np.greater(self._age, self.settle_ticks, out=self._settled)
+        # residual j usable: all its channels up and settled
+        np.logical_not(self._settled, out=self._bad)
+        np.matmul(self._need, self._bad, out=self._usable)
+        np.logical_not(self._usable, out=self._usable)
+        self._steady = bool(self._settled.all())

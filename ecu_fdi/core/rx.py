@@ -1,0 +1,553 @@
+"""The diagnoser's receive path: DBC-driven frame checks, the AUTOSAR E2E state machine per
+message, and the latest valid sample of every channel for the fixed-step core.
+
+:class:`Receiver` gets every frame from the bus or a trace, in arrival order, through
+:meth:`Receiver.on_frame`, and hands the core one :class:`~ecu_fdi.core.tick.TickInput` per tick
+through :meth:`Receiver.tick_input`. It does no I/O and reads no clock: frame timestamps and
+tick times must be on the same clock, the ECU time of :class:`~ecu_fdi.core.ecu.FrameClock`
+(every shell maps stamps to it the same way).
+
+Everything comes from the DBC: which messages the ECU consumes (the ECU node is among the
+receivers of their signals and not among their senders), their ids, lengths, E2E data ids
+and ``E2E_MaxDeltaCounter``, signal ranges, cycle times, the channel -> message mapping
+(:data:`~ecu_fdi.contract.names.CHANNELS` are signal names) and the message -> node mapping (message
+senders, :data:`~ecu_fdi.contract.names.SENSOR_NODES`). A name of ``CHANNELS`` that is not a signal
+received by the ECU in exactly one consumed message, or a sensor node that sends no consumed
+message, is a :class:`ContractError` at construction.
+
+Checks on every frame, in this order; the first failure rejects the frame:
+
+==============  ========================================  ============  =============
+check           failure                                   counted as    E2E SM status
+==============  ========================================  ============  =============
+frame kind      remote frame / error frame                remote /      (none)
+                                                          error_frames
+id              not in the DBC                            unknown       (none)
+sender          sent by the ECU itself (in a bus record)  own           (none)
+consumer        in the DBC, not consumed by the ECU       not_consumed  (none)
+data length     ``len(data) != DBC length``               dlc           ERROR
+CRC             :func:`ecu_fdi.contract.e2e.check` says ERROR      crc           ERROR
+alive counter   delta 0 (REPEATED)                        counter       REPEATED
+alive counter   delta > E2E_MaxDeltaCounter (WRONGSEQ.)   counter       WRONGSEQUENCE
+signal ranges   a raw value outside the DBC [min|max]     range         ERROR
+(all passed)    delta 1 (OK) or 2..max (OKSOMELOST)       received      OK
+==============  ========================================  ============  =============
+
+and, at tick time, a timeout: no valid frame for ``timeout_cycles`` x the DBC cycle time,
+counted once per timeout event (``timeout``).
+
+**A rejected frame updates nothing**: no value, no arrival time, no fresh flag. It only
+enters the E2E bookkeeping that AUTOSAR prescribes for the check itself:
+
+* its status enters the state machine's window (that is how errors make a message INVALID);
+* the alive-counter reference follows E2E profiles 4/5/22 (``E2E_P05Check``): every frame
+  whose length and CRC are right stores its counter as the new reference, whatever its
+  status. So after a wrong sequence the reference is resynchronised to the received
+  counter; the next in-sequence frame is OK again, and a jump costs exactly one rejected
+  frame. A repeat leaves the reference where it was. A frame with a wrong length or CRC
+  never touches it (its counter cannot be trusted). A frame rejected for range passed the
+  E2E check, so its counter does become the reference.
+
+Ranges are checked on the raw integers against the DBC limits converted exactly (decimal
+fractions) to raw units, so a value at the limit is accepted and one LSB beyond is not;
+cantools never checks them. An out-of-range frame rejects the whole frame (all its
+signals). A DBC range ``[0|0]`` means "no range" (the DBC convention).
+
+**E2E state machine** (AUTOSAR E2E_SMCheck, classic form with one window of ``window_size``
+statuses per message; parameters in :class:`~ecu_fdi.core.calibration.RxConfig`). Profile
+statuses map as E2E_PxxMapStatusToSM does: OK and OKSOMELOST -> OK; CRC error -> ERROR
+(and so do a wrong length, as a check that cannot run, and a range failure, see below);
+REPEATED and WRONGSEQUENCE stay themselves. Only OK and ERROR are counted; REPEATED and
+WRONGSEQUENCE occupy a window slot and count as neither, so a stream of them pushes the
+OKs out of the window.
+
+* NODATA: any status but ERROR -> INIT, with the window cleared (so the frame that leaves
+  NODATA is not counted). ERROR stays in NODATA.
+* INIT: ``errors <= max_error_state_init and oks >= min_ok_state_init`` -> VALID;
+  ``errors > max_error_state_init`` -> INVALID. A clean stream is VALID at its
+  ``1 + min_ok_state_init``-th frame.
+* VALID: ``errors > max_error_state_valid or oks < min_ok_state_valid`` -> INVALID.
+* INVALID: ``errors <= max_error_state_invalid and oks >= min_ok_state_invalid`` -> VALID.
+
+Data is used only while VALID: a frame that passes every check while the machine is INIT or
+INVALID counts as ``received``, feeds the window and restarts the timeout, but its values
+are not published; the frame whose OK makes the machine VALID is published.
+
+Deviations from AUTOSAR, and why:
+
+* Range failures are ERROR in the window. AUTOSAR's machine knows only the E2E check, but
+  a sender producing implausible values is as unusable as a corrupted link.
+* NONEWDATA. In AUTOSAR the receiver calls the check once per receive cycle, and a call
+  without new data enters NONEWDATA (counted neither OK nor ERROR; in NODATA it keeps
+  NODATA), so a long silence pushes every OK out of the window (VALID -> INVALID, then
+  requalification). This receiver is event-driven: frames arrive asynchronously to the
+  ticks with jitter, so "no new data in this cycle" is not well defined per tick. Silence is
+  handled by the deadline monitor instead: at a timeout event the counter reference is
+  dropped (the first frame afterwards is judged on length, CRC and range only, like
+  AUTOSAR's first data) and a VALID machine returns to INIT with a cleared window, so the
+  message requalifies with ``min_ok_state_init`` good frames, which is what the NONEWDATA
+  statuses would have forced. INIT and INVALID machines are left as they are.
+* The R20-11 additions (separate window sizes, ClearToInvalid, TransitToInvalidExtended)
+  are not used. A node that has only ever sent corrupted frames stays NODATA (MISSING).
+
+**Timeouts.** Monitored for messages with a DBC cycle time, evaluated in
+:meth:`~Receiver.tick_input` against the last accepted frame's timestamp: timed out when
+``t - last_valid > timeout_cycles * cycle`` (strictly). A message that has never delivered a
+valid frame times out ``first_timeout_s`` after the first tick (AUTOSAR ComFirstTimeout;
+0 disables it, then monitoring starts at the first valid frame). The next accepted frame
+ends the timeout event.
+
+**What a tick sees** (channel order :data:`~ecu_fdi.contract.names.CHANNELS`): ``values`` the latest
+published sample (NaN before the first), ``fresh`` a sample was published since the previous
+``tick_input`` (each sample latches exactly once), ``valid`` its message is VALID and not
+timed out. ``node_status`` per :data:`~ecu_fdi.contract.names.SENSOR_NODES`, the worst over the node's
+consumed messages of: INVALID if the machine is INVALID; MISSING if it is NODATA or INIT
+(no usable data yet) or the message timed out; else OK.
+
+**Cost.** Per-message tables (E2E spec, bound ``decode_simple``, raw range bounds, channel
+indices and scaling) are built once. The CRC is compared before decoding; decoding is
+cantools' ``decode_simple(data, decode_choices=False, scaling=False)`` (raw integers,
+measured about 25 % cheaper than scaled decoding) and scaling is ``raw * scale + offset``,
+cantools' own formula. ``on_frame`` allocates nothing but cantools' result dict.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+from cantools.database.can import Database, Message, Signal
+
+from ecu_fdi.core.calibration import RxConfig
+from ecu_fdi.contract.dbc import ECU_NODE, cycle_time_s
+from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, E2ESpec, E2EStatus, check, counter_of, e2e_spec
+from ecu_fdi.contract.errors import ContractError
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.names import CHANNELS, SENSOR_NODES
+from ecu_fdi.core.tick import NodeStatus, TickInput
+
+#: Rejection reasons, in report order.
+REASONS: tuple[str, ...] = ("crc", "counter", "timeout", "range", "dlc")
+
+_EFF = 0x80000000  # key bit for 29-bit ids, so that 0x110 standard and 0x110 extended differ
+
+
+class SMState(enum.IntEnum):
+    """AUTOSAR E2E_SMStateType (DEINIT is not needed: the machine exists from construction)."""
+
+    NODATA = 0
+    INIT = 1
+    VALID = 2
+    INVALID = 3
+
+
+class PStatus(enum.IntEnum):
+    """Profile-independent frame status in the window (AUTOSAR E2E_PCheckStatusType)."""
+
+    NOTAVAILABLE = 0  # empty window slot
+    OK = 1
+    ERROR = 2
+    REPEATED = 3
+    WRONGSEQUENCE = 4
+
+
+# Plain ints for the hot path (IntEnum comparisons are slower).
+_NODATA, _INIT, _VALID, _INVALID = (int(s) for s in SMState)
+_P_NA, _P_OK, _P_ERROR, _P_REPEATED, _P_WRONGSEQ = (int(s) for s in PStatus)
+_E2E_ERROR = E2EStatus.ERROR
+_E2E_REPEATED = E2EStatus.REPEATED
+_E2E_WRONGSEQ = E2EStatus.WRONG_SEQUENCE
+
+
+class _Slot:
+    """Receive state of one consumed message (tables built once, state updated per frame)."""
+
+    __slots__ = (
+        # tables
+        "name", "frame_id", "length", "spec", "decode", "ranges", "chans", "channel_idx",
+        "node", "cycle_s", "timeout_s",
+        # state
+        "last_counter", "last_valid_t", "timed_out", "new", "sm", "win", "win_i", "ok", "err",
+        # counts
+        "n_received", "n_crc", "n_counter", "n_range", "n_dlc", "n_timeout",
+    )
+
+    def __init__(self, message: Message, spec: E2ESpec, node: int, cycle_s: float | None, timeout_s: float | None,
+                 window: int) -> None:
+        self.name = message.name
+        self.frame_id = message.frame_id
+        self.length = message.length
+        self.spec = spec
+        self.decode: Callable[..., dict[str, Any]] = message.decode_simple
+        #: (signal, raw_lo, raw_hi) for every signal with a range, E2E bytes excluded (always in range)
+        self.ranges = tuple(
+            (sig.name, *_raw_bounds(sig)) for sig in message.signals if sig.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
+        )
+        #: (signal, channel index, scale, offset) for the signals the core consumes
+        self.chans: tuple[tuple[str, int, float, float], ...] = ()
+        self.channel_idx: tuple[int, ...] = ()
+        self.node = node
+        self.cycle_s = cycle_s
+        self.timeout_s = timeout_s
+        self.last_counter: int | None = None
+        self.last_valid_t: float | None = None
+        self.timed_out = False
+        self.new = False
+        self.sm = _NODATA
+        self.win = [_P_NA] * window
+        self.win_i = 0
+        self.ok = 0
+        self.err = 0
+        self.n_received = self.n_crc = self.n_counter = self.n_range = self.n_dlc = self.n_timeout = 0
+
+
+def _exact(x: float | int) -> Fraction:
+    """A DBC number as the decimal it was written as (repr gives the shortest round-trip digits)."""
+    return Fraction(repr(x)) if isinstance(x, float) else Fraction(x)
+
+
+def _raw_bounds(sig: Signal) -> tuple[float | int, float | int]:
+    """The DBC [minimum|maximum] of ``sig`` in raw units: physical = raw * scale + offset."""
+    lo_phys, hi_phys = sig.minimum, sig.maximum
+    if lo_phys == 0 and hi_phys == 0:  # DBC convention: [0|0] means no range given
+        lo_phys = hi_phys = None
+    if sig.scale < 0:
+        lo_phys, hi_phys = hi_phys, lo_phys  # a negative scale reverses the order
+    if sig.is_float:  # IEEE signals: raw is a float, bounds in float arithmetic
+        lo = -math.inf if lo_phys is None else (lo_phys - sig.offset) / sig.scale
+        hi = math.inf if hi_phys is None else (hi_phys - sig.offset) / sig.scale
+        return lo, hi
+    scale, offset = _exact(sig.scale), _exact(sig.offset)
+    lo = -math.inf if lo_phys is None else math.ceil((_exact(lo_phys) - offset) / scale)
+    hi = math.inf if hi_phys is None else math.floor((_exact(hi_phys) - offset) / scale)
+    return lo, hi
+
+
+def _receivers(message: Message) -> set[str]:
+    """Nodes that receive any signal of ``message`` (the DBC lists receivers per signal)."""
+    out: set[str] = set()
+    for sig in message.signals:
+        out.update(sig.receivers)
+    return out
+
+
+class Receiver:
+    """Receive path of one node (default the FDI ECU); see the module docstring for the design.
+
+    ``on_frame(frame)`` for every frame in arrival order; ``tick_input(t)`` once per tick, after
+    the frames stamped before ``t``.
+    """
+
+    def __init__(self, db: Database, cal_rx: RxConfig, node: str = ECU_NODE) -> None:
+        node_names = [n.name for n in db.nodes]
+        if node not in node_names:
+            raise ContractError(f"DBC: receiving node {node!r} not found, expected one of {', '.join(node_names)}")
+        self.node = node
+        self.cal = cal_rx
+        self._window = cal_rx.window_size
+        self._min_ok_init, self._max_err_init = cal_rx.min_ok_state_init, cal_rx.max_error_state_init
+        self._min_ok_valid, self._max_err_valid = cal_rx.min_ok_state_valid, cal_rx.max_error_state_valid
+        self._min_ok_invalid, self._max_err_invalid = cal_rx.min_ok_state_invalid, cal_rx.max_error_state_invalid
+        self._first_timeout_s = cal_rx.first_timeout_s
+
+        self._known: set[int] = set()
+        self._own: set[int] = set()  # ids of the messages this node sends
+        self._slots: dict[int, _Slot] = {}
+        for message in db.messages:
+            key = message.frame_id | _EFF if message.is_extended_frame else message.frame_id
+            self._known.add(key)
+            if node in message.senders:
+                self._own.add(key)
+            if node not in _receivers(message) or node in message.senders:
+                continue  # not for this node, or its own output
+            where = f"DBC message {message.name} (0x{message.frame_id:X})"
+            spec = e2e_spec(db, message)
+            if spec is None:
+                raise ContractError(f"{where}: consumed by {node}, expected an E2E_DataID (CRC and counter), got none")
+            if message.is_multiplexed():
+                raise ContractError(f"{where}: consumed by {node}, expected a plain message, got a multiplexed one")
+            senders = [s for s in message.senders if s in SENSOR_NODES]
+            if len(senders) > 1:
+                raise ContractError(f"{where}: expected at most one sensor node as sender, got {', '.join(senders)}")
+            cycle = cycle_time_s(message)
+            timeout = None if cycle is None else cal_rx.timeout_cycles * cycle
+            self._slots[key] = _Slot(message, spec, SENSOR_NODES.index(senders[0]) if senders else -1, cycle, timeout,
+                                     self._window)
+        self._slot_list = tuple(self._slots.values())
+
+        # Channel -> message mapping by signal name, every channel exactly once.
+        carriers: dict[str, list[_Slot]] = {}
+        signals: dict[str, Signal] = {}
+        for slot in self._slot_list:
+            for sig in db.get_message_by_frame_id(slot.frame_id).signals:
+                if node in sig.receivers:  # a channel must be a signal the DBC sends to this node
+                    carriers.setdefault(sig.name, []).append(slot)
+                    signals[sig.name] = sig
+        chans: dict[_Slot, list[tuple[str, int, float, float]]] = {}
+        for ci, name in enumerate(CHANNELS):
+            found = carriers.get(name, [])
+            if len(found) != 1:
+                got = "none" if not found else ", ".join(s.name for s in found)
+                raise ContractError(
+                    f"DBC: channel {name!r} of ecu_fdi.contract.names.CHANNELS: expected a signal received by {node} in "
+                    f"exactly one message it consumes ({', '.join(s.name for s in self._slot_list)}), got {got}")
+            sig = signals[name]
+            chans.setdefault(found[0], []).append((name, ci, float(sig.scale), float(sig.offset)))
+        for slot, entries in chans.items():
+            slot.chans = tuple(entries)
+            slot.channel_idx = tuple(e[1] for e in entries)
+        for ni, sensor in enumerate(SENSOR_NODES):
+            if not any(s.node == ni for s in self._slot_list):
+                raise ContractError(
+                    f"DBC: sensor node {sensor!r} of ecu_fdi.contract.names.SENSOR_NODES: expected it to send at least one "
+                    f"message that {node} consumes, got none")
+
+        self._values = [math.nan] * len(CHANNELS)
+        self._t0: float | None = None
+        self._n_unknown = self._n_not_consumed = self._n_remote = self._n_error_frames = 0
+        self._n_rejected = 0  # all reasons but timeouts, for FDI_BusStats
+        self._n_own = 0  # frames with the ids this node sends (in a bus record)
+
+    # ------------------------------------------------------------------ per frame
+    def on_frame(self, frame: Frame) -> None:
+        """Check one frame and, if it passes and its message is VALID, publish its values."""
+        if frame.is_error_frame:
+            self._n_error_frames += 1
+            return
+        if frame.is_remote_frame:
+            self._n_remote += 1
+            return
+        key = frame.arbitration_id | _EFF if frame.is_extended_id else frame.arbitration_id
+        s = self._slots.get(key)
+        if s is None:
+            if key in self._own:
+                # our own transmissions: a live ECU does not receive them (no own-receive),
+                # a record of the bus has them; replay ignores them, uncounted elsewhere
+                self._n_own += 1
+            elif key in self._known:
+                self._n_not_consumed += 1
+            else:
+                self._n_unknown += 1
+            return
+        data = frame.data
+        if len(data) != s.length:
+            s.n_dlc += 1
+            self._n_rejected += 1
+            self._sm_check(s, _P_ERROR)  # the E2E check cannot run: E2E_P_ERROR
+            return
+        status = check(s.spec, data, s.last_counter)  # CRC first, then the alive counter
+        if status is _E2E_ERROR:
+            s.n_crc += 1
+            self._n_rejected += 1
+            self._sm_check(s, _P_ERROR)
+            return
+        s.last_counter = counter_of(data)  # E2E_P05Check: any CRC-valid frame is the new counter reference
+        if status is _E2E_REPEATED:
+            s.n_counter += 1
+            self._n_rejected += 1
+            self._sm_check(s, _P_REPEATED)
+            return
+        if status is _E2E_WRONGSEQ:
+            s.n_counter += 1
+            self._n_rejected += 1
+            self._sm_check(s, _P_WRONGSEQ)
+            return
+        raw = s.decode(data, False, False)  # raw integers; decode_choices=False, scaling=False
+        for name, lo, hi in s.ranges:
+            if not lo <= raw[name] <= hi:  # written so that a NaN (float signal) fails too
+                s.n_range += 1
+                self._n_rejected += 1
+                self._sm_check(s, _P_ERROR)
+                return
+        s.n_received += 1
+        s.last_valid_t = frame.timestamp
+        s.timed_out = False
+        if s.sm == _VALID:
+            # Hot path, E2E_SMAddStatus(OK) inlined: an OK never lowers the OK count nor raises the
+            # ERROR count, so a VALID machine stays VALID and only the window moves.
+            win, i = s.win, s.win_i
+            old = win[i]
+            if old != _P_OK:
+                win[i] = _P_OK
+                s.ok += 1
+                if old == _P_ERROR:
+                    s.err -= 1
+            i += 1
+            s.win_i = 0 if i == self._window else i
+            publish = True
+        else:
+            publish = self._sm_check(s, _P_OK) == _VALID
+        if publish:
+            values = self._values
+            for name, ci, scale, offset in s.chans:
+                values[ci] = raw[name] * scale + offset  # DBC linear conversion: physical = raw * factor + offset
+            s.new = True
+
+    def _sm_check(self, s: _Slot, status: int) -> int:
+        """AUTOSAR E2E_SMCheck for one frame status; returns the new state."""
+        state = s.sm
+        if state == _NODATA:
+            if status != _P_ERROR:  # NONEWDATA is never fed (see the module docstring)
+                self._sm_clear(s)
+                s.sm = _INIT
+            return s.sm
+        # E2E_SMAddStatus: the window is a ring; OK and ERROR counts kept incrementally.
+        win, i = s.win, s.win_i
+        old = win[i]
+        if old == _P_OK:
+            s.ok -= 1
+        elif old == _P_ERROR:
+            s.err -= 1
+        win[i] = status
+        if status == _P_OK:
+            s.ok += 1
+        elif status == _P_ERROR:
+            s.err += 1
+        i += 1
+        s.win_i = 0 if i == self._window else i
+        ok, err = s.ok, s.err
+        if state == _VALID:
+            if err > self._max_err_valid or ok < self._min_ok_valid:
+                s.sm = _INVALID
+        elif state == _INIT:
+            if err <= self._max_err_init and ok >= self._min_ok_init:
+                s.sm = _VALID
+            elif err > self._max_err_init:
+                s.sm = _INVALID
+        elif err <= self._max_err_invalid and ok >= self._min_ok_invalid:  # INVALID
+            s.sm = _VALID
+        return s.sm
+
+    def _sm_clear(self, s: _Slot) -> None:
+        """E2E_SMClearStatus: empty window, zero counts."""
+        s.win[:] = [_P_NA] * self._window
+        s.win_i = s.ok = s.err = 0
+
+    # ------------------------------------------------------------------ per tick
+    def tick_input(self, t: float, overrun: bool = False, tx_failed: int = 0) -> TickInput:
+        """Evaluate timeouts at ``t`` and return what the core sees at this tick.
+
+        Call it after ``on_frame`` for every frame stamped before ``t``. ``overrun`` and
+        ``tx_failed`` (frames the shell could not send so far) are passed through for the
+        live shell.
+        """
+        if self._t0 is None:
+            self._t0 = t
+        n = len(CHANNELS)
+        fresh = [False] * n
+        valid = [False] * n
+        nodes = [int(NodeStatus.OK)] * len(SENSOR_NODES)
+        for s in self._slot_list:
+            if not s.timed_out and s.timeout_s is not None:
+                if s.last_valid_t is not None:
+                    expired = t - s.last_valid_t > s.timeout_s
+                else:
+                    expired = self._first_timeout_s > 0.0 and t - self._t0 > self._first_timeout_s
+                if expired:
+                    self._timeout(s)
+            usable = s.sm == _VALID and not s.timed_out
+            for ci in s.channel_idx:
+                valid[ci] = usable
+            if s.new:
+                for ci in s.channel_idx:
+                    fresh[ci] = True
+                s.new = False
+            if s.node >= 0:
+                if s.sm == _INVALID:
+                    status = int(NodeStatus.INVALID)
+                elif not usable:
+                    status = int(NodeStatus.MISSING)
+                else:
+                    continue
+                if status > nodes[s.node]:
+                    nodes[s.node] = status
+        return TickInput(
+            t=t,
+            values=np.array(self._values, dtype=np.float64),
+            fresh=np.array(fresh, dtype=bool),
+            valid=np.array(valid, dtype=bool),
+            node_status=np.array(nodes, dtype=np.int8),
+            overrun=overrun,
+            rx_counts=(self._n_unknown, self._n_not_consumed, self._n_rejected),
+            tx_failed=tx_failed,
+        )
+
+    def _timeout(self, s: _Slot) -> None:
+        """One timeout event: count it, drop the counter reference, requalify a VALID machine."""
+        s.timed_out = True
+        s.n_timeout += 1
+        s.last_counter = None
+        if s.sm == _VALID:
+            self._sm_clear(s)
+            s.sm = _INIT
+
+    def power_cycle(self) -> None:
+        """Power off and on: every message back to NODATA with no counter reference and no
+        data, the first-timeout clock restarted; the frame counts keep counting."""
+        for s in self._slot_list:
+            s.last_counter = None
+            s.last_valid_t = None
+            s.timed_out = False
+            s.new = False
+            s.sm = _NODATA
+            self._sm_clear(s)
+        self._values = [math.nan] * len(CHANNELS)
+        self._t0 = None
+
+    # ------------------------------------------------------------------ reporting
+    @property
+    def counts(self) -> dict[str, int]:
+        """Frame counts: received (accepted), one key per rejection reason, and the ignored kinds."""
+        slots = self._slot_list
+        return {
+            "received": sum(s.n_received for s in slots),
+            "crc": sum(s.n_crc for s in slots),
+            "counter": sum(s.n_counter for s in slots),
+            "timeout": sum(s.n_timeout for s in slots),
+            "range": sum(s.n_range for s in slots),
+            "dlc": sum(s.n_dlc for s in slots),
+            "unknown": self._n_unknown,
+            "not_consumed": self._n_not_consumed,
+            "own": self._n_own,
+            "remote": self._n_remote,
+            "error_frames": self._n_error_frames,
+        }
+
+    def report(self) -> dict[str, Any]:
+        """The JSON-ready ``frames`` block of the replay and HIL reports."""
+        c = self.counts
+        return {
+            "received": c["received"],
+            "rejected": {reason: c[reason] for reason in REASONS},
+            "unknown": c["unknown"],
+            "not_consumed": c["not_consumed"],
+            "own": c["own"],
+            "remote": c["remote"],
+            "error_frames": c["error_frames"],
+        }
+
+    def message_states(self) -> dict[str, dict[str, Any]]:
+        """Per consumed message, for diagnostics: E2E state, window counts, counter, timing, counts."""
+        out: dict[str, dict[str, Any]] = {}
+        for s in self._slot_list:
+            out[s.name] = {
+                "frame_id": s.frame_id,
+                "node": SENSOR_NODES[s.node] if s.node >= 0 else None,
+                "state": SMState(s.sm).name,
+                "ok_count": s.ok,
+                "error_count": s.err,
+                "window": [PStatus(s.win[(s.win_i + k) % self._window]).name for k in range(self._window)],
+                "last_counter": s.last_counter,
+                "last_valid_t": s.last_valid_t,
+                "timed_out": s.timed_out,
+                "cycle_s": s.cycle_s,
+                "timeout_s": s.timeout_s,
+                "received": s.n_received,
+                "rejected": {"crc": s.n_crc, "counter": s.n_counter, "timeout": s.n_timeout, "range": s.n_range,
+                             "dlc": s.n_dlc},
+            }
+        return out

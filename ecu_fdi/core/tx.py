@@ -1,0 +1,172 @@
+"""The diagnoser's transmit side: the frames the ECU sends, built from one tick's results.
+
+Everything about them comes from the DBC (ids, layouts, ranges, cycle times): only the
+meaning of the signals is code.
+
+* ``FDI_Status`` every DBC cycle (20 ms): component fault flags, residual alarm and
+  not-completed flags, comm-lost flags per sensor node, ECU state, overrun count,
+  active DTC count.
+* ``FDI_DTC`` on every DTC status change, immediately, plus every DBC cycle (100 ms)
+  one DTC whose testFailed bit is set, round-robin (the cyclic repeat of active DTCs).
+* ``FDI_Residual`` every tick, one residual per frame, round-robin Res1..Res7.
+* ``FDI_BusStats`` every DBC cycle (100 ms): frames received with unknown ids, with DBC
+  ids the ECU does not consume, consumed frames rejected, frames the shell failed to
+  send; counts since power-up, saturating.
+
+Values outside a signal's DBC range are saturated to the range (a monitor value, not a
+measurement), so encoding never fails at run time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from cantools.database.can import Database
+
+from ecu_fdi.contract.dbc import cycle_time_s
+from ecu_fdi.contract.e2e import CRC_SIGNAL, COUNTER_SIGNAL, Protector
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.names import COMPONENTS, RESIDUALS, SENSOR_NODES
+from ecu_fdi.core.tick import DtcEvent, NodeStatus
+
+#: EcuState values of FDI_Status (DBC value table)
+STATE_INIT, STATE_RUN, STATE_DEGRADED, STATE_OVERRUN = 0, 1, 2, 3
+
+
+def candidate_mask(candidates: tuple[str, ...]) -> int:
+    """DTC_Candidates bit mask: bit0 Ks1 .. bit7 Bs4."""
+    mask = 0
+    for name in candidates:
+        mask |= 1 << COMPONENTS.index(name)
+    return mask
+
+
+def mask_candidates(mask: int) -> tuple[str, ...]:
+    """Inverse of :func:`candidate_mask`."""
+    return tuple(name for i, name in enumerate(COMPONENTS) if mask >> i & 1)
+
+
+def est_not_available(db: Database) -> float:
+    """DTC_EstChange's "not available" value: the most negative raw value, below the DBC range."""
+    sig = db.get_message_by_name("FDI_DTC").get_signal_by_name("DTC_EstChange")
+    return -(2 ** (sig.length - 1)) * sig.scale + sig.offset
+
+
+class _Saturator:
+    """Clips physical values into a message's DBC signal ranges before encoding."""
+
+    def __init__(self, protector: Protector) -> None:
+        self.limits = {
+            s.name: (s.minimum, s.maximum)
+            for s in protector.message.signals
+            if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
+        }
+
+    def __call__(self, signals: dict[str, float]) -> dict[str, float]:
+        out = {}
+        for name, value in signals.items():
+            lo, hi = self.limits[name]
+            if value != value:  # NaN: not available -> 0
+                value = 0.0
+            out[name] = min(max(value, lo), hi)
+        return out
+
+
+class Transmitter:
+    """Builds the ECU's output frames tick by tick (pure: no I/O, no clock)."""
+
+    def __init__(self, db: Database, dt: float) -> None:
+        self.dt = dt
+        self._status = Protector(db, "FDI_Status")
+        self._dtc = Protector(db, "FDI_DTC")
+        self._res = Protector(db, "FDI_Residual")
+        self._stats = Protector(db, "FDI_BusStats")
+        self._clip_stats = _Saturator(self._stats)
+        self._clip_status = _Saturator(self._status)
+        self._clip_dtc = _Saturator(self._dtc)
+        self._clip_res = _Saturator(self._res)
+        self._ids = {p: p.message.frame_id for p in (self._status, self._dtc, self._res, self._stats)}
+        self.est_not_available = est_not_available(db)
+        # Timers count ticks, not seconds (openpilot style).
+        self._status_every = self._ticks(db.get_message_by_name("FDI_Status"))
+        self._dtc_every = self._ticks(db.get_message_by_name("FDI_DTC"))
+        self._res_every = self._ticks(db.get_message_by_name("FDI_Residual"))
+        self._stats_every = self._ticks(db.get_message_by_name("FDI_BusStats"))
+        self._rr_dtc = 0
+        self._rr_res = 0
+
+    def status_due(self, tick: int) -> bool:
+        """True if the FDI_Status frame goes out at ``tick``."""
+        return tick % self._status_every == 0
+
+    def _ticks(self, message) -> int:
+        period = cycle_time_s(message)
+        return max(1, int(round(period / self.dt))) if period else 1
+
+    def _frame(self, protector: Protector, t: float, signals: dict[str, float]) -> Frame:
+        # Values are saturated to the DBC ranges by _Saturator, so cantools' checks are redundant.
+        return Frame(t, self._ids[protector], protector.encode(signals, strict=False))
+
+    def dtc_frame(self, t: float, dtc: int, status: int, est_change: float, candidates: tuple[str, ...]) -> Frame:
+        signals = self._clip_dtc({"DTC": float(dtc), "DTC_Status": float(status), "DTC_EstChange": est_change, "DTC_Candidates": float(candidate_mask(candidates))})
+        if est_change != est_change:  # NaN: no estimate yet -> the DBC's "not available" value
+            signals["DTC_EstChange"] = self.est_not_available
+        return self._frame(self._dtc, t, signals)
+
+    def step(
+        self,
+        tick: int,
+        t: float,
+        *,
+        residuals: np.ndarray,
+        thresholds: np.ndarray,
+        alarms: np.ndarray,
+        completed: np.ndarray,
+        stats: np.ndarray,
+        component_flags: tuple[bool, ...],
+        node_status: np.ndarray,
+        ecu_state: int,
+        overrun_count: int,
+        events: tuple[DtcEvent, ...],
+        active: list[tuple[int, int, float, tuple[str, ...]]],
+        rx_counts: tuple[int, int, int] = (0, 0, 0),
+        tx_failed: int = 0,
+    ) -> list[Frame]:
+        """The frames of this tick. ``active`` lists (dtc, status, est_change, candidates) with testFailed set."""
+        frames: list[Frame] = []
+        # Event-driven DTC frames first: a status change goes out at the tick it happens.
+        for ev in events:
+            frames.append(self.dtc_frame(t, ev.dtc, ev.status, ev.est_change, ev.candidates))
+        if tick % self._dtc_every == 0 and active:
+            self._rr_dtc %= len(active)
+            dtc, status, est, cands = active[self._rr_dtc]
+            self._rr_dtc += 1
+            frames.append(self.dtc_frame(t, dtc, status, est, cands))
+        if tick % self._status_every == 0:
+            sig: dict[str, float] = {"EcuState": float(ecu_state), "OverrunCount": float(min(overrun_count, 255)), "ActiveDtcCount": float(len(active))}
+            for name, flag in zip(COMPONENTS, component_flags, strict=True):
+                sig[f"Fault_{name}"] = float(flag)
+            for j in range(len(RESIDUALS)):
+                sig[f"ResAlarm_{j + 1}"] = float(bool(alarms[j]))
+                sig[f"ResNotCompleted_{j + 1}"] = float(not completed[j])
+            for k, node in enumerate(SENSOR_NODES):
+                sig[f"CommLost_{node}"] = float(node_status[k] != NodeStatus.OK)
+            frames.append(self._frame(self._status, t, self._clip_status(sig)))
+        if tick % self._res_every == 0:
+            j = self._rr_res
+            self._rr_res = (j + 1) % len(RESIDUALS)
+            n = j + 1
+            sig = {
+                "ResIndex": float(n),
+                f"Res{n}_Value": float(residuals[j]),
+                f"Res{n}_Threshold": float(thresholds[j]),
+                "Res_TestStat": float(stats[j]) if np.isfinite(stats[j]) else 0.0,
+                "Res_Alarm": float(bool(alarms[j])),
+                "Res_NotCompleted": float(not completed[j]),
+            }
+            frames.append(self._frame(self._res, t, self._clip_res(sig)))
+        if tick % self._stats_every == 0:
+            unknown, not_consumed, rejected = rx_counts
+            sig = {"RxUnknown": float(unknown), "RxNotConsumed": float(not_consumed),
+                   "RxRejected": float(rejected), "TxFailed": float(tx_failed)}
+            frames.append(self._frame(self._stats, t, self._clip_stats(sig)))
+        return frames

@@ -1,0 +1,225 @@
+"""The live ECU: a thin shell that owns the bus, the clock and the rate (STYLE point 2).
+
+It runs the same :class:`~ecu_fdi.core.ecu.Ecu` as replay, on a fixed-rate loop with absolute
+deadlines on a monotonic clock, and maps frame stamps to ECU time and ticks by the same
+:class:`~ecu_fdi.core.ecu.FrameClock` rule. A python-can Notifier thread only queues received
+frames, with their arrival time on that clock; the loop thread owns the ECU, so no lock
+is needed. The bus is injected (tests hand it a virtual bus).
+
+Frame time (``stamps``):
+
+* ``"bus"``: the bus's own receive timestamp (``msg.timestamp``). On SocketCAN that is
+  the kernel's, taken when the frame entered the socket layer, the same stamp that
+  ``candump -L`` on the same bus records. Ticks fall half a step after the first frame,
+  as in replay, and a tick sees exactly the frames stamped before it: replaying a
+  ``candump -L`` record of the bus (``ecu-fdi replay --time-scale``) runs the core on the
+  very same inputs and gives the same frames, as long as no tick overran.
+* ``"arrival"``: the time the Notifier thread took the frame off the bus, on the loop's
+  clock (buses whose timestamps come from another clock; the tests' fake clock).
+
+Kernel stamps are on the system (epoch) clock, the loop on the monotonic one. If the
+system clock is stepped during a run, stamps and ticks drift apart; a frame is then
+handed over by its arrival, at most two periods after it came, never held for ever.
+
+Overruns: a tick that starts more than one period after its deadline counts as an
+overrun, is reported to the core (status frame, overrun DTC; the core restarts its
+filters) and the missed ticks are skipped instead of bursting to catch up. With bus
+stamps a late tick still sees exactly the frames stamped before it, so a stall of up to
+``catch_up_ticks`` periods (default 10: 50 ms of ECU time) is caught up instead: the
+missed ticks run late, back to back, with the inputs they would have had, and are
+counted in ``late_ticks`` (``max_late_s`` is the worst lateness); their frames go out late.
+
+Garbage collection: the objects that exist when the loop starts are frozen
+(``gc.freeze``), so the collector's passes during the run only look at what the loop
+allocates. An overrun that happens anyway restarts the core's filters (``DiagnoserCore``).
+
+Shutdown: SIGINT/SIGTERM (or ``stop()``) end the loop and the Notifier stops with it. The
+bus belongs to the caller, who opened it and shuts it down (``ecu-fdi run`` does).
+"""
+
+from __future__ import annotations
+
+import collections
+import gc
+import signal
+import threading
+import time
+from collections.abc import Callable
+from typing import Literal
+
+import can
+
+from ecu_fdi.core.ecu import Ecu, FrameClock
+from ecu_fdi.contract.frame import Frame, to_message
+from ecu_fdi.core.tick import TickOutput
+
+
+class _Inbox(can.Listener):
+    """Notifier-side listener: stamps and queues frames, nothing else."""
+
+    def __init__(self, clock: Callable[[], float]) -> None:
+        self.queue: collections.deque[tuple[float, can.Message]] = collections.deque()
+        self.clock = clock
+        self.error: Exception | None = None
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.queue.append((self.clock(), msg))
+
+    def on_error(self, exc: Exception) -> None:  # a broken bus ends the run in the loop thread
+        self.error = exc
+
+
+class LiveEcu:
+    """The fixed-rate loop around an :class:`Ecu` on a bus (see the module docstring).
+
+    ``clock``/``sleep`` are the loop's monotonic clock, ``epoch`` the clock the bus stamps
+    frames with (the kernel's: the system clock); all three are injected for the tests.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        ecu: Ecu,
+        time_scale: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        stamps: Literal["arrival", "bus"] = "arrival",
+        catch_up_ticks: int = 10,
+        epoch: Callable[[], float] = time.time,
+    ) -> None:
+        if stamps not in ("arrival", "bus"):
+            raise ValueError(f"stamps: expected 'arrival' or 'bus', got {stamps!r}")
+        self.bus, self.ecu = bus, ecu
+        self.stamps = stamps
+        self.catch_up_ticks = catch_up_ticks
+        self.stamp0: float | None = None
+        self.time_scale = time_scale
+        self.clock, self.sleep, self.epoch = clock, sleep, epoch
+        self._stop = threading.Event()
+        self.ticks = 0
+        self.overruns = 0
+        self.late_ticks = 0  # ticks run more than a period late but caught up (bus stamps)
+        self.max_late_s = 0.0  # worst lateness of a tick start, in ECU seconds
+        self.sent = 0
+        self.send_errors = 0
+
+    def stop(self, *_: object) -> None:
+        self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGINT, self.stop)
+        signal.signal(signal.SIGTERM, self.stop)
+
+    def run(
+        self,
+        duration_s: float | None = None,
+        on_tick: Callable[[TickOutput], None] | None = None,
+        start_on_traffic: bool = False,
+    ) -> None:
+        """Run until stopped or until ``duration_s`` of ECU time has passed.
+
+        Wall deadlines sit on the absolute grid ``origin + n * period`` (no drift); tick n
+        is the :class:`FrameClock`'s tick n - 1, at ECU time ``(n - 1/2) dt``, and sees the
+        frames whose ECU time is before that (so a tick runs half a period after its ECU
+        time: the frames stamped just before it have had time to be read). A frame's ECU
+        time is ``FrameClock.ecu_time`` of its stamp (``self.stamps``), with the origin's
+        stamp as ECU time 0. With ``start_on_traffic`` the origin is the first frame,
+        otherwise the start of the call.
+        """
+        # Everything allocated so far (modules, DBC, calibration, filters) lives for the
+        # whole run: move it out of the collector's reach so that a full collection never
+        # scans it mid-loop (~20 ms here, ~20x that under an emulator: whole missed ticks).
+        # Before the Notifier starts, so that no frame waits through it (with traffic on the
+        # bus, the first frame would be that old and the first tick late).
+        gc.collect()
+        gc.freeze()
+        inbox = _Inbox(self.clock)
+        notifier = can.Notifier(self.bus, [inbox], timeout=0.05)
+        try:
+            origin, frame_clock = self._start(inbox, start_on_traffic)
+            if origin is not None:
+                self._loop(inbox, frame_clock, origin, duration_s, on_tick)
+        finally:
+            notifier.stop()
+
+    def _start(self, inbox: _Inbox, start_on_traffic: bool) -> tuple[float | None, FrameClock]:
+        """The origin of the wall grid (None if stopped before any traffic) and the frame clock."""
+        bus_stamps = self.stamps == "bus"
+        queue = inbox.queue
+        if start_on_traffic:
+            # Bench use: start the schedule with the first frame, so that an ECU started
+            # before its sensors does not time them out while they boot.
+            while not queue and not self._stop.is_set():
+                self.sleep(0.001)
+            if not queue:
+                return None, FrameClock(self.ecu.dt, self.time_scale)
+            origin, first = queue[0]
+            stamp0 = first.timestamp if bus_stamps else origin
+        else:
+            origin = self.clock()
+            stamp0 = self.epoch() if bus_stamps else origin
+        self.stamp0 = stamp0
+        return origin, FrameClock(self.ecu.dt, self.time_scale, origin=stamp0)
+
+    def _loop(self, inbox: _Inbox, frame_clock: FrameClock, origin: float, duration_s: float | None,
+              on_tick: Callable[[TickOutput], None] | None) -> None:
+        period = self.ecu.dt * self.time_scale  # wall seconds per tick
+        # with bus stamps a late tick still sees exactly its frames: catch up short stalls
+        overrun_after = period * (1 + (self.catch_up_ticks if self.stamps == "bus" else 0))
+        n = 1  # index of the next tick on the grid origin + n * period
+        while not self._stop.is_set():
+            deadline = origin + n * period
+            now = self.clock()
+            if now < deadline:
+                self.sleep(deadline - now)
+                now = self.clock()
+            late = now - deadline
+            overrun = late > overrun_after
+            if overrun:
+                self.overruns += 1
+                # Skip the missed ticks (stay on the grid) rather than burst to catch up.
+                n += int(late // period)
+                deadline = origin + n * period
+            elif late > period:
+                self.late_ticks += 1  # run late, back to back with the next ones: same inputs
+            self.max_late_s = max(self.max_late_s, late / self.time_scale)
+            frame_clock.k = n - 1
+            t_ecu = frame_clock.next_time()  # ECU time of this tick, exact on the grid
+            self._deliver(inbox, frame_clock, t_ecu, stale=deadline - 2.0 * period)
+            out = self.ecu.tick(t_ecu, overrun=overrun, tx_failed=self.send_errors)
+            self.ticks += 1
+            self._send(out)
+            if on_tick is not None:
+                on_tick(out)
+            if inbox.error is not None:
+                raise inbox.error
+            if duration_s is not None and n * self.ecu.dt >= duration_s - 0.5 * self.ecu.dt:
+                break
+            n += 1
+
+    def _deliver(self, inbox: _Inbox, frame_clock: FrameClock, t_ecu: float, stale: float) -> None:
+        """Hand the ECU the frames of ECU time before ``t_ecu``, in arrival order; a frame that
+        arrived before ``stale`` goes in whatever its stamp says (a bus clock that runs fast
+        must not hold frames back for ever)."""
+        queue = inbox.queue
+        bus_stamps = self.stamps == "bus"
+        ecu_time = frame_clock.ecu_time
+        on_frame = self.ecu.on_frame
+        while queue:
+            arrival, msg = queue[0]
+            t_frame = ecu_time(msg.timestamp if bus_stamps else arrival)
+            if t_frame >= t_ecu and arrival > stale:
+                break
+            queue.popleft()
+            on_frame(Frame(t_frame, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame,
+                           msg.is_error_frame))
+
+    def _send(self, out: TickOutput) -> None:
+        for f in out.frames:
+            try:
+                self.bus.send(to_message(f))
+                self.sent += 1
+            except can.CanError:
+                # full TX queue (ENOBUFS): the frame is lost; counted, reported in
+                # FDI_BusStats, and the next cycle's frames are tried again
+                self.send_errors += 1

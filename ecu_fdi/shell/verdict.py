@@ -1,0 +1,180 @@
+"""What a test bench sees: the diagnoser's DTC frames decoded off the bus, and the verdict.
+
+The HIL runner and offline replay both build their reports here, from ``FDI_DTC`` frames
+only (never from the ECU's internal state), exactly as a bench on the bus would.
+
+An *episode* of a DTC opens when its status has testFailed and confirmedDTC set
+(``detected_s`` = that frame's time, i.e. when the DTC became confirmed, or when
+testFailed rose again on an already confirmed DTC) and closes when testFailed falls
+(``cleared_s``). ``estimated_change`` is the last estimate carried while open.
+``component`` is the single candidate of the frame's DTC_Candidates mask, or None when
+the mask lists several (an ambiguous detection); communication and ECU DTCs (U codes)
+go to ``other_dtcs``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from cantools.database.can import Database
+
+from ecu_fdi.contract.uds import CONFIRMED_DTC, PENDING_DTC, TEST_FAILED, status_text
+from ecu_fdi.core.dtc import dtc_to_str
+from ecu_fdi.contract.e2e import E2EStatus, check, e2e_spec
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.names import COMPONENTS
+from ecu_fdi.core.tx import est_not_available, mask_candidates
+
+_MAIN_BITS = TEST_FAILED | PENDING_DTC | CONFIRMED_DTC
+
+
+@dataclass(slots=True)
+class DtcRecord:
+    """One decoded FDI_DTC frame."""
+
+    t: float
+    dtc: int
+    status: int
+    est_change: float | None  # None: the ECU had no estimate yet ("not available")
+    candidates: tuple[str, ...]
+
+
+@dataclass(slots=True)
+class Episode:
+    dtc: int
+    detected_s: float
+    candidates: set[str] = field(default_factory=set)
+    cleared_s: float | None = None
+    estimated_change: float | None = None
+
+
+class DtcMonitor:
+    """Consumes bus frames, keeps the FDI_DTC timeline and the DTC episodes."""
+
+    def __init__(self, db: Database, t0: float = 0.0) -> None:
+        self._msg = db.get_message_by_name("FDI_DTC")
+        self._spec = e2e_spec(db, self._msg)
+        self._est_na = est_not_available(db)
+        self._last_counter: int | None = None
+        self.t0 = t0  # subtracted from frame times (bus clock -> scenario time)
+        self.timeline: list[DtcRecord] = []  # status changes only
+        self.main_timeline: list[DtcRecord] = []  # changes of testFailed, pending or confirmed
+        self.rejected = 0  # DTC frames failing E2E (CRC)
+        self._status: dict[int, int] = {}
+        self._open: dict[int, Episode] = {}
+        self.episodes: list[Episode] = []
+
+    def on_frame(self, frame: Frame) -> DtcRecord | None:
+        if frame.arbitration_id != self._msg.frame_id or frame.is_extended_id:
+            return None
+        if len(frame.data) != self._msg.length or check(self._spec, frame.data, None) is E2EStatus.ERROR:
+            self.rejected += 1
+            return None
+        sig = self._msg.decode(frame.data, decode_choices=False)
+        est = float(sig["DTC_EstChange"])
+        rec = DtcRecord(
+            frame.timestamp - self.t0,
+            int(sig["DTC"]),
+            int(sig["DTC_Status"]),
+            None if est <= self._est_na else est,
+            mask_candidates(int(sig["DTC_Candidates"])),
+        )
+        self._apply(rec)
+        return rec
+
+    def _apply(self, rec: DtcRecord) -> None:
+        prev = self._status.get(rec.dtc)
+        if prev != rec.status:
+            self.timeline.append(rec)
+            self._status[rec.dtc] = rec.status
+            if (prev or 0) & _MAIN_BITS != rec.status & _MAIN_BITS:
+                self.main_timeline.append(rec)
+        ep = self._open.get(rec.dtc)
+        failed = bool(rec.status & TEST_FAILED)
+        if ep is None and failed and rec.status & CONFIRMED_DTC:
+            ep = Episode(rec.dtc, rec.t)
+            self._open[rec.dtc] = ep
+            self.episodes.append(ep)
+        if ep is None:
+            return
+        if failed:
+            ep.candidates.update(rec.candidates)
+            if rec.est_change is not None:
+                ep.estimated_change = rec.est_change
+        else:
+            ep.cleared_s = rec.t
+            del self._open[rec.dtc]
+
+    def detections(self) -> list[dict]:
+        """Suspension-fault episodes (C codes) in the report's JSON form."""
+        out = []
+        for ep in self.episodes:
+            text = dtc_to_str(ep.dtc)
+            if text[0] != "C":
+                continue
+            cands = sorted(ep.candidates, key=_component_order)
+            out.append(
+                {
+                    "component": cands[0] if len(cands) == 1 else None,
+                    "candidates": cands,
+                    "dtc": text,
+                    "detected_s": round(ep.detected_s, 6),
+                    "cleared_s": None if ep.cleared_s is None else round(ep.cleared_s, 6),
+                    "estimated_change": None if ep.estimated_change is None else round(ep.estimated_change, 6),
+                }
+            )
+        return out
+
+    def other_dtcs(self) -> list[dict]:
+        """Communication and ECU episodes (U codes)."""
+        return [
+            {
+                "dtc": dtc_to_str(ep.dtc),
+                "detected_s": round(ep.detected_s, 6),
+                "cleared_s": None if ep.cleared_s is None else round(ep.cleared_s, 6),
+            }
+            for ep in self.episodes
+            if dtc_to_str(ep.dtc)[0] != "C"
+        ]
+
+    def timeline_lines(self, every_change: bool = False) -> list[str]:
+        """Human-readable DTC timeline: one line per change of testFailed, pending or
+        confirmed (``every_change``: per change of any status bit, e.g. the test-completed
+        bits clearing at start-up)."""
+        lines = []
+        for rec in self.timeline if every_change else self.main_timeline:
+            flags = _status_text(rec.status)
+            extra = ""
+            if rec.candidates:
+                extra = f"  {'/'.join(rec.candidates)}"
+                if dtc_to_str(rec.dtc)[0] == "C":
+                    extra += "  est n/a" if rec.est_change is None else f"  est {rec.est_change * 100:+.1f} %"
+            lines.append(f"{rec.t:9.3f} s  {dtc_to_str(rec.dtc)}  status 0x{rec.status:02X} {flags}{extra}")
+        return lines
+
+
+def _component_order(name: str) -> int:
+    return COMPONENTS.index(name)
+
+
+def _status_text(status: int) -> str:
+    return f"[{status_text(status)}]"
+
+
+class ResidualMonitor:
+    """Collects the FDI_Residual monitor frames: per residual, time, value, threshold, flags."""
+
+    def __init__(self, db: Database, t0: float = 0.0) -> None:
+        self._msg = db.get_message_by_name("FDI_Residual")
+        self.t0 = t0
+        self.series: dict[int, list[tuple[float, float, float, bool, bool]]] = {j: [] for j in range(1, 8)}
+
+    def on_frame(self, frame: Frame) -> None:
+        if frame.arbitration_id != self._msg.frame_id or frame.is_extended_id or len(frame.data) != self._msg.length:
+            return
+        sig = self._msg.decode(frame.data, decode_choices=False)
+        j = int(sig["ResIndex"])
+        if j in self.series:
+            self.series[j].append(
+                (frame.timestamp - self.t0, float(sig[f"Res{j}_Value"]), float(sig[f"Res{j}_Threshold"]), bool(sig["Res_Alarm"]), bool(sig["Res_NotCompleted"]))
+            )

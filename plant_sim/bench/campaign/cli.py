@@ -1,0 +1,211 @@
+"""``fdi-campaign``: a Monte Carlo validation campaign of the diagnoser, and its report.
+
+A thin shell around :func:`plant_sim.bench.campaign.execute.run_campaign` and
+:func:`plant_sim.bench.campaign.report.write_report`: it owns the output folder and the
+progress bar. Records are appended to ``DIR/runs.jsonl`` as runs finish (an interrupted
+or crashed campaign keeps what it did), and the file is rewritten sorted by run index
+at the end, so two executions of the same spec give the same file byte for byte.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from ecu_fdi.contract.cli import guarded
+from ecu_fdi.contract.errors import FdiError
+
+DESCRIPTION = """\
+Run many varied plant + ECU runs drawn from a campaign spec (faults of every component over
+a range of sizes, ISO 8608 and sine roads, speeds and steering manoeuvres, sensor noise seeds,
+plant parameters dispersed around the ECU's calibration, healthy runs) and report detection
+and isolation rates, detection delays, estimate errors, false alarms per hour of healthy
+driving and the smallest change each component's test detects in 95 % of runs.
+
+Each run is the plant as fast as it goes feeding its frames straight into the ECU core (the
+path of `ecu-fdi replay`); it is judged from the ECU's DTC frames. Runs draw their seeds from
+the spec's seed and their index: the same spec gives the same results on any number of
+workers, locally or on a Dask cluster. A run that fails is reported with its index and seed
+and does not stop the campaign.
+
+The spec schema is in the docstring of plant_sim/campaign/spec.py; campaigns/ has examples.
+"""
+
+EPILOG = """\
+examples:
+  fdi-campaign campaigns/smoke.toml --out smoke-report              # local, one worker per CPU
+  fdi-campaign campaigns/smoke.toml --out roc --sweep               # + ROC over threshold factors
+  fdi-campaign campaigns/full.toml --out full --scheduler tcp://10.0.0.5:8786
+  fdi-campaign campaigns/smoke.toml --only 17 --out rerun-17        # rerun one run
+  fdi-campaign campaigns/smoke.toml --only 17 --plot-runs --out rerun-17   # ... and plot its residuals
+
+DIR gets summary.md (read it first), summary.json, runs.jsonl (one line per run: parameters,
+seed, outcome) and PNG plots (with matplotlib: pip install '.[plot]').
+
+exit status: 0 all runs completed (whatever their verdicts), 1 some runs failed (listed in
+summary.md), 2 bad input (spec, options, output folder, unreachable scheduler), 130 interrupted
+(Ctrl-C: the runs finished so far are in DIR/runs.jsonl and the report).
+"""
+
+DEFAULT_SWEEP = (0.5, 0.7, 1.0, 1.4, 2.0, 3.0)
+
+
+def _factors(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, e.g. 0.5,1,2; got {text!r}") from None
+    if not values or any(not 0.1 <= v <= 10.0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected threshold factors in 0.1..10, got {text!r}")
+    return tuple(sorted(set(values)))
+
+
+def _indices(text: str) -> list[int]:
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                lo, hi = (int(v) for v in part.split("-", 1))
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected run indices like 3 or 0-9,17; got {text!r}") from None
+    return sorted(set(out))
+
+
+def _workers(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of workers, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1 worker, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fdi-campaign", description=DESCRIPTION, epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("spec", metavar="SPEC.toml", help="campaign spec (see campaigns/)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created; must not hold another campaign unless --force)")
+    p.add_argument("--workers", type=_workers, metavar="N", help="local worker processes (default: the CPU count; 1 runs in this process)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster, e.g. tcp://host:8786 (pip install '.[cluster]')")
+    p.add_argument("--sweep", nargs="?", type=_factors, const=DEFAULT_SWEEP, metavar="F,F,...",
+                   help=f"also replay every run with these evaluator threshold factors and plot ROC curves (default grid: {','.join(f'{f:g}' for f in DEFAULT_SWEEP)})")
+    p.add_argument("--only", type=_indices, metavar="I[,J-K]", help="run only these run indices (e.g. to rerun one from runs.jsonl)")
+    p.add_argument("--plot-runs", action="store_true", help="with --only: also plot each run's residuals, thresholds, fault window and detections to DIR/run-I.png (as fdi-hil --plot)")
+    p.add_argument("--force", action="store_true", help="overwrite a previous campaign's report in DIR")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    return guarded(_main, build_parser().parse_args(argv), "fdi-campaign")
+
+
+def _rerun_command(spec_path: str, index: int) -> str:
+    return f"fdi-campaign {shlex.quote(spec_path)} --only {index} --out rerun-{index}"
+
+
+def _main(args: argparse.Namespace) -> int:
+    from plant_sim.bench.campaign.execute import default_workers, run_campaign
+    from plant_sim.bench.campaign.report import write_report
+    from plant_sim.bench.campaign.spec import load_spec
+
+    spec = load_spec(args.spec)
+    if args.only is not None:
+        bad = [i for i in args.only if not 0 <= i < spec.n_runs]
+        if bad:
+            raise FdiError(f"--only: expected run indices 0..{spec.n_runs - 1} of {args.spec}, got {bad[0]}")
+    if args.plot_runs and (args.only is None or len(args.only) > 20):
+        raise FdiError("--plot-runs: expected --only with at most 20 runs (one plot each)")
+    indices = args.only if args.only is not None else list(range(spec.n_runs))
+    factors = args.sweep if args.sweep else (1.0,)
+    if args.sweep and 1.0 not in factors:
+        factors = tuple(sorted((*factors, 1.0)))  # the report's main figures are at the design factor
+
+    out = Path(args.out)
+    runs_path = out / "runs.jsonl"
+    if out.exists() and not out.is_dir():
+        raise FdiError(f"--out {out}: expected a folder, got a file")
+    if runs_path.exists() and not args.force:
+        raise FdiError(f"--out {out}: holds a previous campaign (runs.jsonl); choose another folder or pass --force")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fh = open(runs_path, "w", encoding="utf-8")
+    except OSError as exc:
+        raise FdiError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
+
+    workers = 1 if args.scheduler is None and len(indices) <= 1 else (args.workers or default_workers())
+    where = f"Dask scheduler {args.scheduler}" if args.scheduler else (
+        "this process" if workers == 1 else f"{workers} local worker processes")
+    print(f"fdi-campaign: {spec.name}: {len(indices)} runs of {spec.duration_s:g} s"
+          f"{f', threshold factors {list(factors)}' if len(factors) > 1 else ''} on {where}", file=sys.stderr)
+    spec_arg = str(args.spec)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        tqdm.monitor_interval = 0  # no monitor thread: the local pool forks this process
+        bar = tqdm(total=len(indices), unit="run", file=sys.stderr, desc=spec.name, dynamic_ncols=True)
+    failures = 0
+    done: list[dict] = []  # completion order; also what an interrupted campaign reports on
+
+    def on_record(record: dict) -> None:
+        nonlocal failures
+        record["rerun"] = _rerun_command(spec_arg, record["index"])
+        done.append(record)
+        fh.write(json.dumps(record, sort_keys=True) + "\n")
+        fh.flush()
+        if record["status"] != "ok":
+            failures += 1
+            message = f"run {record['index']} (seed {record['seed']}) failed: {record['error']}"
+            (bar.write if bar is not None else lambda m: print(m, file=sys.stderr))(message)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(failed=failures, refresh=False)
+
+    started = time.perf_counter()
+    interrupted = False
+    try:
+        run_campaign(spec, indices, factors, workers=workers, scheduler=args.scheduler, on_record=on_record)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        fh.close()
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - started
+    records = sorted(done, key=lambda r: r["index"])
+    # runs.jsonl sorted by index: the same spec gives the same file wherever it ran
+    runs_path.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records), encoding="utf-8")
+    timing = {"workers": None if args.scheduler else workers, "scheduler": args.scheduler, "wall_s": wall,
+              "runs_per_min": 60.0 * len(records) / wall if wall > 0 else None, "runs": len(records),
+              "interrupted": interrupted}
+    result = write_report(out, spec, records, factors=factors if len(factors) > 1 else None, timing=timing)
+    print(f"fdi-campaign: {len(records)} runs in {wall:.1f} s ({timing['runs_per_min']:.1f} runs/min), "
+          f"{failures} failed; report: {out / 'summary.md'}", file=sys.stderr)
+    for name in result.get("files", []):
+        print(f"  {name}", file=sys.stderr)
+    if args.plot_runs and not interrupted:
+        from plant_sim.bench.campaign.run import plot_run
+
+        for i in indices:
+            path = out / f"run-{i}.png"
+            plot_run(spec, i, path)
+            print(f"  {path}", file=sys.stderr)
+    if interrupted:
+        print(f"fdi-campaign: interrupted after {len(records)} of {len(indices)} runs; the report covers those",
+              file=sys.stderr)
+        return 130
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

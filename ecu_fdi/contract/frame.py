@@ -13,7 +13,7 @@ import can
 
 @dataclass(frozen=True, slots=True)
 class Frame:
-    """One classic CAN frame: timestamp (s), id, payload and flags."""
+    """One CAN frame: timestamp (s), id, payload and flags (``is_fd``: a CAN FD frame)."""
 
     timestamp: float
     arbitration_id: int
@@ -22,6 +22,7 @@ class Frame:
     is_remote_frame: bool = False
     is_error_frame: bool = False
     channel: str | None = None
+    is_fd: bool = False
 
     @property
     def dlc(self) -> int:
@@ -38,6 +39,7 @@ def from_message(msg: can.Message) -> Frame:
         is_remote_frame=msg.is_remote_frame,
         is_error_frame=msg.is_error_frame,
         channel=None if msg.channel is None else str(msg.channel),
+        is_fd=bool(msg.is_fd),
     )
 
 
@@ -51,4 +53,5 @@ def to_message(frame: Frame) -> can.Message:
         is_remote_frame=frame.is_remote_frame,
         is_error_frame=frame.is_error_frame,
         channel=frame.channel,
+        is_fd=frame.is_fd,
     )

@@ -79,6 +79,7 @@ import math
 import numpy as np
 from numba import njit
 
+from ecu_fdi.contract.names import CHANNELS, CORNERS
 from plant_sim.params import (
     P_AREA,
     P_BS,
@@ -113,7 +114,6 @@ from plant_sim.params import (
     VehicleParams,
 )
 
-CORNERS = ("FL", "FR", "RL", "RR")
 
 # ---- states -------------------------------------------------------------------------
 STATE_NAMES: tuple[str, ...] = (
@@ -448,15 +448,7 @@ def make_input(
 
 
 #: Names of ``outputs``: the DBC signals first, then the exact extras.
-DBC_OUTPUTS: tuple[str, ...] = (
-    *(f"SpringForce_{c}" for c in CORNERS),
-    *(f"WheelSpeedZ_{c}" for c in CORNERS),
-    "BodyVx", "BodyVy", "BodyVz",
-    "BodyRateX", "BodyRateY", "BodyRateZ",
-    "BodyRoll", "BodyPitch",
-    *(f"MotorTorque_{c}" for c in CORNERS),
-    "SteerAngle",
-)  # fmt: skip
+DBC_OUTPUTS: tuple[str, ...] = (*CHANNELS, "SteerAngle")
 EXTRA_OUTPUTS: tuple[str, ...] = (
     *(f"SpringForceRate_{c}" for c in CORNERS),  # dFs/dt = Ks_eff sd, N/s
     *(f"CompressionSpeed_{c}" for c in CORNERS),  # sd_i = WheelSpeedZ_i - CornerSpeedZ_i, m/s

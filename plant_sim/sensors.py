@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from cantools.database.can import Database, Message
 
-from ecu_fdi.contract.dbc import cycle_time_s
+from ecu_fdi.contract.dbc import cycle_time_s, raw_limits
 from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, Protector
 from ecu_fdi.contract.errors import ConfigError, ContractError
 from ecu_fdi.contract.frame import Frame
@@ -102,7 +102,7 @@ class SensorModel:
                 names.append(s.name)
                 scale.append(float(s.scale))
                 offset.append(float(s.offset))
-                lo, hi = _raw_limits(s)
+                lo, hi = (float(x) for x in raw_limits(s))
                 raw_lo.append(lo)
                 raw_hi.append(hi)
             plans.append(_MessagePlan(m.name, Protector(db, m), m.frame_id, bool(m.is_extended_frame),
@@ -175,21 +175,3 @@ class SensorModel:
             out.append(Frame(t, plan.frame_id, data, plan.is_extended_id))
             self.frames_sent[plan.name] += 1
         return out
-
-
-def _raw_limits(signal) -> tuple[float, float]:
-    """Raw-value limits of a signal: its DBC range, intersected with what its bit width holds."""
-    if not signal.scale > 0:
-        raise ContractError(f"DBC signal {signal.name}: expected a scale > 0, got {signal.scale}")
-    if signal.is_signed:
-        bits_lo, bits_hi = -(2 ** (signal.length - 1)), 2 ** (signal.length - 1) - 1
-    else:
-        bits_lo, bits_hi = 0, 2**signal.length - 1
-    lo, hi = float(bits_lo), float(bits_hi)
-    if signal.minimum is not None:
-        lo = max(lo, math.ceil((signal.minimum - signal.offset) / signal.scale - 1e-9))
-    if signal.maximum is not None:
-        hi = min(hi, math.floor((signal.maximum - signal.offset) / signal.scale + 1e-9))
-    if lo > hi:
-        raise ContractError(f"DBC signal {signal.name}: range [{signal.minimum}, {signal.maximum}] holds no raw value")
-    return float(lo), float(hi)

@@ -1,7 +1,7 @@
 """Acceptance of the whole system (issue 3, section 8), judged from the bus like a bench.
 
 Every run goes plant -> virtual CAN bus -> ECU -> virtual CAN bus -> bench
-(``plant_sim.bench.hil.run_virtual``); the verdict comes from the FDI_DTC frames only.
+(``plant_sim.bench.inprocess.run_virtual``); the verdict comes from the FDI_DTC frames only.
 Figures of the paper (READING section 7) with noise "none" and with the default sensor
 noise over five seeds; the healthy run; every single fault; a double damper fault.
 
@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from plant_sim.bench.hil import checks, run_virtual
+from plant_sim.bench.checks import checks
+from plant_sim.bench.inprocess import run_virtual
 from plant_sim.scenario import FaultSpec, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -14,7 +14,7 @@ from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.logio import CandumpWriter
 from ecu_fdi.shell.replay import replay
-from plant_sim.bench import hil
+from plant_sim.bench import checks, processes
 
 DB = default_database()
 
@@ -38,7 +38,7 @@ def test_a_slowed_record_is_judged_on_the_ecu_time_base(tmp_path):
     with CandumpWriter(record) as w:
         for f in sorted(frames + res.out_frames, key=lambda f: f.timestamp):
             w.write(Frame(epoch0 + (f.timestamp - t_first) * scale, f.arbitration_id, f.data))
-    dtcs, _, judged = hil.judge_record(record, DB, scale, None)
+    dtcs, _, judged = processes.judge_record(record, DB, scale, None)
     got = dtcs.detections()
     assert [d["dtc"] for d in got] == [d["dtc"] for d in want]
     # the candump text keeps 1 us of the slowed stamps: 50 ns of ECU time
@@ -46,7 +46,7 @@ def test_a_slowed_record_is_judged_on_the_ecu_time_base(tmp_path):
         assert g["detected_s"] == pytest.approx(w["detected_s"] - t_first, abs=1e-6)
     assert judged[0].timestamp == 0.0 and len(judged) == len(frames) + len(res.out_frames)
     # frames after the scenario's duration are not judged
-    cut = hil.judge_record(record, DB, scale, got[0]["detected_s"] - 0.01)[0]
+    cut = processes.judge_record(record, DB, scale, got[0]["detected_s"] - 0.01)[0]
     assert cut.detections() == []
 
 
@@ -62,7 +62,7 @@ def _det(dtc: str, t: float) -> dict:
     ([], [], True),
 ])
 def test_the_reference_comparison_wants_the_same_dtcs_within_the_tolerance(bus, virtual, ok):
-    out = hil.compare_reference(bus, virtual, 0.015)
+    out = checks.compare_reference(bus, virtual, 0.015)
     assert out["ok"] is ok
     assert out["same_dtcs"] is ([d["dtc"] for d in bus] == [d["dtc"] for d in virtual])
 

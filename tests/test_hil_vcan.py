@@ -30,7 +30,7 @@ import pytest
 import vcan_gate
 from ecu_fdi.contract.dbc import default_database
 from ecu_fdi.contract.logio import read_trace
-from plant_sim.bench import hil
+from plant_sim.bench import hil, processes
 
 FILES = Path(__file__).resolve().parent / "files"
 ROOT = Path(__file__).resolve().parent.parent
@@ -182,13 +182,13 @@ def test_canplayer_playing_the_plants_offline_log_drives_the_live_ecu_to_the_sam
 
     args = types.SimpleNamespace(interface="socketcan", channel=vcan_gate.CHANNEL, time_scale=SCALE, calibration=None)
     ecu_report = tmp_path / "ecu.json"
-    ecu = hil.start_ecu(args, ecu_report)
+    ecu = processes.start_ecu(args, ecu_report)
     try:
         player = subprocess.run(["canplayer", "-I", str(slow)], capture_output=True, text=True, timeout=4.0 * SCALE * 3)
         assert player.returncode == 0, player.stderr
         time.sleep(0.1 * SCALE)
     finally:
-        hil.stop_process(ecu)
+        processes.stop_process(ecu)
     live = json.loads(ecu_report.read_text())
     want = json.loads(offline.read_text())
     print("live ECU:", {k: live[k] for k in ("ticks", "overruns", "send_errors", "other_dtcs", "detections")})
@@ -210,7 +210,7 @@ def test_python_can_player_plays_our_log_onto_vcan0_frame_for_frame(tmp_path):
                            "virtual", "--no-realtime", "--log", str(log)], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     sent = list(read_trace(log))
-    recorder = hil.Recorder("socketcan", vcan_gate.CHANNEL, rec)
+    recorder = processes.Recorder("socketcan", vcan_gate.CHANNEL, rec)
     try:
         time.sleep(1.0)  # candump up
         proc = subprocess.run([sys.executable, "-m", "can.player", "-i", "socketcan", "-c", vcan_gate.CHANNEL,

@@ -11,7 +11,7 @@ the DBC; the report keys from issue 3 section 7; the DTC of Ks1 from the DTC tab
 detection window from the injected fault and the acceptance limits of issue 3 section 8
 (confirmed within 1.0 s of onset, testFailed cleared within 1.5 s after the window,
 estimate within 3 points, default noise); the reference detections from the in-process
-HIL run (``plant_sim.bench.hil.run_virtual``), which must agree within one ECU step.
+HIL run (``plant_sim.bench.inprocess.run_virtual``), which must agree within one ECU step.
 """
 
 from __future__ import annotations
@@ -165,7 +165,7 @@ def test_report_has_the_keys_of_the_issue_and_the_fault(replayed, plant_log):
 
 # ------------------------------------------------------------------------------ same as the HIL run
 def test_replay_of_the_plant_log_matches_the_in_process_hil_run(replayed):
-    from plant_sim.bench.hil import run_virtual
+    from plant_sim.bench.inprocess import run_virtual
 
     hil = run_virtual(SCENARIO, channel="rb-replay-hil")
     ref = hil.dtcs.detections()

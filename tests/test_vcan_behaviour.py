@@ -37,7 +37,7 @@ from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.contract.dbc import default_database
 from ecu_fdi.core.dtc import OVERRUN, node_dtc
 from ecu_fdi.contract.names import SENSOR_NODES
-from plant_sim.bench import hil
+from plant_sim.bench import processes
 
 FILES = Path(__file__).resolve().parent / "files"
 SCENARIO = FILES / "vcan_faults.toml"
@@ -72,15 +72,15 @@ def session(tmp_path_factory) -> Session:
     tmp = tmp_path_factory.mktemp("behaviour")
     record = tmp / "bus.log"
     args = SimpleNamespace(interface="socketcan", channel=vcan_gate.CHANNEL, time_scale=SCALE, calibration=None, noise=None, seed=None)
-    recorder = hil.Recorder("socketcan", vcan_gate.CHANNEL, record)
+    recorder = processes.Recorder("socketcan", vcan_gate.CHANNEL, record)
     watch = can.Bus(interface="socketcan", channel=vcan_gate.CHANNEL, ignore_config=True)
     ecu = plant = None
     try:
         # The ECU's socket gets a small receive buffer (the default is sized at socket
         # creation from net.core.rmem_default): the stall below must overflow it.
         with small_receive_buffer(RCVBUF):
-            ecu = hil.start_ecu(args, tmp / "ecu1.json")
-        plant = subprocess.Popen(hil.plant_command(args, SCENARIO), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            ecu = processes.start_ecu(args, tmp / "ecu1.json")
+        plant = subprocess.Popen(processes.plant_command(args, SCENARIO), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         first = watch.recv(timeout=300)
         assert first is not None, "the plant sent nothing"
         t_first = time.monotonic()
@@ -99,13 +99,13 @@ def session(tmp_path_factory) -> Session:
         at(KILL_ECU)
         ecu.kill()
         ecu.wait()
-        ecu = hil.start_ecu(args, tmp / "ecu2.json")
+        ecu = processes.start_ecu(args, tmp / "ecu2.json")
         restart_s = (time.monotonic() - t_first) / SCALE
         at(KILL_PLANT)
         plant.kill()
-        plant_out = hil.stop_process(plant)
+        plant_out = processes.stop_process(plant)
         at(END)
-        hil.stop_process(ecu)
+        processes.stop_process(ecu)
     finally:
         if watch is not None:
             watch.shutdown()
@@ -114,7 +114,7 @@ def session(tmp_path_factory) -> Session:
                 proc.kill()
                 proc.wait()
         recorder.stop()
-    dtcs, _, frames = hil.judge_record(record, DB, SCALE, None)
+    dtcs, _, frames = processes.judge_record(record, DB, SCALE, None)
     return Session(dtcs, frames, restart_s, plant_out, RCVBUF)
 
 
@@ -226,10 +226,10 @@ def test_a_full_tx_queue_enobufs_keeps_the_ecu_running_counting_and_sending_afre
     subprocess.run([tc, "qdisc", "add", "dev", dev, "root", "tbf", "rate", "1kbit", "burst", "32", "limit", "32"],
                    check=True, capture_output=True, text=True)
     shaped = True
-    recorder = hil.Recorder("socketcan", dev, record)
+    recorder = processes.Recorder("socketcan", dev, record)
     ecu = None
     try:
-        ecu = hil.start_ecu(args, report, start_on_traffic=False)
+        ecu = processes.start_ecu(args, report, start_on_traffic=False)
         t_start = time.monotonic()
         time.sleep(1.0 * SCALE)
         subprocess.run([tc, "qdisc", "del", "dev", dev, "root"], check=True, capture_output=True, text=True)
@@ -239,13 +239,13 @@ def test_a_full_tx_queue_enobufs_keeps_the_ecu_running_counting_and_sending_afre
     finally:
         if shaped:
             subprocess.run([tc, "qdisc", "del", "dev", dev, "root"], capture_output=True)
-        hil.stop_process(ecu)
+        processes.stop_process(ecu)
         recorder.stop()
     rep = __import__("json").loads(report.read_text())
     # the loop kept its rate through it: no overrun, every tick run
     assert rep["overruns"] == 0 and rep["ticks"] >= 0.95 * 2.0 / 0.005
     assert rep["send_errors"] > 50, rep
-    frames = [f for f in hil.judge_record(record, DB, SCALE, None)[2] if f.arbitration_id in ECU_IDS]
+    frames = [f for f in processes.judge_record(record, DB, SCALE, None)[2] if f.arbitration_id in ECU_IDS]
     t0 = frames[0].timestamp
     stats = [(f.timestamp - t0, STATS.decode(f.data)["TxFailed"]) for f in frames if f.arbitration_id == STATS.frame_id]
     status = [f.timestamp - t0 for f in frames if f.arbitration_id == STATUS.frame_id]

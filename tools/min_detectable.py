@@ -3,7 +3,7 @@
 
 For each of Ks1..Ks4, Bs1..Bs4 it runs that component's single-fault scenario
 (``scenarios/single/<component>.toml``, road input at every wheel) through plant, virtual
-bus and ECU (``plant_sim.bench.hil.run_virtual``), with the fault's magnitude swept upwards,
+bus and ECU (``plant_sim.bench.inprocess.run_virtual``), with the fault's magnitude swept upwards,
 both signs, and prints the smallest magnitude that is confirmed for the right component
 (never another) during the fault window, for every seed given. Prints a table; asserts
 nothing.
@@ -24,7 +24,7 @@ SIZES = (0.005, 0.0075, 0.01, 0.0125, 0.015, 0.02, 0.025, 0.03, 0.04, 0.05)
 
 
 def isolated(component: str, change: float, seed: int | None, noise: str) -> tuple[bool, float | None]:
-    from plant_sim.bench.hil import run_virtual
+    from plant_sim.bench.inprocess import run_virtual
     from plant_sim.scenario import load_scenario
 
     base = load_scenario(ROOT / "scenarios" / "single" / f"{component.lower()}.toml")

@@ -68,15 +68,6 @@ from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS, RESIDUALS
 N_RES = len(RESIDUALS)
 N_COMP = len(COMPONENTS)
 
-# ResidualGenerator._terms unpacks a tick's values positionally, in this order
-_UNPACK_ORDER = (
-    *(f"SpringForce_{c}" for c in CORNERS), *(f"WheelSpeedZ_{c}" for c in CORNERS),
-    "BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY", "BodyRateZ", "BodyRoll", "BodyPitch",
-    *(f"MotorTorque_{c}" for c in CORNERS),
-)  # fmt: skip
-if CHANNELS != _UNPACK_ORDER:
-    raise ImportError(f"ecu_fdi.core.residuals: expected ecu_fdi.contract.names.CHANNELS = {_UNPACK_ORDER}, got {CHANNELS}")
-
 #: Derivative keys accepted by :func:`residuals_exact` (d/dt of these channels).
 DERIVATIVE_KEYS = (*(f"SpringForce_{c}" for c in CORNERS), "BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY")
 
@@ -382,6 +373,7 @@ class ResidualGenerator:
 
     def _terms(self, vals: np.ndarray) -> None:
         """Fill u = [Fs(4), g(3), v(4), b(3), Fs(4)] from one tick's values."""
+        # positionally, in the order of ecu_fdi.contract.names.CHANNELS (its index comments)
         (fs1, fs2, fs3, fs4, mu1, mu2, mu3, mu4, vx, vy, vz, wx, wy, wz, ph, th, t1, t2, t3, t4) = vals.tolist()
         m, Ixx, Iyy, Izz, h, R, g, ka = self._par
         (x1, y1), (x2, y2), (x3, y3), (x4, y4) = self._xy

@@ -116,14 +116,13 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Callable
-from fractions import Fraction
 from typing import Any
 
 import numpy as np
 from cantools.database.can import Database, Message, Signal
 
 from ecu_fdi.core.calibration import RxConfig
-from ecu_fdi.contract.dbc import ECU_NODE, cycle_time_s
+from ecu_fdi.contract.dbc import ECU_NODE, cycle_time_s, raw_limits
 from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, E2ESpec, E2EStatus, check, counter_of, e2e_spec
 from ecu_fdi.contract.errors import ContractError
 from ecu_fdi.contract.frame import Frame
@@ -185,7 +184,7 @@ class _Slot:
         self.decode: Callable[..., dict[str, Any]] = message.decode_simple
         #: (signal, raw_lo, raw_hi) for every signal with a range, E2E bytes excluded (always in range)
         self.ranges = tuple(
-            (sig.name, *_raw_bounds(sig)) for sig in message.signals if sig.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
+            (sig.name, *raw_limits(sig)) for sig in message.signals if sig.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
         )
         #: (signal, channel index, scale, offset) for the signals the core consumes
         self.chans: tuple[tuple[str, int, float, float], ...] = ()
@@ -203,28 +202,6 @@ class _Slot:
         self.ok = 0
         self.err = 0
         self.n_received = self.n_crc = self.n_counter = self.n_range = self.n_dlc = self.n_timeout = 0
-
-
-def _exact(x: float | int) -> Fraction:
-    """A DBC number as the decimal it was written as (repr gives the shortest round-trip digits)."""
-    return Fraction(repr(x)) if isinstance(x, float) else Fraction(x)
-
-
-def _raw_bounds(sig: Signal) -> tuple[float | int, float | int]:
-    """The DBC [minimum|maximum] of ``sig`` in raw units: physical = raw * scale + offset."""
-    lo_phys, hi_phys = sig.minimum, sig.maximum
-    if lo_phys == 0 and hi_phys == 0:  # DBC convention: [0|0] means no range given
-        lo_phys = hi_phys = None
-    if sig.scale < 0:
-        lo_phys, hi_phys = hi_phys, lo_phys  # a negative scale reverses the order
-    if sig.is_float:  # IEEE signals: raw is a float, bounds in float arithmetic
-        lo = -math.inf if lo_phys is None else (lo_phys - sig.offset) / sig.scale
-        hi = math.inf if hi_phys is None else (hi_phys - sig.offset) / sig.scale
-        return lo, hi
-    scale, offset = _exact(sig.scale), _exact(sig.offset)
-    lo = -math.inf if lo_phys is None else math.ceil((_exact(lo_phys) - offset) / scale)
-    hi = math.inf if hi_phys is None else math.floor((_exact(hi_phys) - offset) / scale)
-    return lo, hi
 
 
 def _receivers(message: Message) -> set[str]:

@@ -25,7 +25,7 @@ from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.diagnostics import Diagnostics
 from ecu_fdi.core.residuals import ResidualGenerator
 from ecu_fdi.core.tick import TickInput, TickOutput
-from ecu_fdi.core.tx import STATE_DEGRADED, STATE_INIT, STATE_OVERRUN, STATE_RUN, Transmitter
+from ecu_fdi.core.tx import Transmitter
 
 
 class DiagnoserCore:
@@ -36,6 +36,7 @@ class DiagnoserCore:
         self.residuals = ResidualGenerator(cal)
         self.diagnostics = Diagnostics(cal)
         self.tx = Transmitter(db, cal.ecu.dt)
+        self.states = self.tx.states  # EcuState values, from the DBC's value table
         self.tick = 0
         self.overruns = 0
         self._overrun_unreported = False
@@ -63,14 +64,15 @@ class DiagnoserCore:
         if inp.overrun:
             self.overruns += 1
             self._overrun_unreported = True  # shown in the next status frame, whichever tick it is
+        states = self.states
         if self._overrun_unreported:
-            state = STATE_OVERRUN
+            state = states.OVERRUN
         elif not rs.usable.any():
-            state = STATE_INIT if self.tick * self.cal.ecu.dt < self.cal.kalman.settle_s else STATE_DEGRADED
+            state = states.INIT if self.tick * self.cal.ecu.dt < self.cal.kalman.settle_s else states.DEGRADED
         elif not rs.usable.all():
-            state = STATE_DEGRADED
+            state = states.DEGRADED
         else:
-            state = STATE_RUN
+            state = states.RUN
         active = self.diagnostics.active()
         frames = self.tx.step(
             self.tick,

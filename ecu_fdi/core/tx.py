@@ -14,22 +14,50 @@ meaning of the signals is code.
   send; counts since power-up, saturating.
 
 Values outside a signal's DBC range are saturated to the range (a monitor value, not a
-measurement), so encoding never fails at run time.
+measurement), so encoding never fails at run time. A signal whose value table declares a
+"not available" raw value (``n/a``, at one end of its range) keeps that raw value for
+"not available": a real value saturates one LSB inside it.
+
+The EcuState values (INIT, RUN, DEGRADED, OVERRUN) are the DBC's value table of
+``FDI_Status.EcuState``, read by choice name (:func:`ecu_states`).
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
-from cantools.database.can import Database
+from cantools.database.can import Database, Signal
 
 from ecu_fdi.contract.dbc import cycle_time_s
 from ecu_fdi.contract.e2e import CRC_SIGNAL, COUNTER_SIGNAL, Protector
+from ecu_fdi.contract.errors import ContractError
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import COMPONENTS, RESIDUALS, SENSOR_NODES
 from ecu_fdi.core.tick import DtcEvent, NodeStatus
 
-#: EcuState values of FDI_Status (DBC value table)
-STATE_INIT, STATE_RUN, STATE_DEGRADED, STATE_OVERRUN = 0, 1, 2, 3
+#: The value-table name of a signal's "not available" raw value.
+NOT_AVAILABLE = "n/a"
+
+
+class EcuStates(NamedTuple):
+    """The raw EcuState values of FDI_Status, by the DBC's choice names."""
+
+    INIT: int
+    RUN: int
+    DEGRADED: int
+    OVERRUN: int
+
+
+def ecu_states(db: Database) -> EcuStates:
+    """EcuState's values from the DBC's value table (``VAL_ ... EcuState``), by choice name."""
+    sig = db.get_message_by_name("FDI_Status").get_signal_by_name("EcuState")
+    by_name = {str(name): int(raw) for raw, name in (sig.choices or {}).items()}
+    missing = [name for name in EcuStates._fields if name not in by_name]
+    if missing:
+        raise ContractError(f"DBC signal FDI_Status.EcuState: expected value-table entries "
+                            f"{', '.join(EcuStates._fields)}, missing {', '.join(missing)}")
+    return EcuStates(**{name: by_name[name] for name in EcuStates._fields})
 
 
 def candidate_mask(candidates: tuple[str, ...]) -> int:
@@ -45,10 +73,37 @@ def mask_candidates(mask: int) -> tuple[str, ...]:
     return tuple(name for i, name in enumerate(COMPONENTS) if mask >> i & 1)
 
 
+def not_available_raw(sig: Signal) -> int | None:
+    """The raw value the signal's value table names ``n/a``, or None if it declares none."""
+    raws = [raw for raw, name in (sig.choices or {}).items() if str(name) == NOT_AVAILABLE]
+    if len(raws) > 1:
+        raise ContractError(f"DBC signal {sig.name}: value table names {NOT_AVAILABLE!r} more than once")
+    return int(raws[0]) if raws else None
+
+
 def est_not_available(db: Database) -> float:
-    """DTC_EstChange's "not available" value: the most negative raw value, below the DBC range."""
+    """DTC_EstChange's "not available" value (physical): its value table's ``n/a`` entry."""
     sig = db.get_message_by_name("FDI_DTC").get_signal_by_name("DTC_EstChange")
-    return -(2 ** (sig.length - 1)) * sig.scale + sig.offset
+    raw = not_available_raw(sig)
+    if raw is None:
+        raise ContractError(f"DBC signal FDI_DTC.DTC_EstChange: expected a value-table entry {NOT_AVAILABLE!r}")
+    return raw * sig.scale + sig.offset
+
+
+def real_limits(sig: Signal) -> tuple[float, float]:
+    """The range a real value of ``sig`` is saturated to: its DBC range, less its ``n/a``
+    raw value if the value table declares one (it must lie at an end of the range)."""
+    lo, hi = sig.minimum, sig.maximum
+    raw = not_available_raw(sig)
+    if raw is None:
+        return lo, hi
+    na, lsb = raw * sig.scale + sig.offset, abs(sig.scale)
+    if abs(na - lo) < lsb / 2:
+        return na + lsb, hi  # one LSB above "not available"
+    if abs(na - hi) < lsb / 2:
+        return lo, na - lsb
+    raise ContractError(f"DBC signal {sig.name}: its {NOT_AVAILABLE!r} value {na} must be the minimum or the "
+                        f"maximum of its range [{lo}, {hi}], so that no real value saturates onto it")
 
 
 class _Saturator:
@@ -56,7 +111,7 @@ class _Saturator:
 
     def __init__(self, protector: Protector) -> None:
         self.limits = {
-            s.name: (s.minimum, s.maximum)
+            s.name: real_limits(s)
             for s in protector.message.signals
             if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
         }
@@ -86,6 +141,8 @@ class Transmitter:
         self._clip_res = _Saturator(self._res)
         self._ids = {p: p.message.frame_id for p in (self._status, self._dtc, self._res, self._stats)}
         self.est_not_available = est_not_available(db)
+        #: EcuState values (the DBC's value table) for ``step(ecu_state=...)``
+        self.states = ecu_states(db)
         # Timers count ticks, not seconds (openpilot style).
         self._status_every = self._ticks(db.get_message_by_name("FDI_Status"))
         self._dtc_every = self._ticks(db.get_message_by_name("FDI_DTC"))

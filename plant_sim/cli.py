@@ -17,14 +17,23 @@ import time
 import can
 
 from ecu_fdi.contract.bus import open_bus
-from ecu_fdi.contract.cli import guarded
+from ecu_fdi.contract.cli import add_version, guarded, require_extra
 from ecu_fdi.contract.errors import BusError, TraceError
 from ecu_fdi.contract.frame import from_message, to_message
 from ecu_fdi.contract.logio import CandumpWriter
-from plant_sim.runner import PlantSession
 from plant_sim.scenario import DEFAULT_SIGMA, load_scenario
 
 EXIT_OK, EXIT_ERROR, EXIT_INTERRUPTED = 0, 2, 130
+
+#: Epoch time of simulated t = 0 in --log files (2026-01-01 00:00:00 UTC): a fixed real date,
+#: so runs stay byte-identical and tools that expect wall-clock stamps (can-utils log2asc)
+#: convert them exactly. Readers of our logs take times relative to the first frame.
+LOG_START = 1_767_225_600.0
+
+
+def stamped(frame, start: float):
+    """``frame`` with its simulated time moved to the log's epoch start."""
+    return dataclasses.replace(frame, timestamp=start + frame.timestamp)
 
 DESCRIPTION = """\
 Simulate the 14-DoF vehicle of a scenario file and emit its sensor frames (dbc/fdi_vehicle.dbc:
@@ -101,7 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--interface", "-i", default="virtual",
                      help="python-can interface (default: virtual; e.g. socketcan)")
     run.add_argument("--channel", "-c", default="vcan0", help="bus channel (default: vcan0)")
-    run.add_argument("--log", metavar="OUT.log", help="write every frame as a candump -L log, simulated timestamps")
+    run.add_argument("--log", metavar="OUT.log", help="write every frame as a candump -L log, stamped in simulated "
+                     "time from --log-start")
+    run.add_argument("--log-start", type=float, default=LOG_START, metavar="EPOCH",
+                     help=f"epoch time (s) of simulated t = 0 in the log (default {LOG_START:.0f}: 2026-01-01 00:00:00 UTC)")
     run.add_argument("--truth", metavar="OUT", help="write the ground truth (.npz: states, inputs, exact outputs, faults)")
     run.add_argument("--no-realtime", action="store_true",
                      help="run as fast as possible (progress bar on stderr) instead of real-time pacing")
@@ -157,6 +169,9 @@ class _Pacer:
 
 
 def _run(args: argparse.Namespace) -> int:
+    require_extra("plant-sim", "plant", "numba", "tqdm")
+    from plant_sim.runner import PlantSession
+
     scenario = load_scenario(args.scenario)
     session = PlantSession(scenario, noise=args.noise, seed=args.seed, record_truth=args.truth is not None)
     if args.truth:
@@ -190,13 +205,13 @@ def _run(args: argparse.Namespace) -> int:
                     raise BusError(f"CAN interface {args.interface!r} channel {args.channel!r}: "
                                    f"cannot send frame 0x{frame.arbitration_id:X}: {exc}") from None
                 if writer is not None:
-                    writer.write(frame)
+                    writer.write(stamped(frame, args.log_start))
             # bench commands that arrived meanwhile take effect now (non-blocking read)
             while (msg := bus.recv(timeout=0)) is not None:
                 frame = dataclasses.replace(from_message(msg), timestamp=session.t)
                 session.handle_frame(frame)
                 if writer is not None:
-                    writer.write(frame)
+                    writer.write(stamped(frame, args.log_start))
             if progress is not None:
                 pending += 1
                 if pending >= 100:
@@ -228,7 +243,7 @@ def _run(args: argparse.Namespace) -> int:
     return EXIT_INTERRUPTED if interrupted else EXIT_OK
 
 
-def _report(session: PlantSession, args, wall: float, pacer, writer, truth_note: str, interrupted: bool) -> None:
+def _report(session, args, wall: float, pacer, writer, truth_note: str, interrupted: bool) -> None:
     stats = session.stats()
     t_sim = session.t if session.k >= 0 else 0.0
     factor = t_sim / wall if wall > 0 else float("inf")
@@ -253,6 +268,9 @@ def _report(session: PlantSession, args, wall: float, pacer, writer, truth_note:
 # check
 # =========================================================================================
 def _check(args: argparse.Namespace) -> int:
+    require_extra("plant-sim", "plant", "numba")
+    from plant_sim.runner import PlantSession
+
     scenario = load_scenario(args.scenario)
     session = PlantSession(scenario)  # builds the sensor model and the inputs: validates against the DBC too
     v = session.vehicle
@@ -294,6 +312,7 @@ def _check(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    add_version(parser)
     args = parser.parse_args(argv)
     return guarded(_run if args.command == "run" else _check, args, "plant-sim")
 

@@ -23,7 +23,7 @@ import pytest
 from ecu_fdi.contract.dbc import DEFAULT_DBC, cycle_time_s, default_database
 from ecu_fdi.contract.e2e import Protector
 from ecu_fdi.contract.names import SENSOR_NODES
-from plant_sim.cli import main
+from plant_sim.cli import LOG_START, main
 from plant_sim.truth import load_truth
 
 BIN = Path(sys.executable).parent
@@ -72,10 +72,10 @@ def test_run_no_realtime_writes_a_log_that_python_can_and_cantools_read(tmp_path
     assert rc == 0
     n = expected_frames(1.0)
     assert f"frames sent: {n}" in out and "log:" in out
-    # python-can reads it: every frame, simulated timestamps from 0 to the duration
+    # python-can reads it: every frame, simulated timestamps from the log start (a real epoch) to + duration
     msgs = list(can.LogReader(str(log)))
     assert len(msgs) == n
-    assert msgs[0].timestamp == 0.0 and abs(msgs[-1].timestamp - 1.0) < 1e-9
+    assert msgs[0].timestamp == LOG_START and abs(msgs[-1].timestamp - LOG_START - 1.0) < 1e-6
     assert all(not m.is_extended_id for m in msgs)
     assert {m.arbitration_id for m in msgs} == {m.frame_id for m in SENSOR_MESSAGES}
     # cantools decode reads it and knows every frame

@@ -48,12 +48,13 @@ def _candump(frames: Iterable) -> str:
 
 def plant_log(scenario: Path) -> str:
     """The plant's candump log of ``scenario``, as ``plant-sim run --no-realtime --log`` writes it."""
+    from plant_sim.cli import LOG_START, stamped
     from plant_sim.runner import PlantSession
 
     session = PlantSession(scenario)
     out = io.StringIO()
     while not session.done:
-        out.write(_candump(session.advance()))
+        out.write(_candump(stamped(f, LOG_START) for f in session.advance()))
     return out.getvalue()
 
 

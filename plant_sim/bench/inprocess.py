@@ -19,6 +19,7 @@ from ecu_fdi.contract.logio import CandumpWriter
 from ecu_fdi.core.ecu import Ecu, FrameTicker
 from ecu_fdi.shell.verdict import DtcMonitor, ResidualMonitor
 from plant_sim.bench.plant import Plant
+from plant_sim.cli import LOG_START, stamped
 
 
 @dataclasses.dataclass
@@ -81,13 +82,13 @@ def run_plant(plant: Plant, *, cal=None, db=None, channel="vcan0", fault_edges=(
                 dtcs.on_frame(fr)
                 resmon.on_frame(fr)
                 if writer:
-                    writer.write(fr)
+                    writer.write(stamped(fr, LOG_START))
             while edges and edges[0][0] <= plant.t:
                 _, idx, change, active = edges.pop(0)
                 data = bench_tx.encode({"FI_Component": idx + 1, "FI_Change": change, "FI_Active": int(active)})
                 bench_bus.send(to_message(Frame(plant.t, bench_tx.message.frame_id, data)))
                 if writer:
-                    writer.write(Frame(plant.t, bench_tx.message.frame_id, data))
+                    writer.write(stamped(Frame(plant.t, bench_tx.message.frame_id, data), LOG_START))
             # Plant: bench commands (and the ECU's frames, which it ignores)
             while (msg := plant_bus.recv(0)) is not None:
                 plant.handle_frame(from_message(msg))

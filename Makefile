@@ -13,7 +13,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,plot,bench,cluster]'
+	$(BIN)/python -m pip install --quiet -e '.[plant,bench,plot,mdf,cluster,peers,test]'
 	touch $(STAMP)
 
 demo: $(STAMP)

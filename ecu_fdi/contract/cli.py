@@ -8,6 +8,7 @@ pipe (``ecu-fdi dtcs | head -1``) ends a tool quietly, like ``cat`` does.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import sys
 from collections.abc import Callable
@@ -31,6 +32,13 @@ def version() -> str:
 def add_version(parser: argparse.ArgumentParser) -> None:
     """``--version``: the tool's name and the package version."""
     parser.add_argument("--version", action="version", version=f"{parser.prog} (suspension-fdi) {version()}")
+
+
+def require_extra(prog: str, extra: str, *modules: str) -> None:
+    """Raise FdiError ``PROG needs M: pip install 'suspension-fdi[EXTRA]'`` unless every module is installed."""
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        raise FdiError(f"{prog} needs {', '.join(missing)}: pip install 'suspension-fdi[{extra}]'")
 
 
 def guarded(run: Callable[[argparse.Namespace], int], args: argparse.Namespace, prog: str = "") -> int:

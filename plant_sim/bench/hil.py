@@ -22,7 +22,7 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
-from ecu_fdi.contract.cli import add_version, guarded
+from ecu_fdi.contract.cli import add_version, guarded, require_extra
 from ecu_fdi.contract.errors import FdiError
 from plant_sim.bench.checks import checks, compare_reference
 
@@ -99,6 +99,7 @@ def sim_progress(total_s: float, desc: str, quiet: bool):
 
 
 def _main(args) -> int:
+    require_extra("fdi-hil", "bench", "numba", "tqdm")
     from ecu_fdi.core.calibration import load_calibration
     from plant_sim.scenario import load_scenario
 

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from ecu_fdi.contract.cli import guarded
+from ecu_fdi.contract.cli import add_version, guarded, require_extra
 from ecu_fdi.contract.errors import FdiError
 
 DESCRIPTION = """\
@@ -106,7 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return guarded(_main, build_parser().parse_args(argv), "fdi-campaign")
+    parser = build_parser()
+    add_version(parser)
+    return guarded(_main, parser.parse_args(argv), "fdi-campaign")
 
 
 def _rerun_command(spec_path: str, index: int) -> str:
@@ -114,6 +116,7 @@ def _rerun_command(spec_path: str, index: int) -> str:
 
 
 def _main(args: argparse.Namespace) -> int:
+    require_extra("fdi-campaign", "bench", "numba", "tqdm", "threadpoolctl")
     from plant_sim.bench.campaign.execute import default_workers, run_campaign
     from plant_sim.bench.campaign.report import write_report
     from plant_sim.bench.campaign.spec import load_spec

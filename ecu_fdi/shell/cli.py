@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from ecu_fdi.contract.cli import guarded
+from ecu_fdi.contract.cli import add_version, guarded
 from ecu_fdi.contract.errors import FdiError
 
 EPILOG_REPLAY = """\
@@ -52,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Suspension fault detection and isolation ECU (Diagnostic Bond Graph residuals, "
         "Kalman derivatives, DTCs on CAN).",
     )
+    add_version(parser)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("replay", help="run the diagnoser offline over a recorded trace", epilog=EPILOG_REPLAY, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -111,9 +112,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     progress = None
     bar = None
     if not args.quiet and sys.stderr.isatty() or (not args.quiet and trace.stat().st_size > 2_000_000):
-        from tqdm import tqdm
+        from ecu_fdi.shell.progress import frame_progress
 
-        bar = tqdm(unit=" frames", unit_scale=True, file=sys.stderr, desc=f"replay {trace.name}", leave=False)
+        bar = frame_progress(f"replay {trace.name}")
         progress = bar.update
     started = time.perf_counter()
     try:

@@ -10,7 +10,7 @@ import sys
 import pytest
 from scipy import stats
 
-from plant_sim.bench.campaign import report
+from plant_sim.bench.campaign import plots
 from plant_sim.bench.campaign.report import ReportError, poisson_upper, summarise, wilson, write_report
 from plant_sim.bench.campaign.spec import spec_from_table
 
@@ -359,7 +359,7 @@ def test_rerun_command_uses_the_cli_record_and_the_spec_source(tmp_path):
 def test_without_matplotlib_the_report_is_written_with_a_note(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # `import matplotlib` now raises ImportError
     monkeypatch.setitem(sys.modules, "matplotlib.pyplot", None)
-    assert report._pyplot() is None
+    assert plots.pyplot() is None
     out = write_report(tmp_path, make_spec(), campaign_records(), factors=None, timing=TIMING)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json", "summary.md"]
     md = (tmp_path / "summary.md").read_text()

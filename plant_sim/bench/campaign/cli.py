@@ -32,7 +32,7 @@ the spec's seed and their index: the same spec gives the same results on any num
 workers, locally or on a Dask cluster. A run that fails is reported with its index and seed
 and does not stop the campaign.
 
-The spec schema is in the docstring of plant_sim/campaign/spec.py; campaigns/ has examples.
+The spec schema is in the docstring of plant_sim/bench/campaign/spec.py; campaigns/ has examples.
 """
 
 EPILOG = """\

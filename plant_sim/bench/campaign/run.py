@@ -42,6 +42,7 @@ from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.shell.replay import replay
 from ecu_fdi.contract.names import COMPONENTS
 from plant_sim.bench.campaign.spec import CampaignSpec, RunDraw, draw_run
+from plant_sim.bench.plant import Plant
 from plant_sim.runner import PlantSession
 
 
@@ -129,7 +130,7 @@ def _execute(spec: CampaignSpec, index: int, factors: tuple[float, ...], record:
         record.update(seed=draw.seed, kind="healthy" if draw.params["component"] is None else "fault",
                       params=draw.params)
         db = default_database()
-        plant = PlantSession(draw.scenario, db=db, vehicle=draw.vehicle)
+        plant = make_plant(draw, db)
         frames = _frames(plant) if len(factors) == 1 else list(_frames(plant))
         outcomes = []
         for factor in factors:
@@ -156,7 +157,14 @@ def _ecu_pass(spec: CampaignSpec, draw: RunDraw, frames, factor: float, db, moni
     return res, outcome
 
 
-def _frames(plant: PlantSession):
+def make_plant(draw: RunDraw, db) -> Plant:
+    """The plant of one drawn run: the simulator with the run's scenario and dispersed vehicle.
+    (The campaign judges any :class:`~plant_sim.bench.plant.Plant`; this is where another
+    simulator would plug in.)"""
+    return PlantSession(draw.scenario, db=db, vehicle=draw.vehicle)
+
+
+def _frames(plant: Plant):
     while not plant.done:
         yield from plant.advance()
 
@@ -170,7 +178,7 @@ def plot_run(spec: CampaignSpec, index: int, path, factor: float = 1.0) -> dict:
     draw = draw_run(spec, index)
     db = default_database()
     with threadpool_limits(limits=1, user_api="blas"):
-        plant = PlantSession(draw.scenario, db=db, vehicle=draw.vehicle)
+        plant = make_plant(draw, db)
         res, outcome = _ecu_pass(spec, draw, _frames(plant), factor, db, monitor_residuals=True)
     p = draw.params
     injected = [] if p["component"] is None else [

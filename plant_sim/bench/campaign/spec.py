@@ -32,7 +32,7 @@ table is optional; the values shown are the defaults)::
     lateral_accel_mps2 = [1.0, 4.0]   # steering amplitude, as the lateral acceleration it asks for
 
     [sensors]
-    noise = "default"                 # "default" (the issue's sigmas) | "none"
+    noise = "default"                 # "default" (plant_sim.scenario.DEFAULT_SIGMA) | "none"
 
     [dispersion]                      # 1-sigma relative spread of the plant's truth around the
     m = 0.0                           # nominal vehicle (the ECU keeps its calibration):
@@ -60,8 +60,8 @@ acceleration through the kinematic relation ``delta = (a + b) a_y / V^2``:
 
 Roads. ISO 8608: two tracks (left, right) of the drawn class at the drawn speed, the rear
 wheels on the front wheels' tracks delayed by the wheelbase over the speed. Sine: the
-paper's inputs (READING 7: wheel 1 ``sin(20 t)``, wheel 2 ``0.25 sin(30 t)``, wheel 3
-``0.3 sin(25 t)`` m/s, wheel 4 none).
+paper's inputs (``docs/method.md#the-papers-experiments``: wheel 1 ``sin(20 t)``, wheel 2
+``0.25 sin(30 t)``, wheel 3 ``0.3 sin(25 t)`` m/s, wheel 4 none).
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ from plant_sim.scenario import (
 )
 
 STEERING_KINDS = ("straight", "sine_steer", "steady_turn", "lane_change")
-#: the paper's road vertical speeds (READING 7), per wheel: (amplitude m/s, omega rad/s)
+#: the paper's road vertical speeds (docs/method.md#the-papers-experiments), per wheel: (amplitude m/s, omega rad/s)
 PAPER_SINES = ((1.0, 20.0), (0.25, 30.0), (0.3, 25.0), None)
 SINE_STEER_HZ = 0.5
 LANE_CHANGE_S = 2.5

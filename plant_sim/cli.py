@@ -1,6 +1,7 @@
 """``plant-sim``: run a scenario on a CAN bus, or check a scenario file.
 
-The command is a thin shell (STYLE example 2) around :class:`plant_sim.runner.PlantSession`:
+The command is a thin shell (``docs/architecture.md#thin-shells``) around
+:class:`plant_sim.runner.PlantSession`:
 it owns the bus, the clock and the output files. ``can.Message`` appears only here, at
 the edge (``ecu_fdi.contract.frame.to_message`` / ``from_message``).
 """

@@ -1,68 +1,13 @@
 """The 14-DoF vehicle: sprung body (6 DoF), four unsprung struts (4) and four wheel spins (4).
 
-Convention (ISO 8855, written once here; every sign below is derived in it)
-------------------------------------------------------------------------------
-- World frame: X forward, Y left, Z up; road height z_road under each wheel.
-- Body frame at the sprung-mass CoM: x forward, y left, z up. Z-Y-X Euler angles: the
-  rotation body -> world is R = Rz(psi) Ry(theta) Rx(phi). phi > 0 = roll right side down,
-  theta > 0 = pitch nose down, psi > 0 = yaw to the left.
-- Corners: 1 FL (x=+a, y=+c), 2 FR (+a, -d), 3 RL (-b, +c), 4 RR (-b, -d).
-- s_i: wheel-centre position along body z relative to the body corner point (x_i, y_i, 0),
-  negative = below. sd_i = ds_i/dt > 0 is compression (wheel moves up toward the body).
-- Spring force Fs_i = Ks_i (1 + ks_change_i) (s_i - s_free_i) > 0 in compression; damper
-  force Fd_i = Bs_i (1 + bs_change_i) sd_i. Both push the body up (+e_z at (x_i, y_i, 0))
-  and the wheel down.
-- Wheel spin om_i > 0 rolling forward (rotation about +y); drive torque T_i > 0 forward.
-  Steering delta > 0 turns the front wheels to the left (about +z).
-
-Model
------
-- Body: m (v' + w x v) = F, I w' + w x (I w) = T (READING section 2), gravity
-  g_b = R^T [0, 0, -g]; world position X' = R v; Euler-angle kinematics (nonlinear).
-- Strut i: the unsprung mass mu is a point at p_i = (x_i, y_i, s_i) that slides along body z
-  (prismatic joint) and is massless horizontally: its horizontal constraint force just
-  passes the tyre forces, the body-frame x-y components of the world-vertical tyre load and
-  of the wheel's own weight to the body. Along e_z it obeys
-  mu A_z = (F_tyre + mu g)·e_z - (Fs + Fd), with the absolute acceleration
-  A_z = (v' + w x v)_z + (w' x p_i)_z + (w x (w x p_i))_z + sd_i' (the Coriolis term
-  2 w x (sd e_z) has no z component). Body accelerations depend only on the state, so
-  they are computed first and sd_i' follows explicitly (no mass matrix).
-- Tyre load Fz_i = Kt max(0, z_road_i + R - z_wheel_i), world-vertical (zero at lift-off).
-- Tyre forces: Magic Formula F = D sin(C atan(B s - E (B s - atan(B s)))), D = mf_D mu_road Fz,
-  for the slip ratio kappa = (R om - Vxw)/max(|R om|, |Vxw|, v_reg) and the slip angle
-  alpha = -atan2(Vyw, max(|Vxw|, v_reg_lat)). Vxw, Vyw are the velocity components, in the
-  wheel heading frame (body x-y rotated by delta at the front), of the body points where
-  the forces are applied (longitudinal body-x at hub height, lateral body-y at the ground,
-  see below). With the velocity already in the wheel frame, alpha needs no "+delta": for
-  small angles alpha = delta - (vy + x_i wz)/vx, READING's expression. Taking the slip
-  velocities at the application points makes the tyre strictly dissipative
-  (power Flong (Vxw - R om) + Flat Vyw <= 0).
-- Low-speed regularisation: below v_reg the slip ratio is (R om - Vxw)/v_reg, a viscous
-  damper whose eigenvalue R^2 C_kappa/(Iw v_reg) (C_kappa = B C D Fz) must stay inside
-  RK4's stability region; ``params.v_reg_min`` derives the floor for 1 ms at 2.5x static
-  load (6.5 m/s on set A, v_reg = 7.5 m/s shipped). The slip angle is bounded by the body
-  mass, not the wheel inertia, so its floor ``v_reg_lat`` is far lower (1 m/s shipped).
-- Combined slip: friction ellipse. The pure-slip forces Fx0, Fy0 are scaled by
-  1/sqrt(lam2) when lam2 = (Fx0/Dx)^2 + (Fy0/Dy)^2 > 1 (Dx, Dy the peaks), i.e. the
-  resultant is clipped onto the ellipse (Fx/Dx)^2 + (Fy/Dy)^2 = 1 keeping its direction.
-- Wheel spin: Iw om' = T_i - R Flong_i.
-- Aerodynamic drag F_aero = -0.5 rho Cx A vx |vx| along body x at the CoM (no moment).
-- Force transmission (keeps the diagnoser's equations exact): the horizontal force of
-  corner i, F_i^xy = [tyre force rotated by delta] + (Fz_i - mu g) (R^T e_Z)_xy, is applied
-  to the body with its body-x part at (x_i, y_i, -(h - R)) (hub height) and its body-y part
-  at (x_i, y_i, -h) (ground); the motor reaction -T_i acts about body y. The body receives
-  along its own z axis only the suspension forces. Hence, with Fsus_i = Fs_i + Fd_i:
-    Fx = sum Fx_i + m g_bx + F_aero,  Fy = sum Fy_i + m g_by,  Fz = sum Fsus_i + m g_bz
-    Tx = sum y_i Fsus_i + h sum Fy_i
-    Ty = -sum x_i Fsus_i - (h - R) sum Fx_i - sum T_i
-    Tz = sum (x_i Fy_i - y_i Fx_i)
-  (the z forces act at z = 0 and add nothing to Tz). The diagnoser's reduced equations
-  follow exactly: sum Fsus_i = m(vz' + wx vy - wy vx) - m g_bz, and with
-  sum Fy_i = m(vy' + wz vx - wx vz) - m g_by, sum Fx_i = m(vx' + wy vz - wz vy) - m g_bx - F_aero:
-  sum y_i Fsus_i = Tx_euler - h sum Fy_i, -sum x_i Fsus_i = Ty_euler + (h - R) sum Fx_i + sum T_i.
-
-Consequence of the massless-horizontal struts: the only horizontal inertia is the body's,
-so a straight-line drive accelerates at (sum T/R - F_aero)/(m + sum Iw/R^2).
+Convention (ISO 8855; every sign below is derived in it): body frame at the sprung-mass
+CoM, x forward, y left, z up; Z-Y-X Euler angles, body -> world R = Rz(psi) Ry(theta)
+Rx(phi). Corners 1 FL (+a, +c), 2 FR (+a, -d), 3 RL (-b, +c), 4 RR (-b, -d). s_i is the
+wheel centre along body z from the corner point, sd_i > 0 is compression; spring and
+damper forces are positive in compression and push the body up. The tyre and strut
+forces reach the body so that the diagnoser's reduced body equations hold exactly. The
+model, the tyres, the low-speed regularisation and the force transmission:
+``docs/method.md#the-plant``.
 
 API
 ---

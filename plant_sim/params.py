@@ -1,9 +1,10 @@
 """Vehicle parameters of the 14-DoF plant: a strict TOML file -> frozen dataclass -> float array.
 
-A vehicle is a TOML file in ``plant_sim/vehicles/`` (``default`` = READING section 8 set A,
-``bmw320i`` = set B) or any path. It is validated on load with
-:func:`ecu_fdi.contract.config.from_table`: an unknown key, a wrong type or a non-physical value is a
-:class:`~ecu_fdi.contract.errors.ConfigError` naming the file and the key.
+A vehicle is a TOML file in ``plant_sim/vehicles/`` (``default`` = set A, ``bmw320i`` =
+set B, see ``docs/calibration.md#set-a-and-set-b``) or any path. It is validated on load
+with :func:`ecu_fdi.contract.config.from_table`: an unknown key, a wrong type or a
+non-physical value is a :class:`~ecu_fdi.contract.errors.ConfigError` naming the file and
+the key.
 
 The compiled plant (``plant_sim.model``) takes the flat float64 array of
 :meth:`VehicleParams.to_array`, whose layout is given by the ``P_*`` index constants
@@ -86,7 +87,7 @@ class VehicleParams:
     rho: float = 1.2  # air density, kg/m^3
     A: float = 2.2  # frontal area, m^2
     g: float = 9.81  # gravity, m/s^2
-    # Magic Formula (READING section 8 defaults)
+    # Magic Formula (set A's dry-tarmac defaults, docs/calibration.md#set-a-and-set-b)
     mf_Bx: float = 10.0
     mf_Cx: float = 1.9
     mf_Dx: float = 1.0
@@ -96,7 +97,7 @@ class VehicleParams:
     mf_Dy: float = 1.0
     mf_Ey: float = 0.97
     mu_road: float = 1.0  # road friction coefficient
-    # low-speed regularisation of the slips (see plant_sim.model and v_reg_min())
+    # low-speed regularisation of the slips (docs/method.md#model and v_reg_min())
     v_reg: float = 7.5  # m/s, floor of the longitudinal slip denominator
     v_reg_lat: float = 1.0  # m/s, floor of the slip-angle denominator
     name: str = ""

@@ -1,9 +1,10 @@
 """The plant as a library: a session that integrates the vehicle and emits its sensor frames.
 
-:class:`PlantSession` is a pure, clock-free core (STYLE example 1): it advances in
-simulated time, one sample instant of the sensor grid per :meth:`PlantSession.advance`,
-and returns the frames due there, timestamped with simulated time. It does no I/O; the
-``plant-sim`` command and the HIL runner (``plant_sim/hil.py``) own the bus and the clock.
+:class:`PlantSession` is a pure, clock-free core (``docs/architecture.md#pure-core``): it
+advances in simulated time, one sample instant of the sensor grid per
+:meth:`PlantSession.advance`, and returns the frames due there, timestamped with simulated
+time. It does no I/O; the ``plant-sim`` command and the bench (``plant_sim.bench``) own
+the bus and the clock.
 
 How it stays fast. The numba RK4 (``plant_sim.model.integrate``) runs over *chunks* of
 several sample instants at once (``chunk_samples``, 20 x 5 ms by default), and the

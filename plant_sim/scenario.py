@@ -34,7 +34,7 @@ key and the problem. The schema (every key but ``duration_s`` is optional)::
     end_s = 11.5
 
     [sensors]
-    noise = "default"                 # "default" (issue table of sigmas) | "none"
+    noise = "default"                 # "default" (DEFAULT_SIGMA below) | "none"
     sigma = { BodyVx = 0.02 }         # per-signal 1-sigma overrides, SI (DBC signal names)
     bias = { SpringForce_FL = 25.0 }  # per-signal constant bias, SI (applies with noise "none" too)
 
@@ -67,7 +67,7 @@ from ecu_fdi.contract.config import from_table, read_toml, require
 from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.contract.names import COMPONENTS, CORNERS
 
-#: Default 1-sigma sensor noise per DBC signal, SI units (issue 2, sensor model table).
+#: Default 1-sigma sensor noise per DBC signal, SI units (docs/calibration.md#the-plants-sensor-noise).
 DEFAULT_SIGMA: dict[str, float] = {
     **{f"SpringForce_{c}": 10.0 for c in CORNERS},  # N
     **{f"WheelSpeedZ_{c}": 0.005 for c in CORNERS},  # m/s

@@ -1,8 +1,8 @@
-"""Acceptance of the whole system (issue 3, section 8), judged from the bus like a bench.
+"""Acceptance of the whole system (docs/calibration.md#acceptance-limits), judged from the bus like a bench.
 
 Every run goes plant -> virtual CAN bus -> ECU -> virtual CAN bus -> bench
 (``plant_sim.bench.inprocess.run_virtual``); the verdict comes from the FDI_DTC frames only.
-Figures of the paper (READING section 7) with noise "none" and with the default sensor
+Figures of the paper (docs/method.md#the-papers-experiments) with noise "none" and with the default sensor
 noise over five seeds; the healthy run; every single fault; a double damper fault.
 
 Reproduce one case by hand with, e.g.::

@@ -1,7 +1,7 @@
 """Residual evaluation, identification and the diagnosis glue, on synthetic residuals.
 
 The residuals follow the evaluator's input contract: ``r = S theta + e`` with the
-sensitivity structure of READING 6 (``S[i, i] = v_i`` for the springs, ``Bs_k v_k`` with
+sensitivity structure of docs/method.md#sensitivities (``S[i, i] = v_i`` for the springs, ``Bs_k v_k`` with
 signs for the dampers), corner compression speeds ``v`` as sines of distinct frequencies
 (like the paper's road inputs), and coloured noise ``e`` (white noise through a 2nd-order
 8 Hz low-pass, like the Kalman-filtered sensor noise). Every random draw is seeded; rerun
@@ -43,7 +43,8 @@ C_DTCS = {component_dtc(c).dtc for c in COMPONENTS}
 
 
 def sensitivity(v: np.ndarray) -> np.ndarray:
-    """(T, 7, 8) sensitivity of Res1..Res7 to the relative changes of Ks1..Ks4, Bs1..Bs4 (READING 6)."""
+    """(T, 7, 8) sensitivity of Res1..Res7 to the relative changes of Ks1..Ks4, Bs1..Bs4
+    (docs/method.md#sensitivities)."""
     S = np.zeros((v.shape[0], 7, 8))
     for i in range(4):
         S[:, i, i] = v[:, i]  # spring residual i: theta_Ks_i v_i
@@ -130,7 +131,7 @@ def test_single_fault_alarms_its_signature_only_is_isolated_and_identified(comp,
     k = COMPONENTS.index(comp)
     t, r, S, u = scenario(7.0, [(comp, change, 2.0, 5.0)], seed=k * 2 + (change > 0))
     out = run(CAL, t, r, S, u)
-    # alarms only on the residuals of the component's column (READING 5), and on all of them
+    # alarms only on the residuals of the component's column (docs/method.md#fault-signature-matrix), and on all of them
     assert not out["alarms"][:, ~FSM[:, k]].any()
     assert out["alarms"][(t > 2.0) & (t < 5.0)][:, FSM[:, k]].any(axis=0).all()
     # the isolation never names another component, and names this one

@@ -1,4 +1,4 @@
-"""The bench's pieces that do not need a real bus (plant_sim/hil.py): judging a record on
+"""The bench's pieces that do not need a real bus (plant_sim/bench/): judging a record on
 the ECU's time base, the comparison with the virtual-bus run, and bad input."""
 
 from __future__ import annotations

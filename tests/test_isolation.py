@@ -1,4 +1,4 @@
-"""Isolation from the alarm signature and the joint damper identification (READING 5)."""
+"""Isolation from the alarm signature and the joint damper identification (docs/method.md#isolation)."""
 
 import dataclasses
 import itertools
@@ -20,7 +20,8 @@ NAN8 = np.full(8, np.nan)
 
 
 def sig_of(*comps):
-    """The single- or multi-fault alarm signature straight from READING 5 (independent of signature.py)."""
+    """The single- or multi-fault alarm signature straight from the table of docs/method.md#fault-signature-matrix
+    (independent of signature.py)."""
     table = {"Ks1": [1], "Ks2": [2], "Ks3": [3], "Ks4": [4], "Bs1": [5, 6, 7], "Bs2": [5], "Bs3": [6], "Bs4": [7]}
     out = np.zeros(7, dtype=bool)
     for c in comps:

@@ -219,7 +219,7 @@ def test_a_stalled_tick_counts_one_overrun_reported_on_the_bus():
 
 def test_a_full_tx_queue_loses_frames_but_not_ticks_and_the_count_reaches_the_bus():
     """ENOBUFS: on SocketCAN a full TX queue makes send() raise CanOperationError at once
-    (library-facts). While it lasts (ticks 40..99 here) every frame is lost; the loop keeps
+    (python-can 4.6). While it lasts (ticks 40..99 here) every frame is lost; the loop keeps
     its rate, counts each failure and sends afresh on the next cycle. FDI_BusStats carries
     the count once frames get through again."""
     errno_enobufs = 105

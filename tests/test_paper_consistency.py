@@ -1,4 +1,4 @@
-"""Paper consistency (issue 2, 6.6): the plant's signs agree with the diagnostic model.
+"""Paper consistency (docs/method.md#checking-the-signs): the plant's signs agree with the diagnostic model.
 
 The 14-DoF plant (``plant_sim.model``) is simulated with road inputs under all four
 wheels, steering and drive torque. Its exact truth (states, exact spring-force rates,
@@ -8,8 +8,8 @@ body accelerations) goes into the DBG residuals with nominal parameters:
   diagnoser's reduced equations assume, so nothing but the small-angle-free algebra is
   left);
 * under each of the eight single faults (+-5..15 %) exactly that fault's column of the
-  signature matrix (READING 5) responds, and r = S theta holds with READING 6's
-  sensitivities, signs included.
+  signature matrix (docs/method.md#fault-signature-matrix) responds, and r = S theta holds
+  with the sensitivities of docs/method.md#sensitivities, signs included.
 
 Then the streaming ResidualGenerator is fed the same signals sampled at 200 Hz (noise
 free, not quantised): healthy residuals stay small, the faults show their columns, and
@@ -137,7 +137,7 @@ def test_exact_residuals_show_the_fault_column_with_the_model_sign(vehicle, heal
     quiet = rms(r) < 1e-9 * mag
     assert np.array_equal(fired, FSM[:, k]), f"{COMPONENTS[k]}: fired {fired.astype(int)}"
     assert np.array_equal(quiet, ~FSM[:, k])
-    # the sensitivities of READING 6, signs included: r = S theta (first order is exact here)
+    # the sensitivities of docs/method.md#sensitivities, signs included: r = S theta (first order is exact here)
     S = sensitivities_exact(sig, nominal)
     assert np.all(np.max(np.abs(r - S @ theta), axis=0) < 1e-9 * mag)
 

@@ -1,4 +1,4 @@
-"""Issue 2 section 6.7: the plant's frames decode, their counter and CRC check, they arrive at
+"""docs/contract.md#sensor-frames: the plant's frames decode, their counter and CRC check, they arrive at
 the DBC cycle time in simulated time, and the sensor model does what it says.
 
 Independent expectations: cantools decodes with the DBC (not our encoder), E2E is checked

@@ -1,4 +1,4 @@
-"""One test per physical law the 14-DoF plant must obey (STYLE point 11).
+"""One test per physical law the 14-DoF plant must obey (docs/architecture.md#tests-as-evidence).
 
 Expectations are derived independently of the plant code: textbook two-mass quarter-car
 frequencies, an energy function written here from the model's stated assumptions, force

@@ -7,8 +7,9 @@ once as the installed console script in a subprocess (the user's entry point, an
 second process: determinism must not depend on interpreter state).
 
 Expectations come from outside the replay: the consumed-frame count from the trace and
-the DBC; the report keys from issue 3 section 7; the DTC of Ks1 from the DTC table; the
-detection window from the injected fault and the acceptance limits of issue 3 section 8
+the DBC; the report keys from docs/architecture.md#reports; the DTC of Ks1 from the DTC table;
+the detection window from the injected fault and the acceptance limits of
+docs/calibration.md#acceptance-limits
 (confirmed within 1.0 s of onset, testFailed cleared within 1.5 s after the window,
 estimate within 3 points, default noise); the reference detections from the in-process
 HIL run (``plant_sim.bench.inprocess.run_virtual``), which must agree within one ECU step.

@@ -5,7 +5,7 @@ rb_nominal.toml``: 4 s, every wheel excited, default noise, fixed seed) with a b
 from ``tests/bus_faults.py``, replays it through a fresh ECU on the replay frame clock, and
 judges the ECU the way a bench does: from its ``FDI_DTC`` frames (``DtcMonitor``), its
 ``FDI_Status`` frames and ``receiver.report()``. None of them may ever yield a suspension
-DTC (a C code) or an exception (issue 3, section 8 "Robustness under bad input").
+DTC (a C code) or an exception (docs/contract.md#robustness-under-bad-input).
 
 Where the expectations come from:
 
@@ -15,7 +15,7 @@ Where the expectations come from:
 * lost-communication DTCs: the U code of the node from the DTC table, failure type 0x87
   (missing message, timeout) or 0x81 (invalid data, E2E state INVALID); timing from the
   calibration (timeout 4 cycles, comm debounce 20 ms / 100 ms) with generous margins;
-* which residuals a node's loss suspends: READING section 4 (Res_i uses corner i and the
+* which residuals a node's loss suspends: docs/method.md#inputs-of-each-residual (Res_i uses corner i and the
   body speeds; Res5..7 use the corner forces ResA..ResD, i.e. corners 1+2, 1+3, 1+4, the
   body DBG (BMU) and the motor torque (PTS)).
 
@@ -54,7 +54,7 @@ CONSUMED = frozenset(
     if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
 )
 
-#: Residuals (1..7) that use a node's signals (READING section 4).
+#: Residuals (1..7) that use a node's signals (docs/method.md#inputs-of-each-residual).
 USES = {
     "CORNER_FL": {1, 5, 6, 7},  # Res1; ResA enters Res5 = A+B, Res6 = A+C, Res7 = -A+D
     "CORNER_FR": {2, 5},

@@ -176,7 +176,7 @@ def test_defaults_and_sigma_table():
     sc = scenario_from_table({"duration_s": 1.0})
     assert sc.vehicle == "default" and sc.step_s == 0.001 and sc.faults == ()
     assert sc.sensors.sigmas() == DEFAULT_SIGMA
-    # issue 2 sensor table, 1 sigma
+    # the plant's sensor-noise table (docs/calibration.md#the-plants-sensor-noise), 1 sigma
     expect = {"SpringForce_FL": 10.0, "WheelSpeedZ_RR": 0.005, "BodyVx": 0.01, "BodyVy": 0.01, "BodyVz": 0.005,
               "BodyRateZ": 0.002, "SteerAngle": 0.0005, "MotorTorque_FR": 1.0}
     assert all(DEFAULT_SIGMA[k] == v for k, v in expect.items())

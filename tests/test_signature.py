@@ -1,4 +1,4 @@
-"""The fault signature matrix, derived from the residual definitions, against READING 5."""
+"""The fault signature matrix, derived from the residual definitions, against the paper's corrected Table 2."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.core.signature import DETECTABLE, FSM, ISOLABLE, RESIDUAL_DEFS, WARP, WARP_COMBINATIONS, candidate_sets, columns_matching, fault_signature_matrix, inputs_of, signature_of
 from ecu_fdi.contract.names import CHANNELS, COMPONENTS, RESIDUALS
 
-# READING section 5 (Table 2, corrected): fault -> Res1..Res7, Mb, Ib. Typed in from the page.
-READING_TABLE = {
+# The paper's Table 2, corrected (docs/method.md#fault-signature-matrix): fault -> Res1..Res7,
+# Mb (detectable), Ib (isolable). Typed in from the page, not computed.
+PAPER_TABLE = {
     "Ks1": (1, 0, 0, 0, 0, 0, 0, 1, 1),
     "Ks2": (0, 1, 0, 0, 0, 0, 0, 1, 1),
     "Ks3": (0, 0, 1, 0, 0, 0, 0, 1, 1),
@@ -25,7 +26,7 @@ READING_TABLE = {
 def test_fsm_equals_reading_table():
     assert FSM.shape == (len(RESIDUALS), len(COMPONENTS)) and FSM.dtype == bool
     for k, comp in enumerate(COMPONENTS):
-        row = READING_TABLE[comp]
+        row = PAPER_TABLE[comp]
         assert tuple(int(b) for b in FSM[:, k]) == row[:7], comp
         assert int(DETECTABLE[k]) == row[7], comp
         assert int(ISOLABLE[k]) == row[8], comp

@@ -1,4 +1,4 @@
-"""What SocketCAN does that the virtual bus does not, on a real vcan0 (issue 4, section 4).
+"""What SocketCAN does that the virtual bus does not, on a real vcan0 (docs/architecture.md#on-socketcan).
 
 One run per session (the module fixture): ``plant-sim run`` and ``ecu-fdi run`` as
 separate processes on vcan0, ``candump -L`` recording, ``--time-scale 20`` (see

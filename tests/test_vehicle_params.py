@@ -13,7 +13,7 @@ from plant_sim.params import N_PARAMS, P_M, P_SFREE, P_XC, P_YC, VEHICLES_DIR, l
 
 def test_shipped_vehicles_load_with_reading_values():
     a = load_vehicle("default")
-    assert (a.m, a.Ixx, a.Iyy, a.Izz) == (1400.0, 900.0, 2000.0, 2420.0)  # READING section 8 set A
+    assert (a.m, a.Ixx, a.Iyy, a.Izz) == (1400.0, 900.0, 2000.0, 2420.0)  # set A (docs/calibration.md#set-a-and-set-b)
     assert a.Ks == (35000.0, 35000.0, 30000.0, 30000.0) and a.Bs == (2500.0, 2500.0, 2000.0, 2000.0)
     assert (a.mu, a.Kt, a.R, a.Iw) == (80.0, 200000.0, 0.285, 1.0)
     b = load_vehicle("bmw320i")

@@ -11,12 +11,12 @@ process pool). Each figure is the wall time of the whole ``run_campaign`` call:
 * 2 workers: pool start-up included (the warm-up in this process, already done here,
   and forking the two workers), as a user of ``fdi-campaign --workers 2`` pays it.
 
-Scaling = runs/min with 2 workers over runs/min with 1 (target from issue 5: >= 1.8x on
-2 cores). On a shared machine others' load caps it, so the machine's own 2-process
-scaling (two CPU-bound loops at once against one) is measured just before and just after
-the 2-worker run and printed next to it. The two executions must give identical records
-(``json.dumps(.., sort_keys=True)`` equal) and no run may fail: both are checked and
-printed. Prints figures; asserts nothing.
+Scaling = runs/min with 2 workers over runs/min with 1 (target >= 1.8x on 2 cores, see
+docs/architecture.md#performance-targets). On a shared machine others' load caps it, so the
+machine's own 2-process scaling (two CPU-bound loops at once against one) is measured just
+before and just after the 2-worker run and printed next to it. The two executions must
+give identical records (``json.dumps(.., sort_keys=True)`` equal) and no run may fail:
+both are checked and printed. Prints figures; asserts nothing.
 
     .venv/bin/python tools/bench_campaign.py [--spec PATH] [--runs N] [--json PATH]
 """

@@ -184,7 +184,7 @@ def rows(r: dict) -> tuple[list[dict], list[dict]]:
     table = [
         {"figure": f"Kalman step, {n} ch, vs filterpy predict+update", "unit": "us/step",
          "ours": r["ours_us"], "peer": r["filterpy_us"], "ratio": r["filterpy_us"] / r["ours_us"],
-         "target": "none set (READING 9: ~100x)", "met": None},
+         "target": "none set (~100x expected, docs/method.md#the-filter)", "met": None},
         {"figure": f"Kalman step, {n} ch, vs filterpy *_steadystate", "unit": "us/step",
          "ours": r["ours_us"], "peer": r["filterpy_steadystate_us"],
          "ratio": r["filterpy_steadystate_us"] / r["ours_us"], "target": "none set", "met": None},

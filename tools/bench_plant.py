@@ -13,7 +13,7 @@ a Python loop, driven through the same steering manoeuvre (as a steering rate) w
 constant acceleration. The peer emits no frames; it gets the integrator only.
 
 numba compile (or cache-load) time is measured separately, printed, and excluded.
-Targets (issue 2 section 7): ours >= 20x real time and >= 2x the peer.
+Targets (docs/architecture.md#performance-targets): ours >= 20x real time and >= 2x the peer.
 
     .venv/bin/python tools/bench_plant.py [--scenario PATH] [--peer-duration S] [--bus virtual] [--repeat N]
                                           [--json PATH]

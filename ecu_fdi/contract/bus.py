@@ -1,7 +1,7 @@
 """Opening a python-can bus with errors a user can act on.
 
 ``ignore_config=True`` always: the caller named the interface, so ``~/can.conf`` and the
-``CAN_*`` environment variables must not change what opens (library-facts).
+``CAN_*`` environment variables must not change what opens (python-can merges them by default).
 """
 
 from __future__ import annotations

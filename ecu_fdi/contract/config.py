@@ -1,9 +1,10 @@
 """Typed, strict loading of TOML tables into frozen dataclasses.
 
-Configuration is data (STYLE point 10): every file is validated on load, and a typo, an
-unknown key, a missing key or a wrong type is a :class:`ConfigError` that names the
-file, the key and the problem. Both packages use this module (``plant_sim`` for vehicle
-parameters and scenarios, ``ecu_fdi`` for its calibration).
+Configuration is data (``docs/architecture.md#configuration-as-data``): every file is
+validated on load, and a typo, an unknown key, a missing key or a wrong type is a
+:class:`ConfigError` that names the file, the key and the problem. Both packages use this
+module (``plant_sim`` for vehicle parameters and scenarios, ``ecu_fdi`` for its
+calibration).
 """
 
 from __future__ import annotations

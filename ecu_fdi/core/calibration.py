@@ -1,15 +1,16 @@
 """The diagnoser's calibration: its own data, separate from the plant's truth.
 
 A calibration is a TOML file validated on load (``ecu_fdi/core/calibrations/default.toml``
-describes the default vehicle, READING set A). Each table maps to one frozen dataclass
-below; the module that uses a table owns its dataclass's fields and their meaning:
+describes the default vehicle, set A). Each table maps to one frozen dataclass below; the
+module that uses a table owns its dataclass's fields and their meaning. How to calibrate
+a new car: ``docs/calibration.md``.
 
 ===============  ======================  ==========================================
 table            dataclass               used by
 ===============  ======================  ==========================================
 ``[ecu]``        :class:`EcuConfig`      core (rate), shell
 ``[vehicle]``    :class:`VehicleNominal` residuals (nominal body and suspension)
-``[sensors]``    :class:`SensorConfig`   residuals/evaluation (noise for thresholds)
+``[sensors]``    :class:`SensorConfig`   nothing yet: a record of the sensors' noise (the evaluation's is ``[evaluation]``)
 ``[kalman]``     :class:`KalmanConfig`   kalman (derivative filter design)
 ``[rx]``         :class:`RxConfig`       rx (timeouts, E2E state machine)
 ``[evaluation]`` :class:`EvalConfig`     evaluation (tests, thresholds, identification)
@@ -87,7 +88,8 @@ class KalmanConfig:
     """Design of the constant-acceleration derivative filter (owned by ecu_fdi.core.kalman).
 
     One steady-state gain serves every channel (it depends on q/r only), so every
-    residual term passes through the same LTI filter (matched delays, READING 9).
+    residual term passes through the same LTI filter (matched delays,
+    ``docs/method.md#every-term-through-the-same-filter``).
     """
 
     # rate-estimate bandwidth: |D[y]| / |dy/dt| = 1/sqrt(2) here (the design finds q/r for it);
@@ -109,7 +111,7 @@ class RxConfig:
     The state machine fields are AUTOSAR's E2E_SMConfigType (classic, one window):
     WindowSize, MinOkStateInit, MaxErrorStateInit, MinOkStateValid, MaxErrorStateValid,
     MinOkStateInvalid, MaxErrorStateInvalid. Counts are per message over its last
-    ``window_size`` frame statuses; see ``ecu_fdi/rx.py`` for the semantics.
+    ``window_size`` frame statuses; semantics in ``docs/contract.md#the-e2e-state-machine``.
     """
 
     timeout_cycles: float = 4.0  # timeout after this many DBC cycle times without a valid frame
@@ -154,7 +156,7 @@ class EvalConfig:
 
     Residual order Res1..Res7 (Res1..4 in m/s, Res5..7 in N); component order Ks1..Ks4,
     Bs1..Bs4. ``sigma`` and ``corr_ticks`` describe the healthy residual noise; fit them
-    from nominal runs with ``ecu_fdi.core.evaluation.fit_noise`` (see its docstring).
+    from nominal runs with ``tools/fit_noise.py`` (``docs/calibration.md#noise-fit``).
     """
 
     # sliding windows of the residual tests (multi-window GLR: short = fast when the noise

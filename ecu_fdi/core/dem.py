@@ -2,45 +2,13 @@
 
 One slot per row of :data:`ecu_fdi.core.dtc.DTC_TABLE`. Every tick each monitor reports
 FAILED, PASSED or NOT_COMPLETED for its DTC (:class:`Report`); :meth:`Dem.step` debounces
-the reports and keeps the status byte, and returns a :class:`~ecu_fdi.core.tick.DtcEvent` for
-every DTC whose status byte changed.
-
-Debouncing (AUTOSAR Dem counter-based, STYLE point 7). A saturating counter ``c`` in
-``[-P, +F]`` per DTC, with ``F``/``P`` the failed/passed thresholds in ticks
-(``int(T / dt)``, at least 1) of the DTC's debounce class (:class:`ecu_fdi.core.dtc.Kind`):
-
-* FAILED (pre-failed): ``c = min(c + 1, F)`` (with jump-up, from below 0 first to 0);
-  at ``c == F`` the test is qualified failed;
-* PASSED (pre-passed): with jump-down, from above 0 first to 0; ``c = max(c - 1, -P)``;
-  at ``c == -P`` the test is qualified passed;
-* NOT_COMPLETED: no verdict; the counter and the status stay as they are.
-
-Status byte (ISO 14229-1 D.2), on qualified results and operation-cycle boundaries:
-
-====  ========================================  ===============================================
-bit   name                                      set / cleared
-====  ========================================  ===============================================
-0x01  testFailed                                qualified failed / qualified passed, clear
-0x02  testFailedThisOperationCycle              qualified failed / cycle start, clear
-0x04  pendingDTC                                qualified failed / end of a cycle that completed
-                                                without failing, clear
-0x08  confirmedDTC                              failed in ``confirm_cycles`` operation cycles /
-                                                aging (``aging_cycles`` passed cycles), clear
-0x10  testNotCompletedSinceLastClear            clear / first qualified result
-0x20  testFailedSinceLastClear                  qualified failed / clear
-0x40  testNotCompletedThisOperationCycle        cycle start, clear / first qualified result
-0x80  warningIndicatorRequested                 confirmed, if the DTC requests the lamp /
-                                                ``healing_cycles`` passed cycles, clear
-====  ========================================  ===============================================
-
-After a clear (and at power-up) the status is 0x50. ``testFailed`` survives an
-operation-cycle restart (the condition persists until it is tested passed); the
-debounce counters restart from 0 at each cycle (AUTOSAR's default, no counter storage).
-
-``confirm_cycles`` defaults to 1: a suspension parameter does not heal by itself, the
-test already integrates evidence over a window and is debounced over ``F`` ticks, and the
-bench must see the DTC confirmed within the cycle the fault first appears in. A value of
-2 gives the OBD two-trip logic (pending first, confirmed in the next failing cycle).
+the reports with AUTOSAR's saturating counters (``c`` in ``[-P, +F]`` ticks of the DTC's
+debounce class, jump-up and jump-down; NOT_COMPLETED changes nothing), keeps the ISO
+14229-1 status byte (0x50 after a clear and at power-up) and returns a
+:class:`~ecu_fdi.core.tick.DtcEvent` for every DTC whose status byte changed. The rules and
+their reasons: ``docs/method.md#debouncing`` and
+``docs/method.md#status-bits-and-operation-cycles``; the bits on the bus:
+``docs/contract.md#uds-status-byte``.
 """
 
 from __future__ import annotations

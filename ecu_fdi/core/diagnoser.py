@@ -1,4 +1,4 @@
-"""The pure fixed-step core of the diagnoser (STYLE point 1).
+"""The pure fixed-step core of the diagnoser (``docs/architecture.md#pure-core``).
 
 ``DiagnoserCore.step(TickInput) -> TickOutput`` is one tick at the calibration's fixed
 rate (default 200 Hz). It does no I/O, reads no clock and starts no thread; live

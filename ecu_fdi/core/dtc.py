@@ -1,4 +1,4 @@
-"""The DTC table: every condition the diagnoser reports, as data (STYLE point 6).
+"""The DTC table: every condition the diagnoser reports, as data (``docs/architecture.md#tables-as-data``).
 
 One row per DTC maps the condition (component, sensor node or ECU) to its 3-byte DTC,
 its severity and its text, with a comment on the cause. Everything else (the Dem, the
@@ -11,26 +11,9 @@ two bytes are the base code, the third the failure-type byte (FTB, J2012-DA):
 * bits 13-12: first digit (0 SAE, 1 manufacturer, 2/3 SAE or manufacturer ranges);
 * bits 11-0: three hex digits. ``0x5A1092`` is ``C1A10-92``.
 
-Choices:
-
-* Suspension components get manufacturer chassis codes C1A1x (springs FL..RR) and C1A2x
-  (dampers FL..RR), FTB 0x92 "performance or incorrect operation": the part works, but
-  its parameter left its tolerance. C1A30-92 reports a suspension fault that the
-  signature cannot pin on one component (the DTC frame's candidate mask lists the set).
-* Lost communication per sensor node: the SAE name exists for the body motion unit
-  (U0125 "multi-axis acceleration sensor module": an IMU/INS); for the corner modules
-  and the powertrain/steering node there is no SAE node name, so they take the
-  manufacturer range U1A1x. FTB 0x87 "missing message" (timeout, never received) and
-  0x81 "invalid serial data received" (E2E state INVALID: bad CRC or counter).
-* ECU overrun: U3000 "control module" with FTB 0x48 "supervision software failure": it
-  is the cycle's deadline supervision (AUTOSAR WdgM deadline monitoring) that detects a
-  missed deadline; 0x47 "watchdog / safety uC failure" would claim the watchdog itself
-  failed, which it did not.
-
-Severity is the UDS DTCSeverityMask class (ISO 14229-1 D.3). A suspension fault is
-"check at next halt" (handling and braking distance degrade, the car stays drivable) and
-requests the warning indicator; loss of a sensor node only blinds the diagnosis, and an
-overrun costs one cycle's verdicts, so both are "maintenance only" without the lamp.
+Why these codes, failure-type bytes and severities (manufacturer chassis codes for the
+parts, U codes per sensor node, U3000-48 for a missed deadline; "check at next halt" with
+the lamp for a suspension fault): ``docs/contract.md#dtc-code-layout``.
 """
 
 from __future__ import annotations

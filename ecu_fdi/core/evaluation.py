@@ -1,82 +1,15 @@
-"""Residual evaluation beyond fixed thresholds, identification, and the diagnosis glue.
+"""Residual evaluation: the windowed test of each residual, its noise level, identification.
 
-Input per tick (from ``ecu_fdi.core.residuals``): ``r`` (7,) Res1..Res7, ``S`` (7, 8) the
-sensitivity of each residual to the relative change ``theta`` of Ks1..Ks4, Bs1..Bs4
-(``r ~ S theta`` to first order, READING 6: ``S[i, i] = v_i`` for the springs,
-``Bs_k v_k`` with signs for the dampers), ``usable`` (7,) and ``scale`` (7,) the magnitude
-of each residual's dominant nominal term.
-
-**The test of one residual j** (paper Remark 2: evidence accumulates, the threshold follows
-the excitation). Row j of S holds the regressors ``x`` of the faults that can show in
-Res_j (1 for a spring residual, 2 for a damper residual). Over a sliding window of N
-ticks, with per-sample weights ``w = 1 / (sigma_j^2 + (kappa_j scale_j)^2)``::
-
-    A = sum w x x^T,  b = sum w x r           (normal equations of r = x . theta + e)
-    theta_hat = A^-1 b                        (least-squares change over the window)
-    T = b^T A^-1 b / (gamma_j nu_j)           (GLR of theta != 0; chi-square, p dof, under H0)
-
-``gamma_j`` (``corr_ticks``) is the variance inflation of a regressor-weighted sum by the
-coloured noise (the Kalman-filtered noise is correlated over several ticks, so the
-effective number of samples is N / gamma); ``nu_j`` the online noise-level ratio below.
-The residual alarms when, in any of the windows (``windows_s``: the short one reacts fast
-when the noise is low, the long one accumulates more evidence when it is high),
-``T > f chi2.isf(alpha / n_windows, p)`` AND some ``|theta_hat_k| > f theta_min_k``
-(``f``: ``threshold_factor``, 1 by design; a campaign's ``--sweep`` varies it), the
-minimum relevant change that covers the nominal parameter tolerance (model uncertainty
-correlated with the fault's own regressor shows up as an apparent theta; it must not
-alarm). Once alarmed, both limits are scaled by ``release_ratio`` (hysteresis), and the
-alarm is released at once when the fault has gone: the shortest window no longer fires
-and its data favour "no change" over the identified change by ``release_llr`` (the long
-windows would otherwise hold old evidence for most of their length).
-
-**Not completed.** A component's regressor counts in a window only if its corner's
-compression speed has an RMS of at least ``min_speed_rms`` there (``x / Bs_k`` for a damper,
-READING 6: no suspension motion, no fault shows), and of two nearly collinear regressors
-only the better excited one. A window is complete when the residual is usable now, was
-usable in ``min_fill`` of the window, at least one regressor counts and the noise
-estimate has warmed up. Without a complete window the residual's test is not completed:
-never passed. A residual that loses its inputs starts its windows afresh (the last samples
-before the receive path noticed the loss must never count).
-
-**Noise level.** ``sigma`` (calibration) is the floor: model mismatch and quantisation of
-noise-free runs. On top, the noise actually present is estimated online while the test
-is healthy: an exponentially weighted mean of the squared normalised fit error
-``w (r - x . theta_hat)^2`` (the part the fault regressors do not explain, so a fault
-does not inflate it), Huber-clipped at ``huber_k^2`` times the current level (robust to
-spikes), frozen while the residual alarms and until its fault episode is closed
-(``id_hold_s`` after the alarm). ``nu = max(1, that mean)``. Rationale: the
-diagnoser cannot know whether its sensors are noisy today; a calibrated noisy sigma would
-make noise-free operation slow, a calibrated clean one would make noisy operation alarm.
-
-**Displayed threshold** (for the plot and FDI_Residual): what a tolerated change could
-produce at this tick plus the noise band,
-``tau_j = sum_k (theta_min_k + z sigma_theta_k) |x_k(t)| + z sigma_j sqrt(nu_j)``.
-
-**Identification** (relative change of the implicated components with its standard
-deviation): least squares since the test started failing, growing, then capped to an
-exponential memory of ``id_window_max_s``. Springs one by one from their own residual;
-the four dampers JOINTLY from Res5..Res7 (3 equations a tick, 4 unknowns, separable over
-time because the four corners' compression speeds differ), with a Gaussian prior of
-``id_prior`` on each change so that an unexcited damper stays at 0 with a large sigma
-instead of making the system singular. Information is weighted by ``w / (gamma nu)``, so
-the reported sigma accounts for the coloured noise; it is widened (never narrowed) by the
-fit's own error, ``sigma^2 *= max(1, gamma RSS / dof)``. The residual's filters respond to
-an abrupt change for a while (``r = H * (theta(t) S)`` is not ``theta H * S`` until their
-memory has passed the onset), so the estimate restarts once, ``id_settle_s`` after the
-alarm, if the latest data disagree with it or it fits its own data badly (``id_misfit``),
-and only data consistent with it are fed
-(:meth:`Evaluator._identify`: transients and the healthy data the long windows still
-hold after a fault ends are kept out; a persistent disagreement restarts it). It is
-frozen when the alarm falls and dropped ``id_hold_s`` later.
-
-Smallest detectable change, for a single-regressor residual at noise level sigma and
-regressor RMS x over a window of N ticks: ``theta_det ~ sqrt(crit gamma / N) sigma / x``
-(crit = chi2.isf(alpha / n_windows, p): 21.6 for p = 1, 25.2 for p = 2 at the defaults).
-
-Cost: the verdicts are refreshed every ``decision_s`` (block processing, see
-:class:`Evaluator`); every tick's sample is used.
-
-:class:`Diagnostics` is one tick of Evaluator + Isolator + Dem with the monitor rules.
+Per tick, from ``ecu_fdi.core.residuals``: ``r`` (7,) Res1..Res7, ``S`` (7, 8) with
+``r ~ S theta`` for relative changes theta of Ks1..Ks4, Bs1..Bs4, ``usable`` (7,) and
+``scale`` (7,). Each residual is tested over several sliding windows by least squares on
+its faults' regressors and a GLR statistic; it alarms only when the change is both
+significant and relevant (``theta_min``), and a residual without enough excitation is
+*not completed*, never passed. The noise level is estimated online above the calibrated
+floor. Identification is least squares of the implicated changes since the test started
+failing, the four dampers jointly. The reasons and every rule: ``docs/method.md#evaluation``
+and ``docs/method.md#identification``. One tick of Evaluator + Isolator + Dem with the
+monitor rules is :class:`ecu_fdi.core.diagnostics.Diagnostics`.
 """
 
 from __future__ import annotations
@@ -121,7 +54,7 @@ def _huber_consistency(k: float) -> float:
 
 
 class Evaluator:
-    """Residual tests, noise estimation and identification (see the module docstring).
+    """Residual tests, noise estimation and identification (``docs/method.md#evaluation``).
 
     Block processing keeps the per-tick cost to a few array writes: every tick's sample
     is stored, and every ``decision_s`` (B ticks) the block is folded into the window sums
@@ -147,7 +80,7 @@ class Evaluator:
         self.flat = np.arange(N_RES)[:, None] * N_COMP + self.comp_idx  # into S.ravel()
         # dampers: the components of the residuals that hold two faults (identified jointly)
         shared = fsm[fsm.sum(axis=1) > 1].any(axis=0)
-        # regressor -> compression speed: x = v for a spring, x = Bs_k v for a damper (READING 6)
+        # regressor -> compression speed: x = v for a spring, x = Bs_k v for a damper (docs/method.md#sensitivities)
         unit_comp = np.array([cal.vehicle.Bs[int(c[2:]) - 1] if c.startswith("Bs") else 1.0 for c in COMPONENTS])
         self.inv_unit2 = np.where(self.slot_valid, 1.0 / unit_comp[self.comp_idx] ** 2, 0.0)
         self.vmin2 = cfg.min_speed_rms**2

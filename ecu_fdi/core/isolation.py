@@ -1,41 +1,14 @@
 """Fault isolation: from the residual alarm signature and the identification to a component.
 
-Inputs per tick (from :class:`ecu_fdi.core.evaluation.Evaluator`): the 7 alarm bits, the 7
-completed bits, and per component the identified relative change, its standard deviation
-and whether its identification has enough data. The fault signature matrix is data
-(:data:`ecu_fdi.core.signature.FSM`, derived from the residual definitions).
-
-Matching. A residual whose test is not completed is unknown, not "passed", so a column
-*matches* when it agrees with the alarm bits on every completed residual and covers every
-alarm (on a fully completed signature this is :func:`ecu_fdi.core.signature.columns_matching`);
-a column *explains part* of the signature when all its residuals are alarmed or unknown.
-
-Decision (never a guessed component):
-
-* no alarm: healthy;
-* spring alarms only: one matching column isolates that spring; otherwise (two springs)
-  the candidate set of the columns that explain part of it;
-* a damper residual alarms: the four dampers are identified JOINTLY from Res5..Res7
-  (significant = ``|theta| > theta_min`` and ``|theta| > id_z sigma``; beyond tolerance =
-  ``|theta| - id_z sigma > theta_min``):
-  - one matching column AND that damper significant AND no other damper beyond tolerance
-    AND every other damper that the identification resolves at the tolerance shown
-    unchanged (:meth:`Isolator.unresolved`): isolated;
-  - two or more dampers beyond tolerance whose columns together fire exactly the alarms
-    (a double damper fault: Bs1+Bs2 has Bs1's binary signature), or several matching
-    columns, or alarmed springs plus significant dampers that together explain every
-    alarm: a candidate set;
-  - with ``isolate_partial``: the same, when the alarms are a part of the one significant
-    damper's column (the binary tests of Bs1's three residuals cross their limits later
-    than the joint estimate that pools them; never when the alarms leave its column);
-  - an isolated damper stays isolated while it stays significant, no other damper is
-    beyond tolerance and the alarms stay within its column (the three damper tests fall at
-    slightly different ticks when the fault ends);
-  - otherwise the evidence still conflicts (residual tests do not cross their limits at
-    the same tick; a partial signature names the wrong single column for a few ticks):
-    *undecided*, which the DTC monitors treat as "not completed". Undecided for longer
-    than ``isolation_timeout_s``, it becomes a candidate set: the suspects plus every
-    component of the alarmed residuals (so never fewer than two).
+Per tick, from :class:`ecu_fdi.core.evaluation.Evaluator`: the 7 alarm and completed bits,
+and per component the identified relative change, its standard deviation and whether its
+identification has enough data. The fault signature matrix is data
+(:data:`ecu_fdi.core.signature.FSM`). A residual whose test is not completed is unknown,
+not passed. A component is named only when the evidence singles it out (for a damper, the
+joint damper estimate must agree); otherwise the verdict is a candidate set, or
+*undecided* (which the DTC monitors treat as not completed) for at most
+``isolation_timeout_s``. Never a guessed component. The rules and their reasons:
+``docs/method.md#isolation``.
 """
 
 from __future__ import annotations
@@ -88,7 +61,7 @@ def consistent_columns(alarms: np.ndarray, completed: np.ndarray, fsm: np.ndarra
 
 
 class Isolator:
-    """Per-tick isolation with the undecided timer (see the module docstring)."""
+    """Per-tick isolation with the undecided timer (``docs/method.md#isolation``)."""
 
     def __init__(self, cfg: EvalConfig, dt: float, fsm: np.ndarray = FSM) -> None:
         self.fsm = np.asarray(fsm, dtype=bool)

@@ -1,55 +1,14 @@
-"""Residuals Res1..Res7 of the Diagnostic Bond Graph, exact and streaming (READING 4, 6, 9).
+"""Residuals Res1..Res7 of the Diagnostic Bond Graph, exact and streaming, with their sensitivities.
 
 Convention: ISO 8855 body frame at the sprung-mass CoM (x forward, y left, z up); corners
-FL (a, c), FR (a, -d), RL (-b, c), RR (-b, -d); spring force Fs_i positive in
-compression (it pushes the body up); mu_i the wheel-centre speed along body z.
-
-Relations (derived in this convention)::
-
-    Z_i  = vz + y_i wx - x_i wy                    body corner speed along body z
-    v_i  = mu_i - Z_i                               compression speed
-    Res_i = (1/Ks_i) dFs_i/dt - v_i,  i = 1..4      spring C element in derivative causality
-
-    Fx = m(vx' + wy vz - wz vy)   Fy = m(vy' + wz vx - wx vz)   Fz = m(vz' + wx vy - wy vx)
-    Tx = Ixx wx' + (Izz - Iyy) wy wz               Ty = Iyy wy' + (Ixx - Izz) wz wx
-    W  = m g (sin th, -sin ph cos th, -cos ph cos th)   body-frame weight
-    Fa = 1/2 rho Cx A vx|vx|                        drag, at the CoM along -x
-
-The suspension forces act on the body along body z at (x_i, y_i); the tyre forces reach
-it at height -h (lateral) and -(h - R) (longitudinal, at the wheel centre, with the motor
-reaction -T_i about y). Eliminating the unmeasured tyre forces from Newton-Euler::
-
-    Fz' = Fz - Wz                               =  sum F_i
-    Tx' = Tx - h (Fy - Wy)                      =  sum y_i F_i
-    Ty' = Ty + (h - R)(Fx - Wx + Fa) + sum T_i  = -sum x_i F_i
-
-with F_i = Fs_i + Bs_i v_i the upward suspension force. The map M (rows [1], [y_i],
-[-x_i]) has rank 3 and null space the warp [1, -1, -1, 1]; F' = pinv(M) [Fz', Tx', Ty']
-is the minimum-norm corner force, ResA..D_i = F'_i - Fs_i - Bs_i v_i = -K warp_i when
-healthy, and the warp-free combinations Res5 = A + B, Res6 = A + C, Res7 = -A + D
-(``ecu_fdi.core.signature.WARP_COMBINATIONS``) are the damper residuals.
-
-Matched delays (READING 9). Every residual is ``r_j = p_j' + q_j``: derivative-type terms
-p_j (Fs_i/Ks_i; the momenta m vz, Ixx wx - h m vy, Iyy wy + (h - R) m vx mapped through
-pinv(M)) and value-type terms q_j (products, weight, drag, torque, spring force, v_i,
-Bs_i v_i). The generator forms ``y_j = p_j + integral(q_j)`` (running integral at the tick
-rate, Adams-Moulton, see :class:`ResidualGenerator`) and
-takes the rate estimate D[y_j] of the shared steady-state Kalman filter: every term of
-every residual goes through the SAME LTI filter and arrives with the same delay. When
-healthy y_j is constant, so D[y_j] -> 0 at any bandwidth. The sensitivity regressors of
-READING 6 are filtered identically, D[integral(v_i)], on channels that share the
-residual's update mask and (re)initialisation, so that under a constant relative change
-theta ``r = S theta`` holds filter-exactly.
-
-The running integral I never grows in the state: each tick its increment dI enters the
-filter as a known input on the value state (predict with u = -dI, update with z = p).
-Since F [c, 0, 0]' = [c, 0, 0]', this filter's state is exactly that of the filter on
-y = p + I with the value shifted by -I; rate and acceleration are identical, and the
-numbers stay small however long the car drives.
-
-Channels of the filter bank (20, one numpy update): y of Res1..Res7, int v_i for each
-spring, int v_k for each damper residual's corners (6), and the three matched
-generalised forces [Fz', Tx', Ty'] that feed the damper scales.
+FL (a, c), FR (a, -d), RL (-b, c), RR (-b, -d); spring force Fs_i positive in compression;
+v_i = mu_i - (vz + y_i wx - x_i wy) the compression speed. Res1..4 are the spring C
+elements in derivative causality, ``(1/Ks_i) dFs_i/dt - v_i``; Res5..7 are the warp-free
+combinations of the body DBG's corner-force residuals ``F'_i - Fs_i - Bs_i v_i``
+(``ecu_fdi.core.signature.WARP_COMBINATIONS``). The streaming generator forms every
+residual as ``D[p + integral(q)]``, so that all its terms pass through the same Kalman
+filter and arrive with the same delay. Derivations: ``docs/method.md#residuals``; matched
+delays: ``docs/method.md#matched-delay-kalman-derivatives``.
 """
 
 from __future__ import annotations
@@ -161,11 +120,11 @@ def residuals_exact(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.ndarr
 
 
 def sensitivities_exact(sig: dict, nominal: VehicleNominal) -> np.ndarray:
-    """S (7x8) or (N, 7, 8): d Res / d theta for relative changes of Ks1..4, Bs1..4 (READING 6).
+    """S (7x8) or (N, 7, 8): d Res / d theta for relative changes of Ks1..4, Bs1..4.
 
     A true stiffness Ks_i (1 + theta) gives dFs_i/dt = Ks_i (1 + theta) v_i, so Res_i = theta v_i;
     a true damper Bs_i (1 + theta) adds Bs_i theta v_i to ResX_i and enters Res5..7 with
-    the combination coefficients.
+    the combination coefficients (``docs/method.md#sensitivities``).
     """
     v = compression_speeds(sig, nominal)
     C = damper_combinations()
@@ -227,22 +186,9 @@ class ResidualGenerator:
     * Channels of one residual share inputs, update mask and (re)initialisation, so the
       residual and its regressors stay filter-matched.
 
-    Quadrature: the running integral uses the 4th-order Adams-Moulton 3-step rule, not the
-    trapezoid. Healthy, y_j = p_j + int q_j is constant up to the quadrature error, and
-    its rate is what a healthy residual shows: ~(w dt)^2/12 of the signal for the
-    trapezoid, ~19/720 (w dt)^4 for AM3. Measured at 200 Hz on content at 17..53 rad/s
-    (tests/test_residuals.py): spring residual rms 0.26 % of v rms with the trapezoid,
-    0.004 % with AM3; on the plant (tests/test_paper_consistency.py) 2e-6..2e-5 of the
-    signal. The rule is one FIR applied to the value-type terms of every channel alike,
-    so the matching is unaffected.
-
-    Stale ticks: the zero-order hold of a value-type input whose sample is missing is not
-    matched by anything; it costs ~dt v' per missed tick. With 5 % of one corner's ticks
-    missing the Ks estimate moves by 0.1..0.55 pp (15 %: 0.6..1.2 pp). The receive path
-    should therefore tick half a cycle after the frames so that each tick sees one sample.
-
-    Cost: ~16 us a step with every input fresh and valid, ~19 us with a stale input, ~36 us
-    while an input is invalid (the up/down bookkeeping), on the 2-core reference machine.
+    The running integral uses the 4th-order Adams-Moulton rule (:data:`AM3_WEIGHTS`), not
+    the trapezoid. Quadrature error, the cost of missed samples and the cost per step:
+    ``docs/method.md#quadrature-and-missing-samples``.
 
     Channel order in the bank: y of Res1..Res7 (0..6), spring regressors int v_i (7..10),
     damper regressors int v_k per damper residual and corner (11..16), the generalised

@@ -1,114 +1,14 @@
 """The diagnoser's receive path: DBC-driven frame checks, the AUTOSAR E2E state machine per
 message, and the latest valid sample of every channel for the fixed-step core.
 
-:class:`Receiver` gets every frame from the bus or a trace, in arrival order, through
-:meth:`Receiver.on_frame`, and hands the core one :class:`~ecu_fdi.core.tick.TickInput` per tick
-through :meth:`Receiver.tick_input`. It does no I/O and reads no clock: frame timestamps and
-tick times must be on the same clock, the ECU time of :class:`~ecu_fdi.core.ecu.FrameClock`
-(every shell maps stamps to it the same way).
-
-Everything comes from the DBC: which messages the ECU consumes (the ECU node is among the
-receivers of their signals and not among their senders), their ids, lengths, E2E data ids
-and ``E2E_MaxDeltaCounter``, signal ranges, cycle times, the channel -> message mapping
-(:data:`~ecu_fdi.contract.names.CHANNELS` are signal names) and the message -> node mapping (message
-senders, :data:`~ecu_fdi.contract.names.SENSOR_NODES`). A name of ``CHANNELS`` that is not a signal
-received by the ECU in exactly one consumed message, or a sensor node that sends no consumed
-message, is a :class:`ContractError` at construction.
-
-Checks on every frame, in this order; the first failure rejects the frame:
-
-==============  ========================================  ============  =============
-check           failure                                   counted as    E2E SM status
-==============  ========================================  ============  =============
-frame kind      remote frame / error frame                remote /      (none)
-                                                          error_frames
-id              not in the DBC                            unknown       (none)
-sender          sent by the ECU itself (in a bus record)  own           (none)
-consumer        in the DBC, not consumed by the ECU       not_consumed  (none)
-data length     ``len(data) != DBC length``               dlc           ERROR
-CRC             :func:`ecu_fdi.contract.e2e.check` says ERROR      crc           ERROR
-alive counter   delta 0 (REPEATED)                        counter       REPEATED
-alive counter   delta > E2E_MaxDeltaCounter (WRONGSEQ.)   counter       WRONGSEQUENCE
-signal ranges   a raw value outside the DBC [min|max]     range         ERROR
-(all passed)    delta 1 (OK) or 2..max (OKSOMELOST)       received      OK
-==============  ========================================  ============  =============
-
-and, at tick time, a timeout: no valid frame for ``timeout_cycles`` x the DBC cycle time,
-counted once per timeout event (``timeout``).
-
-**A rejected frame updates nothing**: no value, no arrival time, no fresh flag. It only
-enters the E2E bookkeeping that AUTOSAR prescribes for the check itself:
-
-* its status enters the state machine's window (that is how errors make a message INVALID);
-* the alive-counter reference follows E2E profiles 4/5/22 (``E2E_P05Check``): every frame
-  whose length and CRC are right stores its counter as the new reference, whatever its
-  status. So after a wrong sequence the reference is resynchronised to the received
-  counter; the next in-sequence frame is OK again, and a jump costs exactly one rejected
-  frame. A repeat leaves the reference where it was. A frame with a wrong length or CRC
-  never touches it (its counter cannot be trusted). A frame rejected for range passed the
-  E2E check, so its counter does become the reference.
-
-Ranges are checked on the raw integers against the DBC limits converted exactly (decimal
-fractions) to raw units, so a value at the limit is accepted and one LSB beyond is not;
-cantools never checks them. An out-of-range frame rejects the whole frame (all its
-signals). A DBC range ``[0|0]`` means "no range" (the DBC convention).
-
-**E2E state machine** (AUTOSAR E2E_SMCheck, classic form with one window of ``window_size``
-statuses per message; parameters in :class:`~ecu_fdi.core.calibration.RxConfig`). Profile
-statuses map as E2E_PxxMapStatusToSM does: OK and OKSOMELOST -> OK; CRC error -> ERROR
-(and so do a wrong length, as a check that cannot run, and a range failure, see below);
-REPEATED and WRONGSEQUENCE stay themselves. Only OK and ERROR are counted; REPEATED and
-WRONGSEQUENCE occupy a window slot and count as neither, so a stream of them pushes the
-OKs out of the window.
-
-* NODATA: any status but ERROR -> INIT, with the window cleared (so the frame that leaves
-  NODATA is not counted). ERROR stays in NODATA.
-* INIT: ``errors <= max_error_state_init and oks >= min_ok_state_init`` -> VALID;
-  ``errors > max_error_state_init`` -> INVALID. A clean stream is VALID at its
-  ``1 + min_ok_state_init``-th frame.
-* VALID: ``errors > max_error_state_valid or oks < min_ok_state_valid`` -> INVALID.
-* INVALID: ``errors <= max_error_state_invalid and oks >= min_ok_state_invalid`` -> VALID.
-
-Data is used only while VALID: a frame that passes every check while the machine is INIT or
-INVALID counts as ``received``, feeds the window and restarts the timeout, but its values
-are not published; the frame whose OK makes the machine VALID is published.
-
-Deviations from AUTOSAR, and why:
-
-* Range failures are ERROR in the window. AUTOSAR's machine knows only the E2E check, but
-  a sender producing implausible values is as unusable as a corrupted link.
-* NONEWDATA. In AUTOSAR the receiver calls the check once per receive cycle, and a call
-  without new data enters NONEWDATA (counted neither OK nor ERROR; in NODATA it keeps
-  NODATA), so a long silence pushes every OK out of the window (VALID -> INVALID, then
-  requalification). This receiver is event-driven: frames arrive asynchronously to the
-  ticks with jitter, so "no new data in this cycle" is not well defined per tick. Silence is
-  handled by the deadline monitor instead: at a timeout event the counter reference is
-  dropped (the first frame afterwards is judged on length, CRC and range only, like
-  AUTOSAR's first data) and a VALID machine returns to INIT with a cleared window, so the
-  message requalifies with ``min_ok_state_init`` good frames, which is what the NONEWDATA
-  statuses would have forced. INIT and INVALID machines are left as they are.
-* The R20-11 additions (separate window sizes, ClearToInvalid, TransitToInvalidExtended)
-  are not used. A node that has only ever sent corrupted frames stays NODATA (MISSING).
-
-**Timeouts.** Monitored for messages with a DBC cycle time, evaluated in
-:meth:`~Receiver.tick_input` against the last accepted frame's timestamp: timed out when
-``t - last_valid > timeout_cycles * cycle`` (strictly). A message that has never delivered a
-valid frame times out ``first_timeout_s`` after the first tick (AUTOSAR ComFirstTimeout;
-0 disables it, then monitoring starts at the first valid frame). The next accepted frame
-ends the timeout event.
-
-**What a tick sees** (channel order :data:`~ecu_fdi.contract.names.CHANNELS`): ``values`` the latest
-published sample (NaN before the first), ``fresh`` a sample was published since the previous
-``tick_input`` (each sample latches exactly once), ``valid`` its message is VALID and not
-timed out. ``node_status`` per :data:`~ecu_fdi.contract.names.SENSOR_NODES`, the worst over the node's
-consumed messages of: INVALID if the machine is INVALID; MISSING if it is NODATA or INIT
-(no usable data yet) or the message timed out; else OK.
-
-**Cost.** Per-message tables (E2E spec, bound ``decode_simple``, raw range bounds, channel
-indices and scaling) are built once. The CRC is compared before decoding; decoding is
-cantools' ``decode_simple(data, decode_choices=False, scaling=False)`` (raw integers,
-measured about 25 % cheaper than scaled decoding) and scaling is ``raw * scale + offset``,
-cantools' own formula. ``on_frame`` allocates nothing but cantools' result dict.
+:class:`Receiver` gets every frame in arrival order (:meth:`Receiver.on_frame`) and hands
+the core one :class:`~ecu_fdi.core.tick.TickInput` per tick (:meth:`Receiver.tick_input`).
+It does no I/O and reads no clock: frame stamps and tick times are both ECU time
+(:class:`~ecu_fdi.core.ecu.FrameClock`). Everything comes from the DBC, and a DBC without
+the layout this code relies on is a :class:`ContractError` at construction. A rejected
+frame updates nothing but the E2E bookkeeping, and data are published only while the
+message is VALID. The checks in order, the state machine and its deviations from AUTOSAR,
+timeouts and what a tick sees: ``docs/contract.md#receive-checks``.
 """
 
 from __future__ import annotations
@@ -213,7 +113,7 @@ def _receivers(message: Message) -> set[str]:
 
 
 class Receiver:
-    """Receive path of one node (default the FDI ECU); see the module docstring for the design.
+    """Receive path of one node (default the FDI ECU); the design: ``docs/contract.md#receive-checks``.
 
     ``on_frame(frame)`` for every frame in arrival order; ``tick_input(t)`` once per tick, after
     the frames stamped before ``t``.
@@ -368,7 +268,7 @@ class Receiver:
         """AUTOSAR E2E_SMCheck for one frame status; returns the new state."""
         state = s.sm
         if state == _NODATA:
-            if status != _P_ERROR:  # NONEWDATA is never fed (see the module docstring)
+            if status != _P_ERROR:  # NONEWDATA is never fed (docs/contract.md#deviations-from-autosar)
                 self._sm_clear(s)
                 s.sm = _INIT
             return s.sm

@@ -1,22 +1,14 @@
-"""The residuals as data, and the fault signature matrix derived from them (READING 4, 5).
+"""The residuals as data, and the fault signature matrix derived from them.
 
 Each residual Res1..Res7 is described by a :class:`ResidualDef`: the nominal parameters
 that enter its analytical redundancy relation, the measured channels it reads and the
 channels it differentiates. Nothing below is a hand-written table: the fault signature
 matrix is read off the definitions (a component's fault shows in a residual exactly when
 the component's parameter enters that residual), and detectability and isolability are
-read off the matrix. ``tests/test_signature.py`` checks the result against READING 5.
-
-How the definitions arise (our convention, ISO 8855, spring force positive in compression):
-
-* spring residual of corner i (derivative causality on its C element):
-  ``Res_i = (1/Ks_i) dFs_i/dt - v_i``, ``v_i = mu_i - (vz + y_i wx - x_i wy)``; it uses
-  Ks_i and the corner position (x_i, y_i);
-* corner-force residuals ``ResX_i = F'_i - Fs_i - Bs_i v_i`` (X = A..D for corners 1..4),
-  with F' the body DBG's corner forces (all body parameters, all body channels). They
-  share the unknown warp ``K [1, -1, -1, 1]``, so only combinations orthogonal to the
-  warp are residuals: Res5 = A + B, Res6 = A + C, Res7 = -A + D (:data:`WARP_COMBINATIONS`);
-  a combination uses Bs_i of every corner with a nonzero coefficient.
+read off the matrix. ``tests/test_signature.py`` checks the result against the paper's
+corrected Table 2. How the definitions arise (spring residuals, the body DBG, the warp):
+``docs/method.md#residuals``; the matrix and its double-damper ambiguity:
+``docs/method.md#fault-signature-matrix``.
 """
 
 from __future__ import annotations
@@ -28,10 +20,11 @@ import numpy as np
 
 from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS, RESIDUALS
 
-#: The warp null space of the corner-force map (READING 4): diagonal pairs in opposition.
+#: The warp null space of the corner-force map: diagonal pairs in opposition
+#: (docs/method.md#the-warp-and-the-damper-residuals).
 WARP = (1.0, -1.0, -1.0, 1.0)
 
-#: Damper residuals as combinations of the corner-force residuals ResA..ResD (READING 4).
+#: Damper residuals as combinations of the corner-force residuals ResA..ResD, each orthogonal to WARP.
 WARP_COMBINATIONS: dict[str, tuple[float, float, float, float]] = {
     "Res5": (1.0, 1.0, 0.0, 0.0),  # ResA + ResB: front axle
     "Res6": (1.0, 0.0, 1.0, 0.0),  # ResA + ResC: left side

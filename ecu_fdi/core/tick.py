@@ -1,11 +1,12 @@
 """The data that crosses the boundary of the pure fixed-step core, once per tick.
 
-``Receiver.tick_input(t)`` (``ecu_fdi/rx.py``) produces a :class:`TickInput`;
-``DiagnoserCore.step(TickInput) -> TickOutput`` (``ecu_fdi/core.py``) consumes it. Live
-operation, offline replay and the tests all drive the core through these two records.
+``Receiver.tick_input(t)`` (``ecu_fdi/core/rx.py``) produces a :class:`TickInput`;
+``DiagnoserCore.step(TickInput) -> TickOutput`` (``ecu_fdi/core/diagnoser.py``) consumes
+it. Live operation, offline replay and the tests all drive the core through these two
+records.
 
-Channels are DBC signal names; their order is :data:`CHANNELS`. Sensor nodes are DBC
-node names; their order is :data:`SENSOR_NODES`.
+Channels are DBC signal names; their order is ``ecu_fdi.contract.names.CHANNELS``. Sensor
+nodes are DBC node names; their order is ``ecu_fdi.contract.names.SENSOR_NODES``.
 """
 
 from __future__ import annotations

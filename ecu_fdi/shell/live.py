@@ -1,4 +1,4 @@
-"""The live ECU: a thin shell that owns the bus, the clock and the rate (STYLE point 2).
+"""The live ECU: a thin shell that owns the bus, the clock and the rate (``docs/architecture.md#thin-shells``).
 
 It runs the same :class:`~ecu_fdi.core.ecu.Ecu` as replay, on a fixed-rate loop with absolute
 deadlines on a monotonic clock, and maps frame stamps to ECU time and ticks by the same
@@ -6,35 +6,14 @@ deadlines on a monotonic clock, and maps frame stamps to ECU time and ticks by t
 frames, with their arrival time on that clock; the loop thread owns the ECU, so no lock
 is needed. The bus is injected (tests hand it a virtual bus).
 
-Frame time (``stamps``):
-
-* ``"bus"``: the bus's own receive timestamp (``msg.timestamp``). On SocketCAN that is
-  the kernel's, taken when the frame entered the socket layer, the same stamp that
-  ``candump -L`` on the same bus records. Ticks fall half a step after the first frame,
-  as in replay, and a tick sees exactly the frames stamped before it: replaying a
-  ``candump -L`` record of the bus (``ecu-fdi replay --time-scale``) runs the core on the
-  very same inputs and gives the same frames, as long as no tick overran.
-* ``"arrival"``: the time the Notifier thread took the frame off the bus, on the loop's
-  clock (buses whose timestamps come from another clock; the tests' fake clock).
-
-Kernel stamps are on the system (epoch) clock, the loop on the monotonic one. If the
-system clock is stepped during a run, stamps and ticks drift apart; a frame is then
-handed over by its arrival, at most two periods after it came, never held for ever.
-
-Overruns: a tick that starts more than one period after its deadline counts as an
-overrun, is reported to the core (status frame, overrun DTC; the core restarts its
-filters) and the missed ticks are skipped instead of bursting to catch up. With bus
-stamps a late tick still sees exactly the frames stamped before it, so a stall of up to
-``catch_up_ticks`` periods (default 10: 50 ms of ECU time) is caught up instead: the
-missed ticks run late, back to back, with the inputs they would have had, and are
-counted in ``late_ticks`` (``max_late_s`` is the worst lateness); their frames go out late.
-
-Garbage collection: the objects that exist when the loop starts are frozen
-(``gc.freeze``), so the collector's passes during the run only look at what the loop
-allocates. An overrun that happens anyway restarts the core's filters (``DiagnoserCore``).
-
-Shutdown: SIGINT/SIGTERM (or ``stop()``) end the loop and the Notifier stops with it. The
-bus belongs to the caller, who opened it and shuts it down (``ecu-fdi run`` does).
+Frame time (``stamps``): ``"bus"``, the bus's own receive stamp (on SocketCAN the
+kernel's, the one ``candump -L`` records, so a record of the bus replays into the same
+inputs and frames), or ``"arrival"``, the time the Notifier took the frame, on the loop's
+clock. A tick more than a period late is an overrun (reported; the core restarts its
+filters; missed ticks are skipped), except that with bus stamps a stall of up to
+``catch_up_ticks`` is caught up. The objects alive at the start are frozen out of the
+garbage collector. SIGINT/SIGTERM end the loop; the bus belongs to the caller. The rules
+and the reasons: ``docs/architecture.md#the-live-shell``.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-vcan bench golden
+.PHONY: demo test test-vcan bench golden fuzz
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -32,3 +32,7 @@ bench: $(STAMP)
 # Rewrite the golden references of tests/test_golden.py (after a change meant to move them).
 golden: $(STAMP)
 	$(BIN)/python tools/golden.py regenerate
+
+# Mutated frames through the receive path and the core (10^6 by default; FUZZ_ARGS="--frames N --seed S").
+fuzz: $(STAMP)
+	$(BIN)/python tools/fuzz.py $(FUZZ_ARGS)

@@ -186,6 +186,7 @@ class Receiver:
         self._values = [math.nan] * len(CHANNELS)
         self._t0: float | None = None
         self._n_unknown = self._n_not_consumed = self._n_remote = self._n_error_frames = 0
+        self._n_fd = 0  # CAN FD frames with an id of the DBC (whose messages are classic frames)
         self._n_rejected = 0  # all reasons but timeouts, for FDI_BusStats
         self._n_own = 0  # frames with the ids this node sends (in a bus record)
 
@@ -201,14 +202,22 @@ class Receiver:
         key = frame.arbitration_id | _EFF if frame.is_extended_id else frame.arbitration_id
         s = self._slots.get(key)
         if s is None:
-            if key in self._own:
+            if key not in self._known:
+                self._n_unknown += 1  # another node's frame, CAN FD or not
+            elif frame.is_fd:
+                self._n_fd += 1  # a DBC id as CAN FD: not a frame of the DBC (all classic)
+            elif key in self._own:
                 # our own transmissions: a live ECU does not receive them (no own-receive),
                 # a record of the bus has them; replay ignores them, uncounted elsewhere
                 self._n_own += 1
-            elif key in self._known:
-                self._n_not_consumed += 1
             else:
-                self._n_unknown += 1
+                self._n_not_consumed += 1
+            return
+        if frame.is_fd:
+            # a consumed id as a CAN FD frame: the DBC's messages are classic frames, so this
+            # is not the message, whatever it carries; rejected before any check, like a
+            # remote frame (no E2E status, nothing updated)
+            self._n_fd += 1
             return
         data = frame.data
         if len(data) != s.length:
@@ -392,6 +401,7 @@ class Receiver:
             "own": self._n_own,
             "remote": self._n_remote,
             "error_frames": self._n_error_frames,
+            "fd": self._n_fd,
         }
 
     def report(self) -> dict[str, Any]:
@@ -405,6 +415,7 @@ class Receiver:
             "own": c["own"],
             "remote": c["remote"],
             "error_frames": c["error_frames"],
+            "fd": c["fd"],
         }
 
     def message_states(self) -> dict[str, dict[str, Any]]:

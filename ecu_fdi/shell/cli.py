@@ -22,8 +22,30 @@ examples:
   ecu-fdi replay capture.asc --skip-bad        # any python-can format, by suffix
 
 The trace's timestamps drive the core (no wall clock): two runs give byte-identical
---out logs. A malformed line stops with 'error: TRACE:LINE: ...' (exit 2) unless
---skip-bad is given, which counts and reports such lines instead.
+--out logs. Formats, by suffix (also gzipped, e.g. .asc.gz): .log (candump -L, our own
+parser), .asc .csv .trc (text), .blf .mf4 .db (binary; .mf4 needs asammdf:
+pip install 'suspension-fdi[mdf]'). Every format is judged alike.
+
+Bad input gets 'error: TRACE[:POS]: what' and exit 2, never a traceback. POS is a
+line number in the text formats, 'byte N' in a .blf, 'frame N' (the N-th frame) else:
+  a line or frame that does not parse      error at its line / frame, unless --skip-bad
+  a truncated or corrupt file              error where it breaks (an .asc must close its
+                                           Begin Triggerblock, a .blf hold every object whole)
+  not of its format, or a bad file header  error, even with --skip-bad (so is an .mf4 that
+                                           asammdf cannot open)
+  no frames (empty, or every line skipped) error: TRACE: no frames: why
+  time that runs backwards                 error at the frame that goes back
+  a format whose package is missing        error naming what to install
+--skip-bad counts and reports the bad lines (text formats) and goes on. A binary
+trace cannot be resynchronised: a frame that fails the checks is skipped alone, but a
+corrupt or cut object ends the readable part; the frames before it are kept and the
+skipped rest is reported with its position.
+
+A gap of more than 5 s between frames is a power cycle of the ECU (power off and on),
+not ticked through: reported, and the time replay takes stays bounded by the trace's
+content. CAN FD and extended frames of other nodes are counted as unknown and ignored;
+a DBC id arriving as a CAN FD frame is rejected and counted as 'fd'. CSV has no CAN FD
+flag: only its frames of more than 8 bytes are known to be CAN FD.
 """
 
 EPILOG_RUN = """\
@@ -60,7 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="OUT.log", help="write the frames the ECU would have sent, as a candump -L log")
     p.add_argument("--report", metavar="REPORT.json", help="write detections and frame counts as JSON")
     p.add_argument("--plot", metavar="PNG", help="plot residuals and thresholds (needs matplotlib)")
-    p.add_argument("--skip-bad", action="store_true", help="count and report malformed lines instead of stopping")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="count and report malformed lines (in a binary trace: bad frames, the unreadable rest) "
+                        "instead of stopping")
     p.add_argument("--time-scale", type=float, metavar="X",
                    help="the trace was recorded X times slower than real time (a live run with --time-scale X): "
                         "ECU time = (t - first timestamp) / X, as the live ECU computed it")
@@ -95,20 +119,21 @@ def _load(args: argparse.Namespace):
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from ecu_fdi.core.ecu import Ecu
     from ecu_fdi.contract.errors import TraceError
-    from ecu_fdi.contract.logio import BadLine, CandumpWriter, read_trace
+    from ecu_fdi.contract.logio import CandumpWriter, TraceReader
+    from ecu_fdi.core.ecu import MAX_GAP_S, Ecu, TimeError
     from ecu_fdi.shell.replay import replay
 
     if args.time_scale is not None and not args.time_scale > 0:
         raise FdiError(f"--time-scale: expected a positive number, got {args.time_scale}")
-    cal, db = _load(args)
-    ecu = Ecu(cal, db)
     trace = Path(args.trace)
     if not trace.is_file():
         raise TraceError(f"{trace}: no such trace file")
-    bad: list[BadLine] = []
-    frames = read_trace(trace, skip_bad=args.skip_bad, bad=bad)
+    reader = TraceReader(trace, skip_bad=args.skip_bad)
+    reader.check()  # the format and its package, before the ECU is built
+    cal, db = _load(args)
+    ecu = Ecu(cal, db)
+    bad = reader.bad
     progress = None
     bar = None
     if not args.quiet and sys.stderr.isatty() or (not args.quiet and trace.stat().st_size > 2_000_000):
@@ -118,11 +143,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
         progress = bar.update
     started = time.perf_counter()
     try:
-        res = replay(frames, ecu, keep_frames=bool(args.out), progress=progress, time_scale=args.time_scale)
+        res = replay(reader, ecu, keep_frames=bool(args.out), progress=progress, time_scale=args.time_scale)
+    except TimeError as exc:  # the core knows stamps, the reader where they came from
+        raise reader.error(str(exc), reader.where()) from exc
     finally:
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - started
+    if res.frames_in == 0:
+        raise reader.error(f"no frames: {reader.no_frames()}")
     if args.out:
         with CandumpWriter(args.out) as w:
             for f in res.out_frames:
@@ -134,7 +163,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         "detections": res.dtcs.detections(),
         "other_dtcs": res.dtcs.other_dtcs(),
         "frames": ecu.receiver.report(),
-        "bad_lines": [{"line": b.lineno, "reason": b.reason} for b in bad],
+        "bad_lines": [{"line": b.lineno, "position": b.where, "reason": b.reason} for b in bad],
+        "power_cycles": [{"from_s": round(a, 6), "to_s": round(b, 6)} for a, b in res.power_cycles],
         "ticks": res.ticks,
     }
     if not args.quiet:
@@ -143,9 +173,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
         for line in lines:
             print("  " + line)
         fr = report["frames"]
-        print(f"frames: {res.frames_in} read, {fr['received']} accepted, rejected {fr['rejected']}, ignored {fr.get('unknown', 0)} unknown / {fr.get('not_consumed', 0)} not consumed / {fr.get('own', 0)} the ECU's own")
+        print(f"frames: {res.frames_in} read, {fr['received']} accepted, rejected {fr['rejected']}, ignored "
+              f"{fr.get('unknown', 0)} unknown / {fr.get('not_consumed', 0)} not consumed / {fr.get('own', 0)} the "
+              f"ECU's own / {fr.get('fd', 0)} CAN FD with a DBC id")
         if bad:
-            print(f"skipped {len(bad)} malformed line(s), first at line {bad[0].lineno}: {bad[0].reason}")
+            first = bad[0]
+            by_line = first.lineno is not None
+            what = "malformed line(s), first at line" if by_line else "bad part(s) of the file, first at"
+            print(f"skipped {len(bad)} {what} {first.where}: {first.reason}")
+        if res.power_cycles:
+            gaps = ", ".join(f"{a:.3f} s -> {b:.3f} s" for a, b in res.power_cycles[:5])
+            more = f" and {len(res.power_cycles) - 5} more" if len(res.power_cycles) > 5 else ""
+            print(f"power cycles: {len(res.power_cycles)} (gaps of more than {MAX_GAP_S:g} s between frames: the ECU "
+                  f"powered off and on, not ticked through): {gaps}{more}")
         print(f"{res.ticks} ticks in {wall:.2f} s ({res.frames_in / wall if wall > 0 else 0:,.0f} frames/s)")
     if args.report:
         _write_json(args.report, report)

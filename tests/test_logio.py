@@ -57,7 +57,7 @@ def test_cantools_decode_reads_it(tmp_path):
         ("(0.1) vcan0 123#0", "odd number"),
         ("(0.1) vcan0 123#000102030405060708", "at most 8"),
         ("(0.1) vcan0", "expected"),
-        ("(0.1) vcan0 123##100", "CAN FD"),
+        ("(0.1) vcan0 123##G00", "CAN FD"),  # a flags digit that is not hex
     ],
 )
 def test_bad_lines_are_reported_with_line_number(tmp_path, line, reason):

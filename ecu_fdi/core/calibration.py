@@ -123,12 +123,20 @@ class RxConfig:
     max_error_state_valid: int = 2  # MaxErrorStateValid: more ERRORs than this: VALID -> INVALID
     min_ok_state_invalid: int = 5  # MinOkStateInvalid: OKs needed for INVALID -> VALID
     max_error_state_invalid: int = 0  # MaxErrorStateInvalid: at most this many ERRORs for INVALID -> VALID
+    # gradient plausibility (docs/contract.md#receive-checks): the most a consumed signal may move per
+    # second between two accepted frames of its message, by signal-name prefix (SI units per second);
+    # a frame beyond it is rejected like an out-of-range one. Empty: no gradient check.
+    max_rate: dict[str, float] = field(default_factory=dict)
+    rate_band_sigmas: float = 6.0  # plus this many [sensors.sigma] of the difference of two samples (noise)
 
     def validate(self, where: str) -> None:
         require(self.timeout_cycles > 1.0, f"{where}.timeout_cycles",
                 f"expected > 1 (a shorter timeout fires between two on-time frames), got {self.timeout_cycles}")
         require(self.first_timeout_s >= 0.0, f"{where}.first_timeout_s", f"expected >= 0 s, got {self.first_timeout_s}")
         require(1 <= self.window_size <= 64, f"{where}.window_size", f"expected 1..64, got {self.window_size}")
+        for prefix, rate in self.max_rate.items():
+            require(rate >= 0.0, f"{where}.max_rate.{prefix}", f"expected a rate >= 0 (0: not checked), got {rate}")
+        require(self.rate_band_sigmas >= 0.0, f"{where}.rate_band_sigmas", f"expected >= 0, got {self.rate_band_sigmas}")
         for name in ("min_ok_state_init", "max_error_state_init", "min_ok_state_valid", "max_error_state_valid",
                      "min_ok_state_invalid", "max_error_state_invalid"):
             require(getattr(self, name) >= 0, f"{where}.{name}", f"expected >= 0, got {getattr(self, name)}")

@@ -52,7 +52,7 @@ class Ecu:
     def __init__(self, cal: Calibration | None = None, db: Database | None = None) -> None:
         self.cal = cal if cal is not None else load_calibration()
         self.db = db if db is not None else default_database()
-        self.receiver = Receiver(self.db, self.cal.rx)
+        self.receiver = Receiver(self.db, self.cal.rx, sensor_sigma=self.cal.sensors.sigma)
         self.core = DiagnoserCore(self.cal, self.db)
         self.dt = self.cal.ecu.dt
         self.on_frame = self.receiver.on_frame

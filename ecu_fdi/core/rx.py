@@ -30,7 +30,7 @@ from ecu_fdi.contract.names import CHANNELS, SENSOR_NODES
 from ecu_fdi.core.tick import NodeStatus, TickInput
 
 #: Rejection reasons, in report order.
-REASONS: tuple[str, ...] = ("crc", "counter", "timeout", "range", "dlc")
+REASONS: tuple[str, ...] = ("crc", "counter", "timeout", "range", "gradient", "dlc")
 
 _EFF = 0x80000000  # key bit for 29-bit ids, so that 0x110 standard and 0x110 extended differ
 
@@ -72,7 +72,9 @@ class _Slot:
         # state
         "last_counter", "last_valid_t", "timed_out", "new", "sm", "win", "win_i", "ok", "err",
         # counts
-        "n_received", "n_crc", "n_counter", "n_range", "n_dlc", "n_timeout",
+        "n_received", "n_crc", "n_counter", "n_range", "n_dlc", "n_timeout", "n_gradient",
+        # gradient plausibility: (signal, max rate, noise band, scale, offset), the reference frame's values
+        "grad", "ref_t", "ref",
     )
 
     def __init__(self, message: Message, spec: E2ESpec, node: int, cycle_s: float | None, timeout_s: float | None,
@@ -102,6 +104,10 @@ class _Slot:
         self.ok = 0
         self.err = 0
         self.n_received = self.n_crc = self.n_counter = self.n_range = self.n_dlc = self.n_timeout = 0
+        self.n_gradient = 0
+        self.grad: tuple[tuple[str, float, float, float, float], ...] = ()
+        self.ref_t: float | None = None
+        self.ref: list[float] = []
 
 
 def _receivers(message: Message) -> set[str]:
@@ -119,7 +125,8 @@ class Receiver:
     the frames stamped before ``t``.
     """
 
-    def __init__(self, db: Database, cal_rx: RxConfig, node: str = ECU_NODE) -> None:
+    def __init__(self, db: Database, cal_rx: RxConfig, node: str = ECU_NODE,
+                 sensor_sigma: dict[str, float] | None = None) -> None:
         node_names = [n.name for n in db.nodes]
         if node not in node_names:
             raise ContractError(f"DBC: receiving node {node!r} not found, expected one of {', '.join(node_names)}")
@@ -177,6 +184,15 @@ class Receiver:
         for slot, entries in chans.items():
             slot.chans = tuple(entries)
             slot.channel_idx = tuple(e[1] for e in entries)
+            # gradient limits of the consumed signals whose name starts with a max_rate key; the
+            # noise band is rate_band_sigmas sensor sigmas of two samples' difference
+            grad = []
+            for name, _, scale, offset in entries:
+                rate = next((r for prefix, r in cal_rx.max_rate.items() if name.startswith(prefix) and r > 0), None)
+                if rate is not None:
+                    band = cal_rx.rate_band_sigmas * math.sqrt(2.0) * (sensor_sigma or {}).get(name, 0.0)
+                    grad.append((name, float(rate), band, scale, offset))
+            slot.grad = tuple(grad)
         for ni, sensor in enumerate(SENSOR_NODES):
             if not any(s.node == ni for s in self._slot_list):
                 raise ContractError(
@@ -249,6 +265,23 @@ class Receiver:
                 self._n_rejected += 1
                 self._sm_check(s, _P_ERROR)
                 return
+        grad = s.grad
+        if grad:
+            # Gradient plausibility: no signal moves faster than its calibrated rate since the
+            # last accepted frame of the message (plus a noise band). A frame that does carries
+            # corrupt data the CRC missed (CRC-8 lets 1 in 256 multi-bit errors through).
+            t = frame.timestamp
+            ref, ref_t = s.ref, s.ref_t
+            values = [raw[name] * scale + offset for name, _, _, scale, offset in grad]
+            if ref_t is not None:
+                dt = t - ref_t
+                for k, (_, rate, band, _, _) in enumerate(grad):
+                    if abs(values[k] - ref[k]) > rate * dt + band:
+                        s.n_gradient += 1
+                        self._n_rejected += 1
+                        self._sm_check(s, _P_ERROR)
+                        return
+            s.ref, s.ref_t = values, t
         s.n_received += 1
         s.last_valid_t = frame.timestamp
         s.timed_out = False
@@ -367,6 +400,7 @@ class Receiver:
         s.timed_out = True
         s.n_timeout += 1
         s.last_counter = None
+        s.ref_t = None
         if s.sm == _VALID:
             self._sm_clear(s)
             s.sm = _INIT
@@ -376,6 +410,7 @@ class Receiver:
         data, the first-timeout clock restarted; the frame counts keep counting."""
         for s in self._slot_list:
             s.last_counter = None
+            s.ref_t = None
             s.last_valid_t = None
             s.timed_out = False
             s.new = False
@@ -395,6 +430,7 @@ class Receiver:
             "counter": sum(s.n_counter for s in slots),
             "timeout": sum(s.n_timeout for s in slots),
             "range": sum(s.n_range for s in slots),
+            "gradient": sum(s.n_gradient for s in slots),
             "dlc": sum(s.n_dlc for s in slots),
             "unknown": self._n_unknown,
             "not_consumed": self._n_not_consumed,
@@ -436,6 +472,7 @@ class Receiver:
                 "timeout_s": s.timeout_s,
                 "received": s.n_received,
                 "rejected": {"crc": s.n_crc, "counter": s.n_counter, "timeout": s.n_timeout, "range": s.n_range,
+                             "gradient": s.n_gradient,
                              "dlc": s.n_dlc},
             }
         return out

@@ -64,7 +64,7 @@ def test_paper_experiment_with_sensor_noise(name, seed):
 def test_no_false_alarm_when_healthy(noise, seed):
     res, det, other = run(load_scenario(SCEN / "nominal.toml"), noise, seed)
     assert det == [] and other == [], f"nominal noise={noise} seed={seed}: {det} {other}"
-    assert res.frames["rejected"] == {"crc": 0, "counter": 0, "timeout": 0, "range": 0, "dlc": 0}
+    assert res.frames["rejected"] == {"crc": 0, "counter": 0, "timeout": 0, "range": 0, "gradient": 0, "dlc": 0}
 
 
 @pytest.mark.parametrize("component", ["Ks1", "Ks2", "Ks3", "Ks4", "Bs1", "Bs2", "Bs3", "Bs4"])

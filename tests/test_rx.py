@@ -474,7 +474,7 @@ def test_report_is_json_ready_and_consistent():
     rx.on_frame(Frame(t, 0x7FF, b""))
     rep = json.loads(json.dumps(rx.report()))
     assert rep["received"] == 4 and rep["unknown"] == 1 and rep["not_consumed"] == 0
-    assert rep["rejected"] == {"crc": 1, "counter": 0, "timeout": 0, "range": 0, "dlc": 0}
+    assert rep["rejected"] == {"crc": 1, "counter": 0, "timeout": 0, "range": 0, "gradient": 0, "dlc": 0}
     states = json.loads(json.dumps(rx.message_states()))
     assert states["CORNER_FL"]["rejected"]["crc"] == 1 and states["CORNER_FL"]["node"] == "CORNER_FL"
     assert states["CORNER_FL"]["window"][-1] == "ERROR" and states["CORNER_RR"]["state"] == "NODATA"

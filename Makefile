@@ -1,4 +1,5 @@
-# User commands: `make demo`, `make test`, `make test-vcan` and `make bench`. All create .venv on a fresh clone.
+# User commands: `make demo`, `make test` (ruff, then pytest), `make test-vcan`, `make bench`, `make fuzz`,
+# `make golden` and `make lint`. All create .venv on a fresh clone.
 # `make test-vcan` runs only the tests marked vcan, on a real SocketCAN vcan0: through
 # tools/with-vcan, natively where vcan0 exists (or can be created as root), else inside the
 # emulated kernel of tools/vcan_vm.py (prepare it once: python3 tools/vcan_vm.py prepare);
@@ -8,7 +9,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-vcan bench golden fuzz
+.PHONY: demo test test-vcan bench golden lint fuzz
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -20,7 +21,13 @@ demo: $(STAMP)
 	$(BIN)/fdi-hil scenarios/paper_fig16.toml --report demo-report.json --plot demo-fig16.png
 
 test: $(STAMP)
+	$(BIN)/ruff check ecu_fdi plant_sim tests tools
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# The house style: ruff's linter and formatter (120 columns), as `make test` checks it.
+lint: $(STAMP)
+	$(BIN)/ruff check ecu_fdi plant_sim tests tools
+	$(BIN)/ruff format --check ecu_fdi plant_sim tests tools
 
 test-vcan: $(STAMP)
 	tools/with-vcan $(VCAN_ARGS) -- $(BIN)/python -m pytest -m vcan $(PYTEST_ARGS)

@@ -36,6 +36,7 @@ def stamped(frame, start: float):
     """``frame`` with its simulated time moved to the log's epoch start."""
     return dataclasses.replace(frame, timestamp=start + frame.timestamp)
 
+
 DESCRIPTION = """\
 Simulate the 14-DoF vehicle of a scenario file and emit its sensor frames (dbc/fdi_vehicle.dbc:
 corner modules, body motion unit, powertrain/steering; AUTOSAR-style counter + CRC) on a CAN
@@ -100,32 +101,59 @@ def _seed(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="plant-sim", description=DESCRIPTION, epilog=EPILOG,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="plant-sim", description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    run = sub.add_parser("run", help="simulate a scenario and emit its frames on a CAN bus",
-                         description="Simulate SCENARIO and emit its sensor frames on a CAN bus.\n\n" + DESCRIPTION,
-                         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    run = sub.add_parser(
+        "run",
+        help="simulate a scenario and emit its frames on a CAN bus",
+        description="Simulate SCENARIO and emit its sensor frames on a CAN bus.\n\n" + DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     run.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
-    run.add_argument("--interface", "-i", default="virtual",
-                     help="python-can interface (default: virtual; e.g. socketcan)")
+    run.add_argument(
+        "--interface", "-i", default="virtual", help="python-can interface (default: virtual; e.g. socketcan)"
+    )
     run.add_argument("--channel", "-c", default="vcan0", help="bus channel (default: vcan0)")
-    run.add_argument("--log", metavar="OUT.log", help="write every frame as a candump -L log, stamped in simulated "
-                     "time from --log-start")
-    run.add_argument("--log-start", type=float, default=LOG_START, metavar="EPOCH",
-                     help=f"epoch time (s) of simulated t = 0 in the log (default {LOG_START:.0f}: 2026-01-01 00:00:00 UTC)")
-    run.add_argument("--truth", metavar="OUT", help="write the ground truth (.npz: states, inputs, exact outputs, faults)")
-    run.add_argument("--no-realtime", action="store_true",
-                     help="run as fast as possible (progress bar on stderr) instead of real-time pacing")
-    run.add_argument("--time-scale", type=_positive_float, default=1.0, metavar="X",
-                     help="wall seconds per simulated second when paced (X > 1 runs slower; default 1)")
+    run.add_argument(
+        "--log",
+        metavar="OUT.log",
+        help="write every frame as a candump -L log, stamped in simulated time from --log-start",
+    )
+    run.add_argument(
+        "--log-start",
+        type=float,
+        default=LOG_START,
+        metavar="EPOCH",
+        help=f"epoch time (s) of simulated t = 0 in the log (default {LOG_START:.0f}: 2026-01-01 00:00:00 UTC)",
+    )
+    run.add_argument(
+        "--truth", metavar="OUT", help="write the ground truth (.npz: states, inputs, exact outputs, faults)"
+    )
+    run.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="run as fast as possible (progress bar on stderr) instead of real-time pacing",
+    )
+    run.add_argument(
+        "--time-scale",
+        type=_positive_float,
+        default=1.0,
+        metavar="X",
+        help="wall seconds per simulated second when paced (X > 1 runs slower; default 1)",
+    )
     run.add_argument("--seed", type=_seed, help="sensor-noise seed (overrides the scenario's)")
     run.add_argument("--noise", choices=("default", "none"), help="sensor noise (overrides the scenario's)")
     run.add_argument("--debug", action="store_true", help="show tracebacks of errors")
 
-    check = sub.add_parser("check", help="validate a scenario file and summarise it",
-                           description="Validate SCENARIO (and its vehicle) and print a summary.")
+    check = sub.add_parser(
+        "check",
+        help="validate a scenario file and summarise it",
+        description="Validate SCENARIO (and its vehicle) and print a summary.",
+    )
     check.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
     check.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     return parser
@@ -188,8 +216,14 @@ def _run(args: argparse.Namespace) -> int:
         if args.no_realtime:
             from tqdm import tqdm
 
-            progress = tqdm(total=session.n_samples, unit="sample", file=sys.stderr, dynamic_ncols=True,
-                            desc=f"plant-sim {scenario.name}", mininterval=0.2)
+            progress = tqdm(
+                total=session.n_samples,
+                unit="sample",
+                file=sys.stderr,
+                dynamic_ncols=True,
+                desc=f"plant-sim {scenario.name}",
+                mininterval=0.2,
+            )
         pending = 0
         # the first sample (t = 0) also loads the compiled plant: compute it before the clock starts
         frames = session.advance()
@@ -203,8 +237,10 @@ def _run(args: argparse.Namespace) -> int:
                 try:
                     bus.send(to_message(frame))
                 except (can.CanError, OSError) as exc:
-                    raise BusError(f"CAN interface {args.interface!r} channel {args.channel!r}: "
-                                   f"cannot send frame 0x{frame.arbitration_id:X}: {exc}") from None
+                    raise BusError(
+                        f"CAN interface {args.interface!r} channel {args.channel!r}: "
+                        f"cannot send frame 0x{frame.arbitration_id:X}: {exc}"
+                    ) from None
                 if writer is not None:
                     writer.write(stamped(frame, args.log_start))
             # bench commands that arrived meanwhile take effect now (non-blocking read)
@@ -249,13 +285,17 @@ def _report(session, args, wall: float, pacer, writer, truth_note: str, interrup
     t_sim = session.t if session.k >= 0 else 0.0
     factor = t_sim / wall if wall > 0 else float("inf")
     head = "interrupted at" if interrupted else "done:"
-    print(f"plant-sim: {head} t = {t_sim:.3f} s of {session.scenario.duration_s:g} s "
-          f"(scenario {session.scenario.name!r}, {wall:.2f} s wall, {factor:.1f}x real time)")
+    print(
+        f"plant-sim: {head} t = {t_sim:.3f} s of {session.scenario.duration_s:g} s "
+        f"(scenario {session.scenario.name!r}, {wall:.2f} s wall, {factor:.1f}x real time)"
+    )
     per = ", ".join(f"{name} {n}" for name, n in stats["frames"].items())
     print(f"frames sent: {stats['frames_total']} on {args.interface}:{args.channel} ({per})")
     if pacer is not None:
-        print(f"deadline overruns: {pacer.overruns} (late by more than one {session.sample_period * 1e3:g} ms "
-              f"sample period; max lateness {pacer.max_late * 1e3:.2f} ms)")
+        print(
+            f"deadline overruns: {pacer.overruns} (late by more than one {session.sample_period * 1e3:g} ms "
+            f"sample period; max lateness {pacer.max_late * 1e3:.2f} ms)"
+        )
     else:
         print("deadline overruns: n/a (--no-realtime)")
     print(f"bench commands: {stats['bench_applied']} applied, {stats['bench_rejected']} rejected")
@@ -278,20 +318,28 @@ def _check(args: argparse.Namespace) -> int:
     inputs = scenario.inputs
     print(f"{args.scenario}: OK")
     print(f"  name: {scenario.name}" + (f" ({scenario.description})" if scenario.description else ""))
-    print(f"  duration: {scenario.duration_s:g} s, step {scenario.step_s * 1e3:g} ms (RK4), "
-          f"sensor grid {session.sample_period * 1e3:g} ms, {session.n_samples} samples")
-    print(f"  vehicle: {scenario.vehicle} -> {v.name or scenario.vehicle_ref()}: m {v.m:g} kg, a/b {v.a:g}/{v.b:g} m, "
-          f"Ks {list(v.Ks)} N/m, Bs {list(v.Bs)} N s/m")
+    print(
+        f"  duration: {scenario.duration_s:g} s, step {scenario.step_s * 1e3:g} ms (RK4), "
+        f"sensor grid {session.sample_period * 1e3:g} ms, {session.n_samples} samples"
+    )
+    print(
+        f"  vehicle: {scenario.vehicle} -> {v.name or scenario.vehicle_ref()}: m {v.m:g} kg, a/b {v.a:g}/{v.b:g} m, "
+        f"Ks {list(v.Ks)} N/m, Bs {list(v.Bs)} N s/m"
+    )
     tp = inputs.torque_profile
     if len(tp.t_s) == 1:
         print(f"  motor torque: {list(tp.nm[0])} N m (constant)")
     else:
         print(f"  motor torque: piecewise linear, {len(tp.t_s)} breakpoints over {tp.t_s[0]:g}..{tp.t_s[-1]:g} s")
     sp = inputs.steering_profile
-    print(f"  steering: piecewise linear, {len(sp.t_s)} breakpoints, max |delta| {max(abs(d) for d in sp.delta_rad):g} rad")
+    print(
+        f"  steering: piecewise linear, {len(sp.t_s)} breakpoints, max |delta| {max(abs(d) for d in sp.delta_rad):g} "
+        "rad"
+    )
     for corner, road in zip(("FL", "FR", "RL", "RR"), inputs.road, strict=True):
         if road.kind == "sine":
-            desc = f"sine {road.amplitude_mps:g} m/s at {road.omega_radps:g} rad/s (height amplitude {road.amplitude_mps / road.omega_radps:.4g} m)"
+            height = road.amplitude_mps / road.omega_radps
+            desc = f"sine {road.amplitude_mps:g} m/s at {road.omega_radps:g} rad/s (height amplitude {height:.4g} m)"
         elif road.kind == "iso8608":
             desc = f"ISO 8608 class {road.road_class} at {road.speed_mps:g} m/s"
         else:
@@ -304,10 +352,15 @@ def _check(args: argparse.Namespace) -> int:
         print("  faults: none")
     sens = scenario.sensors
     overrides = {k: s for k, s in sens.sigma.items() if DEFAULT_SIGMA.get(k) != s}
-    print(f"  sensors: noise {sens.noise}, seed {scenario.seed}"
-          + (f", sigma overrides {overrides}" if overrides else "") + (f", bias {sens.bias}" if sens.bias else ""))
-    print("  frames: " + ", ".join(f"{p.name} every {p.divisor * session.sample_period * 1e3:g} ms"
-                                   for p in session.sensors.messages))
+    print(
+        f"  sensors: noise {sens.noise}, seed {scenario.seed}"
+        + (f", sigma overrides {overrides}" if overrides else "")
+        + (f", bias {sens.bias}" if sens.bias else "")
+    )
+    print(
+        "  frames: "
+        + ", ".join(f"{p.name} every {p.divisor * session.sample_period * 1e3:g} ms" for p in session.sensors.messages)
+    )
     return EXIT_OK
 
 

@@ -25,8 +25,16 @@ TORQUE_INPUTS = ("T_1", "T_2", "T_3", "T_4")
 STEER_INPUT = "delta"
 ROAD_INPUTS = ("zr_1", "zr_2", "zr_3", "zr_4")
 #: fault-change inputs in the order of ecu_fdi.contract.names.COMPONENTS (Ks1..Ks4, Bs1..Bs4)
-FAULT_INPUTS = ("ks_change_1", "ks_change_2", "ks_change_3", "ks_change_4",
-                "bs_change_1", "bs_change_2", "bs_change_3", "bs_change_4")
+FAULT_INPUTS = (
+    "ks_change_1",
+    "ks_change_2",
+    "ks_change_3",
+    "ks_change_4",
+    "bs_change_1",
+    "bs_change_2",
+    "bs_change_3",
+    "bs_change_4",
+)
 
 
 class _Road:
@@ -150,8 +158,9 @@ class InputSchedule:
             out[:, comp] += np.where((t >= start) & (t < end), change, 0.0)
         return out
 
-    def evaluate(self, t: np.ndarray, bench: np.ndarray | None = None,
-                 uniform: tuple[float, float] | None = None) -> np.ndarray:
+    def evaluate(
+        self, t: np.ndarray, bench: np.ndarray | None = None, uniform: tuple[float, float] | None = None
+    ) -> np.ndarray:
         """The plant input vector at each time of ``t``: array (len(t), n_u).
 
         ``uniform = (t0, h)`` tells that ``t`` is the grid ``t0 + h k`` (as the RK4 tables

@@ -26,6 +26,7 @@ from numba import njit
 
 from ecu_fdi.contract.names import CHANNELS, CORNERS
 from plant_sim.params import (
+    N_PARAMS,
     P_AREA,
     P_BS,
     P_CX,
@@ -48,7 +49,6 @@ from plant_sim.params import (
     P_MF_EY,
     P_MU,
     P_MU_ROAD,
-    N_PARAMS,
     P_R,
     P_RHO,
     P_SFREE,
@@ -58,7 +58,6 @@ from plant_sim.params import (
     P_YC,
     VehicleParams,
 )
-
 
 # ---- states -------------------------------------------------------------------------
 STATE_NAMES: tuple[str, ...] = (
@@ -348,7 +347,13 @@ def f(t: float, x: np.ndarray, u: np.ndarray, params: VehicleParams | np.ndarray
     """State derivative xdot = f(t, x, u) (python-control style; the model is time-invariant)."""
     xd = np.empty(N_STATES)
     aux = np.empty(N_AUX)
-    _rhs(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(u, dtype=np.float64), _params_array(params), xd, aux)
+    _rhs(
+        np.ascontiguousarray(x, dtype=np.float64),
+        np.ascontiguousarray(u, dtype=np.float64),
+        _params_array(params),
+        xd,
+        aux,
+    )
     return xd
 
 
@@ -380,7 +385,11 @@ def initial_state(params: VehicleParams, speed_mps: float = 0.0) -> np.ndarray:
 
 
 def make_input(
-    T=(0.0, 0.0, 0.0, 0.0), delta: float = 0.0, zr=(0.0, 0.0, 0.0, 0.0), ks_change=(0.0, 0.0, 0.0, 0.0), bs_change=(0.0, 0.0, 0.0, 0.0)
+    T=(0.0, 0.0, 0.0, 0.0),
+    delta: float = 0.0,
+    zr=(0.0, 0.0, 0.0, 0.0),
+    ks_change=(0.0, 0.0, 0.0, 0.0),
+    bs_change=(0.0, 0.0, 0.0, 0.0),
 ) -> np.ndarray:
     """One input vector in the order of INPUT_NAMES."""
     u = np.zeros(N_INPUTS)
@@ -446,7 +455,14 @@ def outputs(x: np.ndarray, u: np.ndarray, params: VehicleParams | np.ndarray) ->
         out[f"SpringForce_{c}"] = AUX[:, A_FS + i]
     for i, c in enumerate(CORNERS):
         out[f"WheelSpeedZ_{c}"] = corner[:, i] + sd[:, i]
-    for name, j in (("BodyVx", IVX), ("BodyVy", IVY), ("BodyVz", IVZ), ("BodyRateX", IWX), ("BodyRateY", IWY), ("BodyRateZ", IWZ)):
+    for name, j in (
+        ("BodyVx", IVX),
+        ("BodyVy", IVY),
+        ("BodyVz", IVZ),
+        ("BodyRateX", IWX),
+        ("BodyRateY", IWY),
+        ("BodyRateZ", IWZ),
+    ):
         out[name] = X[:, j]
     out["BodyRoll"] = X[:, IPHI]
     out["BodyPitch"] = X[:, ITHETA]

@@ -114,13 +114,17 @@ class VehicleParams:
             require(math.isfinite(v) and v >= 0.0, key(k), f"expected a finite value >= 0, got {v}")
         for k in ("Ks", "Bs"):
             v = getattr(self, k)
-            require(all(math.isfinite(e) and e > 0.0 for e in v), key(k), f"expected 4 finite values > 0, got {list(v)}")
+            require(
+                all(math.isfinite(e) and e > 0.0 for e in v), key(k), f"expected 4 finite values > 0, got {list(v)}"
+            )
         for k in ("mf_Bx", "mf_Cx", "mf_Dx", "mf_By", "mf_Cy", "mf_Dy"):
             v = getattr(self, k)
             require(math.isfinite(v) and v > 0.0, key(k), f"expected a finite value > 0, got {v}")
         for k in ("mf_Cx", "mf_Cy"):
             v = getattr(self, k)
-            require(v < 2.0, key(k), f"expected a shape factor < 2 (force must not reverse within 90 deg of slip), got {v}")
+            require(
+                v < 2.0, key(k), f"expected a shape factor < 2 (force must not reverse within 90 deg of slip), got {v}"
+            )
         for k in ("mf_Ex", "mf_Ey"):
             v = getattr(self, k)
             require(math.isfinite(v) and v <= 1.0, key(k), f"expected a curvature factor <= 1, got {v}")
@@ -128,18 +132,24 @@ class VehicleParams:
         # the static wheel must hang below the body and the tyre must stay compressed
         for i, load in enumerate(self.sprung_corner_loads()):
             defl = (load + self.mu * self.g) / self.Kt
-            require(defl < self.R, key("Kt"), f"expected a static tyre deflection below R = {self.R} m at corner {i + 1}, got {defl:.3f} m")
+            require(
+                defl < self.R,
+                key("Kt"),
+                f"expected a static tyre deflection below R = {self.R} m at corner {i + 1}, got {defl:.3f} m",
+            )
         vmin = v_reg_min(self, DEFAULT_DT)
         require(
             math.isfinite(self.v_reg) and self.v_reg >= vmin,
             key("v_reg"),
-            f"expected >= {vmin:.2f} m/s (RK4 stable at {DEFAULT_DT * 1e3:g} ms up to {STABLE_LOAD_FACTOR}x static tyre load), got {self.v_reg}",
+            f"expected >= {vmin:.2f} m/s (RK4 stable at {DEFAULT_DT * 1e3:g} ms up to {STABLE_LOAD_FACTOR}x static "
+            f"tyre load), got {self.v_reg}",
         )
         vmin_lat = v_reg_lat_min(self, DEFAULT_DT)
         require(
             math.isfinite(self.v_reg_lat) and self.v_reg_lat >= vmin_lat,
             key("v_reg_lat"),
-            f"expected >= {vmin_lat:.2f} m/s (RK4 stable at {DEFAULT_DT * 1e3:g} ms up to {STABLE_LOAD_FACTOR}x static tyre load), got {self.v_reg_lat}",
+            f"expected >= {vmin_lat:.2f} m/s (RK4 stable at {DEFAULT_DT * 1e3:g} ms up to {STABLE_LOAD_FACTOR}x "
+            f"static tyre load), got {self.v_reg_lat}",
         )
 
     # ---- derived quantities --------------------------------------------------------------
@@ -218,7 +228,9 @@ def v_reg_min(p: VehicleParams, dt: float = DEFAULT_DT, load_factor: float = STA
     loads = p.static_tyre_loads()
     c_unit = p.mf_Bx * p.mf_Cx * p.mf_Dx * p.mu_road  # slip stiffness per newton of load
     m_inv = 1.0 / p.m + (p.h - p.R) ** 2 / p.Iyy  # body seen at hub height (translation + pitch)
-    lam_v = (p.R**2 / p.Iw) * c_unit * load_factor * max(loads) + m_inv * c_unit * (sum(loads) + (load_factor - 1.0) * max(loads))
+    lam_v = (p.R**2 / p.Iw) * c_unit * load_factor * max(loads) + m_inv * c_unit * (
+        sum(loads) + (load_factor - 1.0) * max(loads)
+    )
     return lam_v * dt / RK4_REAL_LIMIT
 
 

@@ -81,9 +81,16 @@ class PlantSession:
     the first), ``n_samples``, ``done``, ``frames_sent`` (per message), ``bench_events``.
     """
 
-    def __init__(self, scenario: Scenario | str | Path, db: Database | None = None, noise: str | None = None,
-                 seed: int | None = None, record_truth: bool = False, chunk_samples: int = 20,
-                 vehicle: VehicleParams | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario | str | Path,
+        db: Database | None = None,
+        noise: str | None = None,
+        seed: int | None = None,
+        record_truth: bool = False,
+        chunk_samples: int = 20,
+        vehicle: VehicleParams | None = None,
+    ) -> None:
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         sc = self.scenario
         where = str(sc.source) if sc.source is not None else sc.name
@@ -99,11 +106,15 @@ class PlantSession:
         self.dt = sc.step_s
         steps = self.sample_period / self.dt
         if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
-            raise ConfigError(f"{where}: step_s: expected a divisor of the sensor period "
-                              f"{self.sample_period * 1e3:g} ms, got {self.dt * 1e3:g} ms")
+            raise ConfigError(
+                f"{where}: step_s: expected a divisor of the sensor period "
+                f"{self.sample_period * 1e3:g} ms, got {self.dt * 1e3:g} ms"
+            )
         if self.dt > DEFAULT_DT * (1 + 1e-9):
-            raise ConfigError(f"{where}: step_s: expected <= {DEFAULT_DT} s (the step the vehicle parameters "
-                              f"are validated for), got {self.dt}")
+            raise ConfigError(
+                f"{where}: step_s: expected <= {DEFAULT_DT} s (the step the vehicle parameters "
+                f"are validated for), got {self.dt}"
+            )
         self.steps_per_sample = int(round(steps))
         #: samples at t = 0, T, 2T, ... up to the duration
         self.n_samples = int(math.floor(sc.duration_s / self.sample_period + 1e-9)) + 1
@@ -125,7 +136,9 @@ class PlantSession:
 
         # simulation state
         self.k = -1
-        self._x_last = model.initial_state(self.vehicle, sc.initial_speed_mps)  # state at sample self.k (x0 before the first)
+        self._x_last = model.initial_state(
+            self.vehicle, sc.initial_speed_mps
+        )  # state at sample self.k (x0 before the first)
         self._chunk: dict[str, np.ndarray] | None = None
         self._chunk_k0 = 0  # sample index of chunk row 0
         self._chunk_rows: list[list[float]] = []
@@ -208,16 +221,18 @@ class PlantSession:
         step0 = max(k_first - 1, 0) * sps
         if n_int > 0:
             n_steps = n_int * sps
-            u_table = self.inputs.evaluate(half_step_times(step0, self.dt, n_steps), self.bench,
-                                           uniform=(step0 * self.dt, 0.5 * self.dt))
+            u_table = self.inputs.evaluate(
+                half_step_times(step0, self.dt, n_steps), self.bench, uniform=(step0 * self.dt, 0.5 * self.dt)
+            )
             _, traj = model.integrate(self._x_last, step0 * self.dt, self.dt, n_steps, u_table, self._p)
             x_rows.append(traj[sps - 1 :: sps])  # traj[k] is the state after step k
         x = np.concatenate(x_rows) if len(x_rows) > 1 else np.ascontiguousarray(x_rows[0])
         k_idx = np.arange(k_first, k_first + n)
         t = k_idx * self.sensors.base_period_ms / 1000.0  # frame timestamps, as time_of(k)
         # inputs at the sample instants, on the same half-step grid as the u_table rows
-        u = self.inputs.evaluate((2 * sps * k_idx) * (0.5 * self.dt), self.bench,
-                                 uniform=(k_first * sps * self.dt, sps * self.dt))
+        u = self.inputs.evaluate(
+            (2 * sps * k_idx) * (0.5 * self.dt), self.bench, uniform=(k_first * sps * self.dt, sps * self.dt)
+        )
         out = model.outputs(x, u, self._p)
         exact = self.sensors.exact_matrix(out, n)
         measured = self.sensors.measure(exact, k_first)
@@ -239,8 +254,16 @@ class PlantSession:
             return False
         t = self.t
         if frame.is_remote_frame or frame.is_error_frame or len(frame.data) != self._fi_msg.length:
-            self.bench_events.append(BenchEvent(t, 0, 0.0, False, f"rejected: expected {self._fi_msg.length} data bytes, "
-                                                f"got {len(frame.data)}", False))
+            self.bench_events.append(
+                BenchEvent(
+                    t,
+                    0,
+                    0.0,
+                    False,
+                    f"rejected: expected {self._fi_msg.length} data bytes, got {len(frame.data)}",
+                    False,
+                )
+            )
             return False
         status = check(self._fi_spec, frame.data, self._fi_counter)
         if status is not E2EStatus.ERROR:
@@ -251,9 +274,16 @@ class PlantSession:
             self.bench_events.append(BenchEvent(t, comp, change, active, f"rejected: E2E {status.value}", False))
             return False
         if not 0 <= comp <= len(COMPONENTS) or (comp == 0 and active):
-            self.bench_events.append(BenchEvent(t, comp, change, active,
-                                                f"rejected: expected FI_Component 1..{len(COMPONENTS)} "
-                                                f"(or 0 with FI_Active=0), got {comp}", False))
+            self.bench_events.append(
+                BenchEvent(
+                    t,
+                    comp,
+                    change,
+                    active,
+                    f"rejected: expected FI_Component 1..{len(COMPONENTS)} (or 0 with FI_Active=0), got {comp}",
+                    False,
+                )
+            )
             return False
         new = self.bench.copy()
         if comp == 0:
@@ -287,9 +317,11 @@ class PlantSession:
         part.update({f"out_{k}": v[:n] for k, v in c["out"].items()})
         self._truth_parts.append(part)
         # mark as committed: a later commit of the same chunk adds only newer rows
-        self._chunk = {**c, **{key: v[n:] for key, v in (("t", c["t"]), ("x", c["x"]), ("u", c["u"]),
-                                                             ("measured", c["measured"]))},
-                       "out": {k: v[n:] for k, v in c["out"].items()}}
+        self._chunk = {
+            **c,
+            **{key: v[n:] for key, v in (("t", c["t"]), ("x", c["x"]), ("u", c["u"]), ("measured", c["measured"]))},
+            "out": {k: v[n:] for k, v in c["out"].items()},
+        }
         self._chunk_rows = self._chunk_rows[n:]
         self._chunk_k0 += n
         self._pos = 0

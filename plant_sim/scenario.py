@@ -117,24 +117,44 @@ class RoadSpec:
 
     def validate(self, where: str) -> None:
         allowed = self._KEYS[self.kind]
-        for name in ("amplitude_mps", "omega_radps", "phase_rad", "road_class", "speed_mps", "seed", "n_waves", "delay_s"):
+        for name in (
+            "amplitude_mps",
+            "omega_radps",
+            "phase_rad",
+            "road_class",
+            "speed_mps",
+            "seed",
+            "n_waves",
+            "delay_s",
+        ):
             toml_name = "class" if name == "road_class" else name
             if getattr(self, name) is not None and name not in allowed:
-                raise ConfigError(f"{_key(where, toml_name)}: not a key of road kind {self.kind!r} (its keys: "
-                                  f"{', '.join('class' if k == 'road_class' else k for k in allowed) or 'none'})")
+                raise ConfigError(
+                    f"{_key(where, toml_name)}: not a key of road kind {self.kind!r} (its keys: "
+                    f"{', '.join('class' if k == 'road_class' else k for k in allowed) or 'none'})"
+                )
         for name in self._REQUIRED[self.kind]:
             toml_name = "class" if name == "road_class" else name
             require(getattr(self, name) is not None, where, f"road kind {self.kind!r} needs key {toml_name!r}")
         if self.kind == "sine":
             require(self.omega_radps > 0.0, _key(where, "omega_radps"), f"expected > 0, got {self.omega_radps}")
         if self.kind == "iso8608":
-            require(self.road_class in ISO8608_GD0, _key(where, "class"),
-                    f"expected one of {', '.join(ISO8608_GD0)}, got {self.road_class!r}")
+            require(
+                self.road_class in ISO8608_GD0,
+                _key(where, "class"),
+                f"expected one of {', '.join(ISO8608_GD0)}, got {self.road_class!r}",
+            )
             require(self.speed_mps > 0.0, _key(where, "speed_mps"), f"expected > 0, got {self.speed_mps}")
-            require(self.n_waves is None or 1 <= self.n_waves <= 5000, _key(where, "n_waves"),
-                    f"expected 1..5000, got {self.n_waves}")
-            require(self.delay_s is None or self.delay_s >= 0.0, _key(where, "delay_s"),
-                    f"expected >= 0, got {self.delay_s}")
+            require(
+                self.n_waves is None or 1 <= self.n_waves <= 5000,
+                _key(where, "n_waves"),
+                f"expected 1..5000, got {self.n_waves}",
+            )
+            require(
+                self.delay_s is None or self.delay_s >= 0.0,
+                _key(where, "delay_s"),
+                f"expected >= 0, got {self.delay_s}",
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,8 +166,11 @@ class SteeringProfile:
 
     def validate(self, where: str) -> None:
         _check_breakpoints(self.t_s, len(self.delta_rad), where, "delta_rad")
-        require(all(abs(d) < 1.0 for d in self.delta_rad), _key(where, "delta_rad"),
-                f"expected |delta| < 1 rad, got {self.delta_rad}")
+        require(
+            all(abs(d) < 1.0 for d in self.delta_rad),
+            _key(where, "delta_rad"),
+            f"expected |delta| < 1 rad, got {self.delta_rad}",
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,11 +186,11 @@ class TorqueProfile:
 
 def _check_breakpoints(t_s: tuple[float, ...], n_values: int, where: str, values_key: str) -> None:
     require(len(t_s) >= 1, _key(where, "t_s"), "expected at least one breakpoint, got none")
-    require(n_values == len(t_s), _key(where, values_key),
-            f"expected {len(t_s)} values (one per t_s), got {n_values}")
+    require(n_values == len(t_s), _key(where, values_key), f"expected {len(t_s)} values (one per t_s), got {n_values}")
     require(all(t >= 0.0 for t in t_s), _key(where, "t_s"), f"expected times >= 0, got {t_s}")
-    require(all(b > a for a, b in zip(t_s, t_s[1:])), _key(where, "t_s"),
-            f"expected strictly increasing times, got {t_s}")
+    require(
+        all(b > a for a, b in zip(t_s, t_s[1:])), _key(where, "t_s"), f"expected strictly increasing times, got {t_s}"
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,11 +201,18 @@ class InputsSpec:
     motor_torque: TorqueProfile | None = None
     steering: SteeringProfile | None = None
     road: tuple[RoadSpec, RoadSpec, RoadSpec, RoadSpec] = (
-        RoadSpec("zero"), RoadSpec("zero"), RoadSpec("zero"), RoadSpec("zero"))
+        RoadSpec("zero"),
+        RoadSpec("zero"),
+        RoadSpec("zero"),
+        RoadSpec("zero"),
+    )
 
     def validate(self, where: str) -> None:
-        require(self.motor_torque_nm is None or self.motor_torque is None, _key(where, "motor_torque"),
-                "expected either motor_torque_nm (constant) or motor_torque (profile), got both")
+        require(
+            self.motor_torque_nm is None or self.motor_torque is None,
+            _key(where, "motor_torque"),
+            "expected either motor_torque_nm (constant) or motor_torque (profile), got both",
+        )
 
     @property
     def torque_profile(self) -> TorqueProfile:
@@ -206,13 +236,20 @@ class FaultSpec:
     end_s: float
 
     def validate(self, where: str) -> None:
-        require(self.component in COMPONENTS, _key(where, "component"),
-                f"expected one of {', '.join(COMPONENTS)}, got {self.component!r}")
-        require(-1.0 < self.change <= 10.0, _key(where, "change"),
-                f"expected a relative change in (-1, 10], got {self.change}")
+        require(
+            self.component in COMPONENTS,
+            _key(where, "component"),
+            f"expected one of {', '.join(COMPONENTS)}, got {self.component!r}",
+        )
+        require(
+            -1.0 < self.change <= 10.0,
+            _key(where, "change"),
+            f"expected a relative change in (-1, 10], got {self.change}",
+        )
         require(self.start_s >= 0.0, _key(where, "start_s"), f"expected >= 0, got {self.start_s}")
-        require(self.end_s > self.start_s, _key(where, "end_s"),
-                f"expected > start_s = {self.start_s}, got {self.end_s}")
+        require(
+            self.end_s > self.start_s, _key(where, "end_s"), f"expected > start_s = {self.start_s}, got {self.end_s}"
+        )
 
     @property
     def index(self) -> int:
@@ -231,8 +268,11 @@ class SensorSpec:
     def validate(self, where: str) -> None:
         for table in ("sigma", "bias"):
             for name, value in getattr(self, table).items():
-                require(name in DEFAULT_SIGMA, _key(_key(where, table), name),
-                        f"expected a sensor signal ({', '.join(DEFAULT_SIGMA)}), got {name!r}")
+                require(
+                    name in DEFAULT_SIGMA,
+                    _key(_key(where, table), name),
+                    f"expected a sensor signal ({', '.join(DEFAULT_SIGMA)}), got {name!r}",
+                )
                 if table == "sigma":
                     require(value >= 0.0, _key(_key(where, table), name), f"expected sigma >= 0, got {value}")
 
@@ -267,20 +307,29 @@ class Scenario:
         require(self.duration_s > 0.0, _key(where, "duration_s"), f"expected > 0, got {self.duration_s}")
         require(1e-5 <= self.step_s <= 0.005, _key(where, "step_s"), f"expected 1e-5..0.005 s, got {self.step_s}")
         require(self.seed >= 0, _key(where, "seed"), f"expected an integer >= 0, got {self.seed}")
-        require(0.0 <= self.initial_speed_mps <= 70.0, _key(where, "initial_speed_mps"),
-                f"expected 0..70 m/s, got {self.initial_speed_mps}")
+        require(
+            0.0 <= self.initial_speed_mps <= 70.0,
+            _key(where, "initial_speed_mps"),
+            f"expected 0..70 m/s, got {self.initial_speed_mps}",
+        )
         for i, fault in enumerate(self.faults):
-            require(fault.end_s <= self.duration_s + 1e-9, _key(where, f"faults[{i}].end_s"),
-                    f"expected a window inside the duration 0..{self.duration_s} s, got end_s = {fault.end_s}")
+            require(
+                fault.end_s <= self.duration_s + 1e-9,
+                _key(where, f"faults[{i}].end_s"),
+                f"expected a window inside the duration 0..{self.duration_s} s, got end_s = {fault.end_s}",
+            )
         by_component: dict[str, list[tuple[int, FaultSpec]]] = {}
         for i, fault in enumerate(self.faults):
             by_component.setdefault(fault.component, []).append((i, fault))
         for component, windows in by_component.items():
             windows.sort(key=lambda item: item[1].start_s)
             for (i, a), (j, b) in zip(windows, windows[1:]):
-                require(b.start_s >= a.end_s, _key(where, f"faults[{j}]"),
-                        f"window {b.start_s}..{b.end_s} s of {component} overlaps faults[{i}] "
-                        f"({a.start_s}..{a.end_s} s); expected disjoint windows per component")
+                require(
+                    b.start_s >= a.end_s,
+                    _key(where, f"faults[{j}]"),
+                    f"window {b.start_s}..{b.end_s} s of {component} overlaps faults[{i}] "
+                    f"({a.start_s}..{a.end_s} s); expected disjoint windows per component",
+                )
 
     def vehicle_ref(self) -> str:
         """What to pass to ``plant_sim.params.load_vehicle``: a shipped name or a path.

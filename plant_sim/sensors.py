@@ -75,8 +75,9 @@ class SensorModel:
     seed : noise seed (``numpy.random.default_rng``).
     """
 
-    def __init__(self, db: Database, sigma: Mapping[str, float], bias: Mapping[str, float] | None = None,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, db: Database, sigma: Mapping[str, float], bias: Mapping[str, float] | None = None, seed: int = 0
+    ) -> None:
         self.db = db
         messages = sensor_messages(db)
         cycles_ms = [int(round(m.cycle_time)) for m in messages]
@@ -105,8 +106,17 @@ class SensorModel:
                 lo, hi = (float(x) for x in raw_limits(s))
                 raw_lo.append(lo)
                 raw_hi.append(hi)
-            plans.append(_MessagePlan(m.name, Protector(db, m), m.frame_id, bool(m.is_extended_frame),
-                                      cycle // base_ms, tuple(sigs), tuple(cols)))
+            plans.append(
+                _MessagePlan(
+                    m.name,
+                    Protector(db, m),
+                    m.frame_id,
+                    bool(m.is_extended_frame),
+                    cycle // base_ms,
+                    tuple(sigs),
+                    tuple(cols),
+                )
+            )
         self.messages: tuple[_MessagePlan, ...] = tuple(plans)
         #: measured signals, in column order of :meth:`measure`
         self.signal_names: tuple[str, ...] = tuple(names)
@@ -120,8 +130,10 @@ class SensorModel:
         bias = dict(bias or {})
         unknown = sorted(set(bias) - set(names)) + sorted(set(sigma) - set(names))
         if unknown:
-            raise ConfigError(f"sensor model: {unknown[0]!r} is not a signal of a sensor message of the DBC "
-                              f"(expected one of {', '.join(names)})")
+            raise ConfigError(
+                f"sensor model: {unknown[0]!r} is not a signal of a sensor message of the DBC "
+                f"(expected one of {', '.join(names)})"
+            )
         self.sigma = np.array([float(sigma[n]) for n in names])
         self.bias = np.array([float(bias.get(n, 0.0)) for n in names])
         self._noisy = bool(np.any(self.sigma > 0.0))
@@ -160,7 +172,9 @@ class SensorModel:
             try:
                 out[:, j] = outputs[name]
             except KeyError:
-                raise ContractError(f"plant outputs: expected signal {name} of the DBC, got {sorted(outputs)}") from None
+                raise ContractError(
+                    f"plant outputs: expected signal {name} of the DBC, got {sorted(outputs)}"
+                ) from None
         return out
 
     # ---- frames --------------------------------------------------------------------------

@@ -197,8 +197,19 @@ def insert(frames: Sequence[Frame], extra: Iterable[Frame]) -> Mangled:
 
 # ------------------------------------------------------------------------------ random mangling
 #: Operation kinds of :func:`apply_ops` (what the property-based test draws from).
-OP_KINDS: tuple[str, ...] = ("drop", "repeat", "flip", "length", "spurious", "remote", "error", "extended",
-                             "silence", "swap", "range")
+OP_KINDS: tuple[str, ...] = (
+    "drop",
+    "repeat",
+    "flip",
+    "length",
+    "spurious",
+    "remote",
+    "error",
+    "extended",
+    "silence",
+    "swap",
+    "range",
+)
 
 #: A frame id that the DBC does not define.
 UNKNOWN_ID = 0x7A5
@@ -289,8 +300,9 @@ def _beyond_range(sig) -> float | None:
 
 
 # ------------------------------------------------------------------------------ streams
-def plant_stream(scenario, noise: str | None = None, seed: int | None = None,
-                 db: Database | None = None) -> list[Frame]:
+def plant_stream(
+    scenario, noise: str | None = None, seed: int | None = None, db: Database | None = None
+) -> list[Frame]:
     """Every frame the plant emits for ``scenario`` (a Scenario or a TOML path), in bus order."""
     from plant_sim.runner import PlantSession
 
@@ -301,8 +313,7 @@ def plant_stream(scenario, noise: str | None = None, seed: int | None = None,
     return frames
 
 
-def run_replay(frames: Iterable[Frame], cal=None, db: Database | None = None,
-               on_tick: Callable | None = None):
+def run_replay(frames: Iterable[Frame], cal=None, db: Database | None = None, on_tick: Callable | None = None):
     """Run a fresh ECU over ``frames`` like ``ecu-fdi replay``; returns ``(ecu, ReplayResult)``."""
     from ecu_fdi.core.ecu import Ecu
     from ecu_fdi.shell.replay import replay
@@ -314,8 +325,11 @@ def run_replay(frames: Iterable[Frame], cal=None, db: Database | None = None,
 def decode_status(out_frames: Iterable[Frame], db: Database) -> list[tuple[float, dict[str, float]]]:
     """The ECU's ``FDI_Status`` frames among its output, decoded: ``(t, signals)``."""
     msg = db.get_message_by_name("FDI_Status")
-    return [(f.timestamp, msg.decode(f.data, decode_choices=False)) for f in out_frames
-            if f.arbitration_id == msg.frame_id and not f.is_extended_id]
+    return [
+        (f.timestamp, msg.decode(f.data, decode_choices=False))
+        for f in out_frames
+        if f.arbitration_id == msg.frame_id and not f.is_extended_id
+    ]
 
 
 @contextlib.contextmanager

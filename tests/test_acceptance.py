@@ -30,7 +30,9 @@ LIMITS = {"none": (0.3, 1.5, 0.02), "default": (1.0, 1.5, 0.03)}
 
 
 def injected_of(scenario):
-    return [{"component": f.component, "change": f.change, "start_s": f.start_s, "end_s": f.end_s} for f in scenario.faults]
+    return [
+        {"component": f.component, "change": f.change, "start_s": f.start_s, "end_s": f.end_s} for f in scenario.faults
+    ]
 
 
 def run(scenario, noise, seed=None):

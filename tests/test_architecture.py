@@ -105,8 +105,11 @@ def test_a_forbidden_import_is_caught(tmp_path):
 
 
 def _loaded_by(modules: list[str], prefixes: tuple[str, ...]) -> list[str]:
-    code = ("import sys\n" + "".join(f"import {m}\n" for m in modules)
-            + f"print(sorted(k for k in sys.modules if k.startswith({prefixes!r})))")
+    code = (
+        "import sys\n"
+        + "".join(f"import {m}\n" for m in modules)
+        + f"print(sorted(k for k in sys.modules if k.startswith({prefixes!r})))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     return ast.literal_eval(out.strip())
 
@@ -117,6 +120,7 @@ def test_importing_every_diagnoser_module_loads_no_plant_code():
 
 
 def test_importing_the_plant_loads_only_the_contract_of_the_diagnoser():
-    modules = sorted(module_name(p, ROOT) for p in (ROOT / "plant_sim").rglob("*.py")
-                     if "bench" not in p.relative_to(ROOT).parts)
+    modules = sorted(
+        module_name(p, ROOT) for p in (ROOT / "plant_sim").rglob("*.py") if "bench" not in p.relative_to(ROOT).parts
+    )
     assert _loaded_by(modules, ("ecu_fdi.core", "ecu_fdi.shell")) == []

@@ -29,9 +29,16 @@ ROOT = Path(__file__).resolve().parent.parent
 SMOKE = ROOT / "campaigns" / "smoke.toml"
 
 #: a small spec: 2 components, 1 faulty run each, 1 healthy run, 5 s
-TINY = {"name": "tiny", "seed": 7, "duration_s": 5.0, "components": ["Ks1", "Bs3"], "runs_per_component": 1,
-        "healthy_runs": 1, "fault": {"onset_s": [1.8, 2.0], "duration_s": [2.5, 3.0], "size": [0.08, 0.12]},
-        "dispersion": {"m": 0.02, "Ks": 0.005}}
+TINY = {
+    "name": "tiny",
+    "seed": 7,
+    "duration_s": 5.0,
+    "components": ["Ks1", "Bs3"],
+    "runs_per_component": 1,
+    "healthy_runs": 1,
+    "fault": {"onset_s": [1.8, 2.0], "duration_s": [2.5, 3.0], "size": [0.08, 0.12]},
+    "dispersion": {"m": 0.02, "Ks": 0.005},
+}
 
 
 def tiny(**over) -> object:
@@ -40,16 +47,23 @@ def tiny(**over) -> object:
 
 # ---- spec ----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("table, message", [
-    ({"runs": 3}, "unknown key 'runs'"),
-    ({"components": ["Ks9"]}, "expected components among Ks1"),
-    ({"fault": {"size": [0.2, 0.1]}}, "fault.size: expected 0.0001 <= min <= max"),
-    ({"duration_s": 5.0, "fault": {"onset_s": [3.0, 4.0], "duration_s": [1.0, 2.0]}}, "expected every fault to end inside the run"),
-    ({"road": {"classes": ["Z"]}}, "expected classes among A"),
-    ({"manoeuvre": {"steering": ["drift"]}}, "expected kinds among straight"),
-    ({"dispersion": {"Ks": 0.5}}, "dispersion.Ks: expected a relative 1-sigma spread"),
-    ({"vehicle": "nosuch"}, "vehicle: cannot load 'nosuch'"),
-])
+
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        ({"runs": 3}, "unknown key 'runs'"),
+        ({"components": ["Ks9"]}, "expected components among Ks1"),
+        ({"fault": {"size": [0.2, 0.1]}}, "fault.size: expected 0.0001 <= min <= max"),
+        (
+            {"duration_s": 5.0, "fault": {"onset_s": [3.0, 4.0], "duration_s": [1.0, 2.0]}},
+            "expected every fault to end inside the run",
+        ),
+        ({"road": {"classes": ["Z"]}}, "expected classes among A"),
+        ({"manoeuvre": {"steering": ["drift"]}}, "expected kinds among straight"),
+        ({"dispersion": {"Ks": 0.5}}, "dispersion.Ks: expected a relative 1-sigma spread"),
+        ({"vehicle": "nosuch"}, "vehicle: cannot load 'nosuch'"),
+    ],
+)
 def test_bad_specs_are_rejected_naming_the_key(table, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(".", r"\.")) as info:
         spec_from_table(table, "bad.toml")
@@ -69,8 +83,9 @@ def test_shipped_specs_load_and_are_balanced():
 def test_the_ideal_spec_is_smoke_without_dispersion():
     smoke, ideal = _table(SMOKE), _table(ROOT / "campaigns" / "ideal.toml")
     assert all(v == 0.0 for v in ideal.pop("dispersion").values()) and any(smoke.pop("dispersion").values())
-    assert {k: v for k, v in ideal.items() if k not in ("name", "description")} == \
-        {k: v for k, v in smoke.items() if k not in ("name", "description")}
+    assert {k: v for k, v in ideal.items() if k not in ("name", "description")} == {
+        k: v for k, v in smoke.items() if k not in ("name", "description")
+    }
 
 
 def test_a_truncated_campaign_stays_balanced():
@@ -122,16 +137,22 @@ def test_no_dispersion_means_the_nominal_vehicle_and_a_steer_from_the_lateral_ac
     st = d.params["steering"]
     if st["kind"] != "straight":
         wheelbase = spec.vehicle_params.a + spec.vehicle_params.b
-        assert abs(st["delta_max_rad"]) == pytest.approx(wheelbase * st["lateral_accel_mps2"] / d.params["speed_mps"] ** 2)
+        assert abs(st["delta_max_rad"]) == pytest.approx(
+            wheelbase * st["lateral_accel_mps2"] / d.params["speed_mps"] ** 2
+        )
 
 
 def test_a_run_starts_rolling_and_the_drag_torque_holds_its_speed():
     """Straight, flat road: the vehicle starts at the drawn speed (wheels at zero slip) and the
     front torque that balances the drag keeps it there (the model has no rolling resistance)."""
-    spec = tiny(manoeuvre={"steering": ["straight"], "speed_mps": [20.0, 20.0]}, road={"classes": ["A"], "sine_fraction": 0.0})
+    spec = tiny(
+        manoeuvre={"steering": ["straight"], "speed_mps": [20.0, 20.0]}, road={"classes": ["A"], "sine_fraction": 0.0}
+    )
     d = draw_run(spec, 2)  # the healthy run
-    flat = dataclasses.replace(d.scenario, inputs=dataclasses.replace(d.scenario.inputs, road=(
-        d.scenario.inputs.road[0].__class__("zero"),) * 4))
+    flat = dataclasses.replace(
+        d.scenario,
+        inputs=dataclasses.replace(d.scenario.inputs, road=(d.scenario.inputs.road[0].__class__("zero"),) * 4),
+    )
     plant = PlantSession(flat, noise="none", vehicle=d.vehicle, record_truth=True)
     plant.run()
     vx = plant.truth().state[:, model.IVX]
@@ -141,9 +162,16 @@ def test_a_run_starts_rolling_and_the_drag_torque_holds_its_speed():
 
 # ---- scoring -------------------------------------------------------------------------------
 
+
 def _det(t, comp, cands=None, est=None, cleared=None):
-    return {"detected_s": t, "dtc": "C1A10-92", "component": comp, "candidates": cands or ([comp] if comp else ["Bs1", "Bs2"]),
-            "cleared_s": cleared, "estimated_change": est}
+    return {
+        "detected_s": t,
+        "dtc": "C1A10-92",
+        "component": comp,
+        "candidates": cands or ([comp] if comp else ["Bs1", "Bs2"]),
+        "cleared_s": cleared,
+        "estimated_change": est,
+    }
 
 
 FAULT = {"component": "Ks1", "change": -0.1, "onset_s": 3.0, "end_s": 7.0, "change_vs_calibration": -0.105}
@@ -162,8 +190,13 @@ def test_false_alarms_carry_the_named_parts_real_deviation_from_the_calibration(
     2 % tolerance, one on the Bs1/Bs2 candidate set is not (Bs2 is exact)."""
     dev = {c: 0.0 for c in ("Ks1", "Ks2", "Ks3", "Ks4", "Bs1", "Bs2", "Bs3", "Bs4")}
     dev.update(Ks2=-0.03, Bs1=0.01)
-    out = score([_det(2.0, "Ks2"), _det(4.0, None)], [], {"component": None, "deviation_vs_calibration": dev}, 10.0,
-                theta_min=(0.02,) * 8)
+    out = score(
+        [_det(2.0, "Ks2"), _det(4.0, None)],
+        [],
+        {"component": None, "deviation_vs_calibration": dev},
+        10.0,
+        theta_min=(0.02,) * 8,
+    )
     ks2, pair = out["false_alarms"]
     assert ks2["beyond_tolerance"] and ks2["deviation"] == -0.03
     assert not pair["beyond_tolerance"] and pair["deviation"] == 0.01 and pair["candidates"] == ["Bs1", "Bs2"]
@@ -182,11 +215,17 @@ def test_score_wrong_ambiguous_missed_and_healthy():
 
 # ---- execution -----------------------------------------------------------------------------
 
+
 def test_a_large_fault_is_found_and_the_threshold_factor_governs_it():
     """A 10 % spring fault on a sine road: isolated at the design factor, within a second;
     at factor 10 the same frames give no alarm (the factor scales both limits)."""
-    spec = tiny(components=["Ks1"], healthy_runs=0, road={"sine_fraction": 1.0}, dispersion={},
-                fault={"onset_s": [1.8, 1.8], "duration_s": [3.0, 3.0], "size": [0.1, 0.1]})
+    spec = tiny(
+        components=["Ks1"],
+        healthy_runs=0,
+        road={"sine_fraction": 1.0},
+        dispersion={},
+        fault={"onset_s": [1.8, 1.8], "duration_s": [3.0, 3.0], "size": [0.1, 0.1]},
+    )
     rec = execute(spec, 0, factors=(1.0, 10.0))
     assert rec["status"] == "ok", rec.get("traceback")
     by_factor = {o["factor"]: o for o in rec["sweep"]}
@@ -247,9 +286,17 @@ def test_a_process_pool_gives_the_records_of_one_process():
 def test_dask_cluster_gives_the_local_pools_results(tmp_path):
     """smoke.toml through --scheduler on a LocalCluster (processes, loopback) and on the local
     pool: the same runs.jsonl byte for byte, the same summary.json."""
-    distributed = pytest.importorskip("distributed", reason="Dask's distributed is an optional extra: pip install '.[cluster]'")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+    distributed = pytest.importorskip(
+        "distributed", reason="Dask's distributed is an optional extra: pip install '.[cluster]'"
+    )
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    ) as cluster:
         assert main([str(SMOKE), "--out", str(tmp_path / "dask"), "--scheduler", cluster.scheduler_address, "-q"]) == 0
     assert main([str(SMOKE), "--out", str(tmp_path / "local"), "--workers", "2", "-q"]) == 0
     for name in ("runs.jsonl", "summary.json"):
@@ -260,6 +307,7 @@ def test_dask_cluster_gives_the_local_pools_results(tmp_path):
 
 
 # ---- command line --------------------------------------------------------------------------
+
 
 def test_cli_bad_input_exits_2_with_a_message(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
@@ -279,8 +327,10 @@ def test_cli_bad_input_exits_2_with_a_message(tmp_path, capsys):
 def test_cli_reruns_one_run_and_keeps_a_previous_report(tmp_path, capsys):
     spec_path = tmp_path / "tiny.toml"
     spec_path.write_text(
-        'name = "tiny"\nseed = 7\nduration_s = 5.0\ncomponents = ["Ks1", "Bs3"]\nruns_per_component = 1\nhealthy_runs = 1\n'
-        '[fault]\nonset_s = [1.8, 2.0]\nduration_s = [2.5, 3.0]\nsize = [0.08, 0.12]\n')
+        'name = "tiny"\nseed = 7\nduration_s = 5.0\ncomponents = ["Ks1", "Bs3"]\n'
+        "runs_per_component = 1\nhealthy_runs = 1\n"
+        "[fault]\nonset_s = [1.8, 2.0]\nduration_s = [2.5, 3.0]\nsize = [0.08, 0.12]\n"
+    )
     out = tmp_path / "rep"
     assert main([str(spec_path), "--out", str(out), "--workers", "1", "-q"]) == 0
     runs = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]

@@ -19,51 +19,114 @@ TIMING = {"workers": 2, "scheduler": None, "wall_s": 63.2, "runs_per_min": 45.6}
 
 
 def make_spec(**table):
-    base = {"name": "t", "duration_s": 10.0, "components": ["Ks1", "Bs2"], "runs_per_component": 4,
-            "healthy_runs": 2, "fault": {"size": [0.01, 0.20], "onset_s": [3.0, 3.0], "duration_s": [4.0, 4.0]}}
+    base = {
+        "name": "t",
+        "duration_s": 10.0,
+        "components": ["Ks1", "Bs2"],
+        "runs_per_component": 4,
+        "healthy_runs": 2,
+        "fault": {"size": [0.01, 0.20], "onset_s": [3.0, 3.0], "duration_s": [4.0, 4.0]},
+    }
     base.update(table)
     return spec_from_table(base, "t")
 
 
 def alarm(component="Ks1", candidates=None, t=1.0, dtc="C1001"):
-    return {"t": t, "dtc": dtc, "component": component,
-            "candidates": list(candidates) if candidates is not None else [component]}
+    return {
+        "t": t,
+        "dtc": dtc,
+        "component": component,
+        "candidates": list(candidates) if candidates is not None else [component],
+    }
 
 
-def outcome(component, detected=False, delay=None, isolated=False, iso_delay=None, reported=None, est_error=None,
-            false_alarms=(), exposure_s=None, factor=1.0, onset=3.0, duration_s=10.0):
-    return {"factor": factor, "detected": detected, "delay_s": delay, "isolated": isolated,
-            "isolation_delay_s": iso_delay, "reported": reported,
-            "estimated_change": None if est_error is None else 0.0, "est_error": est_error,
-            "exposure_s": (duration_s if component is None else onset) if exposure_s is None else exposure_s,
-            "false_alarms": list(false_alarms), "detections": [], "other_dtcs": [], "ticks": 2001,
-            "frames_in": 16000}
+def outcome(
+    component,
+    detected=False,
+    delay=None,
+    isolated=False,
+    iso_delay=None,
+    reported=None,
+    est_error=None,
+    false_alarms=(),
+    exposure_s=None,
+    factor=1.0,
+    onset=3.0,
+    duration_s=10.0,
+):
+    return {
+        "factor": factor,
+        "detected": detected,
+        "delay_s": delay,
+        "isolated": isolated,
+        "isolation_delay_s": iso_delay,
+        "reported": reported,
+        "estimated_change": None if est_error is None else 0.0,
+        "est_error": est_error,
+        "exposure_s": (duration_s if component is None else onset) if exposure_s is None else exposure_s,
+        "false_alarms": list(false_alarms),
+        "detections": [],
+        "other_dtcs": [],
+        "ticks": 2001,
+        "frames_in": 16000,
+    }
 
 
 def record(index, component=None, change=None, road="A", steering="straight", sweep=None, **kw):
     """A run record as run.execute writes it (ok), its outcome built by :func:`outcome`."""
-    params = {"component": component, "change": change, "onset_s": 3.0 if component else None,
-              "end_s": 7.0 if component else None, "change_vs_calibration": change,
-              "road": {"kind": "sine", "inputs": "paper"} if road == "sine" else {"kind": "iso8608", "class": road,
-                                                                                  "seeds": [1, 2]},
-              "speed_mps": 15.0, "steering": {"kind": steering, "delta_max_rad": 0.0, "lateral_accel_mps2": 0.0,
-                                               "start_s": None},
-              "noise": "default", "noise_seed": 7, "dispersion": {}}
-    rec = {"index": index, "seed": 1000 + index, "kind": "fault" if component else "healthy", "params": params,
-           "status": "ok", "outcome": outcome(component, **kw)}
+    params = {
+        "component": component,
+        "change": change,
+        "onset_s": 3.0 if component else None,
+        "end_s": 7.0 if component else None,
+        "change_vs_calibration": change,
+        "road": {"kind": "sine", "inputs": "paper"}
+        if road == "sine"
+        else {"kind": "iso8608", "class": road, "seeds": [1, 2]},
+        "speed_mps": 15.0,
+        "steering": {"kind": steering, "delta_max_rad": 0.0, "lateral_accel_mps2": 0.0, "start_s": None},
+        "noise": "default",
+        "noise_seed": 7,
+        "dispersion": {},
+    }
+    rec = {
+        "index": index,
+        "seed": 1000 + index,
+        "kind": "fault" if component else "healthy",
+        "params": params,
+        "status": "ok",
+        "outcome": outcome(component, **kw),
+    }
     if sweep is not None:
         rec["sweep"] = sweep
     return rec
 
 
 def error_record(index, message="RuntimeError: boom"):
-    return {"index": index, "seed": 1000 + index, "kind": None, "params": None, "status": "error",
-            "error": message, "traceback": "Traceback ..."}
+    return {
+        "index": index,
+        "seed": 1000 + index,
+        "kind": None,
+        "params": None,
+        "status": "error",
+        "error": message,
+        "traceback": "Traceback ...",
+    }
 
 
 def hit(index, component, change, delay=0.5, iso=True, est_error=0.01, **kw):
-    return record(index, component, change, detected=True, delay=delay, isolated=iso, iso_delay=delay if iso else None,
-                  reported=component if iso else "ambiguous", est_error=est_error if iso else None, **kw)
+    return record(
+        index,
+        component,
+        change,
+        detected=True,
+        delay=delay,
+        isolated=iso,
+        iso_delay=delay if iso else None,
+        reported=component if iso else "ambiguous",
+        est_error=est_error if iso else None,
+        **kw,
+    )
 
 
 def miss(index, component, change, **kw):
@@ -71,6 +134,7 @@ def miss(index, component, change, **kw):
 
 
 # ---- statistics --------------------------------------------------------------------------------
+
 
 def test_wilson_against_hand_computed_values():
     z = stats.norm.ppf(0.975)
@@ -93,6 +157,7 @@ def test_poisson_upper_bound_for_zero_events_is_about_three_over_hours():
 
 
 # ---- summarise ----------------------------------------------------------------------------------
+
 
 def campaign_records():
     """Ks1: 3 of 4 detected, 2 isolated; Bs2: 1 of 4 detected (ambiguous); 2 healthy runs, one with
@@ -143,8 +208,11 @@ def test_false_alarms_rate_bound_families_and_names():
     assert fa["all"]["upper95_per_hour"] == pytest.approx(stats.chi2.ppf(0.95, 8) / 2 / hours)
     # Ks1 and Ks2/Bs2 are spring alarms; Ks2/Bs2 and Bs2 are damper alarms
     assert fa["spring"]["events"] == 2 and fa["damper"]["events"] == 2
-    assert fa["named"] == [{"label": "Bs2", "count": 1}, {"label": "Ks1", "count": 1},
-                           {"label": "ambiguous: Ks2/Bs2", "count": 1}]
+    assert fa["named"] == [
+        {"label": "Bs2", "count": 1},
+        {"label": "Ks1", "count": 1},
+        {"label": "ambiguous: Ks2/Bs2", "count": 1},
+    ]
 
 
 def test_zero_false_alarms_bound_is_2_996_over_hours():
@@ -231,8 +299,10 @@ def test_smallest_change_detected_in_95_percent():
     assert sc["detected_95"] == pytest.approx(edges[3])
 
     # detected but not isolated above 5 %: isolation not reached
-    recs = [hit(r["index"], "Ks1", r["params"]["change"], iso=False) if r["outcome"]["detected"] else r
-            for r in sized_records("Ks1", sizes, detected_above=0.05)]
+    recs = [
+        hit(r["index"], "Ks1", r["params"]["change"], iso=False) if r["outcome"]["detected"] else r
+        for r in sized_records("Ks1", sizes, detected_above=0.05)
+    ]
     sc = summarise(spec, recs)["smallest_change"]["Ks1"]
     assert sc["detected_95"] == pytest.approx(edges[3]) and sc["isolated_95"] is None
 
@@ -253,10 +323,19 @@ def sweep_records():
     specs = [(0, "Ks1", 0.15), (1, "Ks1", 0.02), (2, "Bs2", 0.10), (3, "Bs2", 0.02)]
     for i, comp, change in specs:
         f05 = outcome(comp, detected=True, delay=0.1, isolated=True, iso_delay=0.1, reported=comp, factor=0.5)
-        f1 = outcome(comp, detected=change > 0.05, delay=0.3 if change > 0.05 else None, factor=1.0,
-                     reported="ambiguous" if change > 0.05 else None)
-        f2 = outcome(comp, detected=comp == "Ks1" and change > 0.05, delay=0.5 if comp == "Ks1" and change > 0.05
-                     else None, factor=2.0)
+        f1 = outcome(
+            comp,
+            detected=change > 0.05,
+            delay=0.3 if change > 0.05 else None,
+            factor=1.0,
+            reported="ambiguous" if change > 0.05 else None,
+        )
+        f2 = outcome(
+            comp,
+            detected=comp == "Ks1" and change > 0.05,
+            delay=0.5 if comp == "Ks1" and change > 0.05 else None,
+            factor=2.0,
+        )
         rec = record(i, comp, change, sweep=[f05, f1, f2])
         rec["outcome"] = f1
         recs.append(rec)
@@ -293,6 +372,7 @@ def test_roc_without_the_factor_in_a_record_is_a_clear_error():
 
 
 # ---- write_report --------------------------------------------------------------------------------
+
 
 def test_summary_json_is_deterministic_and_free_of_timing(tmp_path):
     spec, recs = make_spec(), campaign_records()
@@ -376,12 +456,22 @@ def test_unknown_reported_component_is_a_clear_error():
 
 # ---- real runs ----------------------------------------------------------------------------------
 
+
 def test_report_of_two_real_runs(tmp_path):
     from plant_sim.bench.campaign.run import execute
 
-    spec = spec_from_table({"name": "tiny", "duration_s": 4.0, "components": ["Ks1"], "runs_per_component": 1,
-                            "healthy_runs": 1, "manoeuvre": {"steering": ["straight"]},
-                            "fault": {"onset_s": [1.5, 1.5], "duration_s": [2.0, 2.0]}}, "tiny")
+    spec = spec_from_table(
+        {
+            "name": "tiny",
+            "duration_s": 4.0,
+            "components": ["Ks1"],
+            "runs_per_component": 1,
+            "healthy_runs": 1,
+            "manoeuvre": {"steering": ["straight"]},
+            "fault": {"onset_s": [1.5, 1.5], "duration_s": [2.0, 2.0]},
+        },
+        "tiny",
+    )
     records = [execute(spec, i) for i in range(spec.n_runs)]
     assert [r["status"] for r in records] == ["ok", "ok"], [r.get("error") for r in records]
     out = write_report(tmp_path, spec, records, timing=TIMING)

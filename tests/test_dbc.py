@@ -66,7 +66,9 @@ def test_signal_comments_state_resolution():
         for sig in msg.signals:
             if sig.name.startswith("E2E_"):
                 continue
-            assert sig.comment and "resolution" in sig.comment.lower() and "range" in sig.comment.lower(), f"{msg.name}.{sig.name}: comment must state resolution"
+            assert sig.comment and "resolution" in sig.comment.lower() and "range" in sig.comment.lower(), (
+                f"{msg.name}.{sig.name}: comment must state resolution"
+            )
 
 
 def test_cantools_dump_prints_it():
@@ -88,11 +90,33 @@ def test_missing_or_broken_dbc_is_a_contract_error(tmp_path):
 # -- readability in other tools ---------------------------------------------------------------
 
 #: The Vector CANdb++ / interaction-layer definitions of the send-type attributes.
-VECTOR_MSG_SEND_TYPES = ["Cyclic", "NotUsed", "NotUsed", "NotUsed", "NotUsed", "NotUsed", "NotUsed",
-                         "IfActive", "NoMsgSendType", "NotUsed"]
-VECTOR_SIG_SEND_TYPES = ["Cyclic", "OnWrite", "OnWriteWithRepetition", "OnChange", "OnChangeWithRepetition",
-                         "IfActive", "IfActiveWithRepetition", "NoSigSendType", "NotUsed", "NotUsed", "NotUsed",
-                         "NotUsed", "NotUsed"]
+VECTOR_MSG_SEND_TYPES = [
+    "Cyclic",
+    "NotUsed",
+    "NotUsed",
+    "NotUsed",
+    "NotUsed",
+    "NotUsed",
+    "NotUsed",
+    "IfActive",
+    "NoMsgSendType",
+    "NotUsed",
+]
+VECTOR_SIG_SEND_TYPES = [
+    "Cyclic",
+    "OnWrite",
+    "OnWriteWithRepetition",
+    "OnChange",
+    "OnChangeWithRepetition",
+    "IfActive",
+    "IfActiveWithRepetition",
+    "NoSigSendType",
+    "NotUsed",
+    "NotUsed",
+    "NotUsed",
+    "NotUsed",
+    "NotUsed",
+]
 
 
 def _physical(sig, raw):
@@ -122,7 +146,9 @@ def test_every_value_table_entry_lies_inside_its_signal_range(sig):
     tol = abs(sig.scale) * 1e-6
     for raw, name in sig.choices.items():
         value = _physical(sig, raw)
-        assert sig.minimum - tol <= value <= sig.maximum + tol, f"{sig.name} {name!r} = {value} outside [{sig.minimum}, {sig.maximum}]"
+        assert sig.minimum - tol <= value <= sig.maximum + tol, (
+            f"{sig.name} {name!r} = {value} outside [{sig.minimum}, {sig.maximum}]"
+        )
 
 
 def test_estimate_declares_its_not_available_value_at_the_range_minimum():
@@ -150,12 +176,17 @@ def test_send_types_are_the_vector_standard_ones():
             pytest.fail(f"{m.name}: GenMsgSendType {m.send_type!r} is not a send type of the standard")
         for s in m.signals:
             send = s.dbc.attributes.get("GenSigSendType") if s.dbc else None
-            index = send.value if send is not None else VECTOR_SIG_SEND_TYPES.index(defs["GenSigSendType"].default_value)
+            index = (
+                send.value if send is not None else VECTOR_SIG_SEND_TYPES.index(defs["GenSigSendType"].default_value)
+            )
             assert VECTOR_SIG_SEND_TYPES[index] in ("Cyclic", "OnWrite"), f"{m.name}.{s.name}"
     # the meaning of each message's sending, as before the standard names
     assert DB.get_message_by_name("HIL_FaultInject").send_type == "NoMsgSendType"  # was "Event"
     assert DB.get_message_by_name("FDI_DTC").send_type == "IfActive"  # was "CyclicAndSpontaneous"
-    assert {m.name for m in DB.messages if m.send_type == "Cyclic"} == {m.name for m in DB.messages} - {"HIL_FaultInject", "FDI_DTC"}
+    assert {m.name for m in DB.messages if m.send_type == "Cyclic"} == {m.name for m in DB.messages} - {
+        "HIL_FaultInject",
+        "FDI_DTC",
+    }
 
 
 def _signal_send_type(msg, name):
@@ -218,10 +249,17 @@ def test_cantools_decode_shows_dtc_texts_and_not_available():
     from ecu_fdi.core.tx import Transmitter
 
     tx = Transmitter(DB, 0.005)
-    frames: list[Frame] = [tx.dtc_frame(1.0, 0x5A1092, 0x09, float("nan"), ("Ks1",)),
-                           tx.dtc_frame(1.1, 0xDA1081, 0x09, 0.0, ())]
-    out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DEFAULT_DBC)],
-                         input="".join(format_candump(f) for f in frames), capture_output=True, text=True, check=True).stdout
+    frames: list[Frame] = [
+        tx.dtc_frame(1.0, 0x5A1092, 0x09, float("nan"), ("Ks1",)),
+        tx.dtc_frame(1.1, 0xDA1081, 0x09, 0.0, ()),
+    ]
+    out = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "--single-line", str(DEFAULT_DBC)],
+        input="".join(format_candump(f) for f in frames),
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     first, second = out.splitlines()
     assert "DTC: C1A10-92" in first and "DTC_EstChange: n/a" in first and "5902482" not in first
     assert "DTC: U1A10-81" in second and "DTC_EstChange: 0.0" in second

@@ -27,8 +27,14 @@ CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror"]
 
 
 def _dtc_signals(est):
-    return {CRC_SIGNAL: 0, COUNTER_SIGNAL: 0, "DTC": 0x5A1092, "DTC_Status": 0x09, "DTC_EstChange": est,
-            "DTC_Candidates": 0x01}
+    return {
+        CRC_SIGNAL: 0,
+        COUNTER_SIGNAL: 0,
+        "DTC": 0x5A1092,
+        "DTC_Status": 0x09,
+        "DTC_EstChange": est,
+        "DTC_Candidates": 0x01,
+    }
 
 
 def _raw_est(data: bytes) -> int:
@@ -79,14 +85,22 @@ def test_cantools_writes_and_rereads_the_dbc_strictly():
     again = cantools.database.load_string(DB.as_dbc_string(), database_format="dbc", strict=True)
     for m in DB.messages:
         m2 = again.get_message_by_name(m.name)
-        assert (m2.frame_id, m2.length, m2.send_type, m2.cycle_time) == (m.frame_id, m.length, m.send_type, m.cycle_time)
+        assert (m2.frame_id, m2.length, m2.send_type, m2.cycle_time) == (
+            m.frame_id,
+            m.length,
+            m.send_type,
+            m.cycle_time,
+        )
         for s in m.signals:
             s2 = m2.get_signal_by_name(s.name)
             assert (s2.minimum, s2.maximum, s2.comment) == (s.minimum, s.maximum, s.comment), s.name
-            assert {int(k): str(v) for k, v in (s2.choices or {}).items()} == {int(k): str(v) for k, v in (s.choices or {}).items()}
+            assert {int(k): str(v) for k, v in (s2.choices or {}).items()} == {
+                int(k): str(v) for k, v in (s.choices or {}).items()
+            }
 
 
 # -- the generated C contract ----------------------------------------------------------------
+
 
 def _c_literal(value: int) -> str:
     return f"({value})" if value < 0 else f"{value}u"
@@ -100,43 +114,61 @@ def _c_main() -> str:
         for s in m.signals:
             fn = f"fdi_vehicle_{camel_to_snake_case(m.name)}_{camel_to_snake_case(s.name)}_is_in_range"
             for raw, name in (s.choices or {}).items():
-                checks.append(f'    if (!{fn}({_c_literal(int(raw))})) {{ printf("out of range: {s.name} {name}\\n"); bad = 1; }}')
-    return "\n".join([
-        "#include <stdio.h>",
-        "#include <string.h>",
-        '#include "fdi_vehicle.h"',
-        "",
-        "int main(void)",
-        "{",
-        "    struct fdi_vehicle_fdi_dtc_t msg;",
-        "    uint8_t data[FDI_VEHICLE_FDI_DTC_LENGTH];",
-        "    int bad = 0;",
-        "    int i;",
-        *checks,
-        "    memset(&msg, 0, sizeof(msg));",
-        "    msg.dtc_est_change = FDI_VEHICLE_FDI_DTC_DTC_EST_CHANGE_N_A_CHOICE;",
-        "    msg.dtc = FDI_VEHICLE_FDI_DTC_DTC_C1_A10_92_CHOICE;",
-        "    msg.dtc_status = 0x09u;",
-        "    msg.dtc_candidates = 0x01u;",
-        "    if (fdi_vehicle_fdi_dtc_pack(&data[0], &msg, sizeof(data)) != (int)sizeof(data)) {",
-        '        printf("pack failed\\n");',
-        "        return 2;",
-        "    }",
-        "    for (i = 0; i < (int)sizeof(data); i++) {",
-        '        printf("%02x", data[i]);',
-        "    }",
-        '    printf("\\n");',
-        "    return bad;",
-        "}",
-        "",
-    ])
+                checks.append(
+                    f'    if (!{fn}({_c_literal(int(raw))})) {{ printf("out of range: {s.name} {name}\\n"); bad = 1; }}'
+                )
+    return "\n".join(
+        [
+            "#include <stdio.h>",
+            "#include <string.h>",
+            '#include "fdi_vehicle.h"',
+            "",
+            "int main(void)",
+            "{",
+            "    struct fdi_vehicle_fdi_dtc_t msg;",
+            "    uint8_t data[FDI_VEHICLE_FDI_DTC_LENGTH];",
+            "    int bad = 0;",
+            "    int i;",
+            *checks,
+            "    memset(&msg, 0, sizeof(msg));",
+            "    msg.dtc_est_change = FDI_VEHICLE_FDI_DTC_DTC_EST_CHANGE_N_A_CHOICE;",
+            "    msg.dtc = FDI_VEHICLE_FDI_DTC_DTC_C1_A10_92_CHOICE;",
+            "    msg.dtc_status = 0x09u;",
+            "    msg.dtc_candidates = 0x01u;",
+            "    if (fdi_vehicle_fdi_dtc_pack(&data[0], &msg, sizeof(data)) != (int)sizeof(data)) {",
+            '        printf("pack failed\\n");',
+            "        return 2;",
+            "    }",
+            "    for (i = 0; i < (int)sizeof(data); i++) {",
+            '        printf("%02x", data[i]);',
+            "    }",
+            '    printf("\\n");',
+            "    return bad;",
+            "}",
+            "",
+        ]
+    )
 
 
 @pytest.fixture(scope="module")
 def c_source(tmp_path_factory):
     out = tmp_path_factory.mktemp("c_contract")
-    subprocess.run([sys.executable, "-m", "cantools", "generate_c_source", "--database-name", "fdi_vehicle",
-                    "-o", str(out), str(DEFAULT_DBC)], check=True, capture_output=True, text=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cantools",
+            "generate_c_source",
+            "--database-name",
+            "fdi_vehicle",
+            "-o",
+            str(out),
+            str(DEFAULT_DBC),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     assert (out / "fdi_vehicle.c").is_file() and (out / "fdi_vehicle.h").is_file()
     return out
 
@@ -150,16 +182,26 @@ def test_generated_c_source_names_the_value_tables(c_source):
 
 @pytest.mark.skipif(GCC is None, reason="gcc not installed: the C code generated from the DBC is not compiled here")
 def test_generated_c_source_compiles_with_gcc_warnings_as_errors(c_source):
-    proc = subprocess.run([GCC, *CFLAGS, "-c", "fdi_vehicle.c", "-o", "fdi_vehicle.o"], cwd=c_source,
-                          capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        [GCC, *CFLAGS, "-c", "fdi_vehicle.c", "-o", "fdi_vehicle.o"],
+        cwd=c_source,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
 
 
 @pytest.mark.skipif(GCC is None, reason="gcc not installed: the C code generated from the DBC is not compiled here")
 def test_generated_c_packs_the_not_available_estimate_as_python_does(c_source):
     (c_source / "main.c").write_text(_c_main())
-    build = subprocess.run([GCC, *CFLAGS, "main.c", "fdi_vehicle.c", "-o", "contract_check"], cwd=c_source,
-                           capture_output=True, text=True, check=False)
+    build = subprocess.run(
+        [GCC, *CFLAGS, "main.c", "fdi_vehicle.c", "-o", "contract_check"],
+        cwd=c_source,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert build.returncode == 0, build.stderr
     run = subprocess.run([str(c_source / "contract_check")], capture_output=True, text=True, check=False)
     assert run.returncode == 0, run.stdout + run.stderr

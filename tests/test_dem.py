@@ -5,15 +5,37 @@ import dataclasses
 import numpy as np
 import pytest
 
+from ecu_fdi.contract.uds import (
+    CONFIRMED_DTC,
+    PENDING_DTC,
+    STATUS_AFTER_CLEAR,
+    TEST_FAILED,
+    TEST_FAILED_SINCE_LAST_CLEAR,
+    TEST_FAILED_THIS_OPERATION_CYCLE,
+    TEST_NOT_COMPLETED_SINCE_LAST_CLEAR,
+    TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE,
+    WARNING_INDICATOR_REQUESTED,
+    status_text,
+)
 from ecu_fdi.core.calibration import DemConfig
-from ecu_fdi.contract.uds import CONFIRMED_DTC, PENDING_DTC, STATUS_AFTER_CLEAR, TEST_FAILED, TEST_FAILED_SINCE_LAST_CLEAR, TEST_FAILED_THIS_OPERATION_CYCLE, TEST_NOT_COMPLETED_SINCE_LAST_CLEAR, TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE, WARNING_INDICATOR_REQUESTED, status_text
 from ecu_fdi.core.dem import Dem, Report, TestResult, ticks
 from ecu_fdi.core.dtc import DTC_TABLE, OVERRUN, component_dtc, node_dtc
 
 DT = 0.005
 # 10 ticks to fail, 20 to pass for the suspension class; 4 / 8 for comm
-CFG = DemConfig(suspension_fail_s=0.05, suspension_pass_s=0.1, comm_fail_s=0.02, comm_pass_s=0.04, ecu_fail_s=0.0,
-                ecu_pass_s=0.05, jump_down=True, jump_up=True, confirm_cycles=1, aging_cycles=3, healing_cycles=2)
+CFG = DemConfig(
+    suspension_fail_s=0.05,
+    suspension_pass_s=0.1,
+    comm_fail_s=0.02,
+    comm_pass_s=0.04,
+    ecu_fail_s=0.0,
+    ecu_pass_s=0.05,
+    jump_down=True,
+    jump_up=True,
+    confirm_cycles=1,
+    aging_cycles=3,
+    healing_cycles=2,
+)
 KS1 = component_dtc("Ks1").dtc
 LOST_BMU = node_dtc("BMU", "missing").dtc
 F, P, NC = TestResult.FAILED, TestResult.PASSED, TestResult.NOT_COMPLETED
@@ -44,8 +66,14 @@ def test_failing_sets_failed_pending_confirmed_and_the_lamp_at_the_threshold():
     assert feed(dem, KS1, F, 9, est_change=-0.05, candidates=("Ks1",)) == []
     assert dem.status(KS1) == 0x50
     (ev,) = feed(dem, KS1, F, 1, est_change=-0.05, candidates=("Ks1",))
-    expected = (TEST_FAILED | TEST_FAILED_THIS_OPERATION_CYCLE | PENDING_DTC | CONFIRMED_DTC
-                | TEST_FAILED_SINCE_LAST_CLEAR | WARNING_INDICATOR_REQUESTED)
+    expected = (
+        TEST_FAILED
+        | TEST_FAILED_THIS_OPERATION_CYCLE
+        | PENDING_DTC
+        | CONFIRMED_DTC
+        | TEST_FAILED_SINCE_LAST_CLEAR
+        | WARNING_INDICATOR_REQUESTED
+    )
     assert (ev.dtc, ev.previous, ev.status) == (KS1, 0x50, expected) and expected == 0xAF
     assert ev.est_change == -0.05 and ev.candidates == ("Ks1",)
     assert feed(dem, KS1, F, 50) == []  # saturated: no further change
@@ -172,7 +200,10 @@ def test_unknown_dtc_is_an_error():
 
 def _nan_equal(events):
     """Events as tuples with NaN estimates ("not available yet") as None, so that they compare equal."""
-    return [(e.dtc, e.status, e.previous, None if e.est_change != e.est_change else e.est_change, e.candidates) for e in events]
+    return [
+        (e.dtc, e.status, e.previous, None if e.est_change != e.est_change else e.est_change, e.candidates)
+        for e in events
+    ]
 
 
 def test_vectorised_process_matches_report_by_report_stepping():

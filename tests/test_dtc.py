@@ -4,9 +4,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ecu_fdi.core import dtc
 from ecu_fdi.contract.errors import FdiError
 from ecu_fdi.contract.names import COMPONENTS, SENSOR_NODES
+from ecu_fdi.core import dtc
 
 
 def test_codes_are_unique_24_bit_numbers_and_texts():

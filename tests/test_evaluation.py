@@ -16,17 +16,19 @@ import numpy as np
 import pytest
 from scipy.signal import butter, freqz, lfilter
 
-from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.contract.errors import ConfigError, FdiError
+from ecu_fdi.contract.names import COMPONENTS, SENSOR_NODES
 from ecu_fdi.contract.uds import CONFIRMED_DTC, TEST_FAILED, TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE
+from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.core.diagnostics import Diagnostics
 from ecu_fdi.core.dtc import component_dtc, node_dtc
-from ecu_fdi.contract.errors import ConfigError, FdiError
 from ecu_fdi.core.evaluation import Evaluator
 from ecu_fdi.core.signature import FSM
-from ecu_fdi.contract.names import COMPONENTS, SENSOR_NODES
 from ecu_fdi.core.tick import NodeStatus
 
-_spec = importlib.util.spec_from_file_location("fit_noise_tool", Path(__file__).resolve().parent.parent / "tools" / "fit_noise.py")
+_spec = importlib.util.spec_from_file_location(
+    "fit_noise_tool", Path(__file__).resolve().parent.parent / "tools" / "fit_noise.py"
+)
 _tool = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_tool)
 fit_noise = _tool.fit_noise
@@ -90,8 +92,14 @@ def run(cal, t, r, S, usable, nodes=None, overrun=None):
     diag = Diagnostics(cal)
     out = {"alarms": [], "completed": [], "thresholds": [], "estimates": [], "iso": [], "events": []}
     for k in range(t.size):
-        res = diag.step(r[k], S[k], usable[k], None, OK_NODES if nodes is None else nodes[k],
-                        False if overrun is None else bool(overrun[k]))
+        res = diag.step(
+            r[k],
+            S[k],
+            usable[k],
+            None,
+            OK_NODES if nodes is None else nodes[k],
+            False if overrun is None else bool(overrun[k]),
+        )
         out["alarms"].append(res.alarms)
         out["completed"].append(res.completed)
         out["thresholds"].append(res.thresholds)
@@ -139,7 +147,9 @@ def test_single_fault_alarms_its_signature_only_is_isolated_and_identified(comp,
     assert named == {comp}
     # its DTC is confirmed during the fault, no other suspension DTC ever fails, testFailed heals
     own = component_dtc(comp).dtc
-    confirmed = [(tt, e) for tt, e in out["events"] if e.dtc == own and e.status & CONFIRMED_DTC and e.status & TEST_FAILED]
+    confirmed = [
+        (tt, e) for tt, e in out["events"] if e.dtc == own and e.status & CONFIRMED_DTC and e.status & TEST_FAILED
+    ]
     assert confirmed and 2.0 < confirmed[0][0] < 5.0
     assert confirmed[0][1].candidates == (comp,)
     assert failed_dtcs(out) == {own}
@@ -300,8 +310,17 @@ def test_overrun_dtc_fails_on_an_overrun_tick():
 
 def test_chi_square_normalisation_gives_the_nominal_false_alarm_rate():
     """White noise, gamma = 1, one window, no relevance gate: the test fires at about alpha per tick."""
-    cal = with_eval(BASE, windows_s=(0.5,), decision_s=0.02, alpha=0.02, theta_min=(1e-9,) * 8, release_ratio=1.0,
-                    sigma=(0.01,) * 4 + (20.0,) * 3, corr_ticks=(1.0,) * 7, sigma_online=False)
+    cal = with_eval(
+        BASE,
+        windows_s=(0.5,),
+        decision_s=0.02,
+        alpha=0.02,
+        theta_min=(1e-9,) * 8,
+        release_ratio=1.0,
+        sigma=(0.01,) * 4 + (20.0,) * 3,
+        corr_ticks=(1.0,) * 7,
+        sigma_online=False,
+    )
     rng = np.random.default_rng(11)
     t, _, S, u = scenario(200.0, sigma=None)
     r = rng.normal(size=(t.size, 7)) * np.asarray((0.01,) * 4 + (20.0,) * 3)
@@ -324,8 +343,8 @@ def test_wrong_input_shapes_are_an_error():
 
 
 def test_calibration_knobs_are_validated():
-    from ecu_fdi.core.calibration import EvalConfig
     from ecu_fdi.contract.config import from_table
+    from ecu_fdi.core.calibration import EvalConfig
 
     with pytest.raises(ConfigError, match="decision_s"):
         from_table(EvalConfig, {"windows_s": [0.2, 0.5], "decision_s": 0.3}, "cal.toml: [evaluation]")

@@ -86,8 +86,11 @@ def test_fuzz_rejection_counts_are_consistent(result):
 
 def test_fuzz_report_last_line(result):
     lines = fuzz.report_lines(result)
-    m = re.fullmatch(r"fuzz: (\d+) frames, (\d+) exceptions, (\d+) suspension DTCs, (\S+) % single-bit flips "
-                     r"rejected, (\d+) frames/s", lines[-1])
+    m = re.fullmatch(
+        r"fuzz: (\d+) frames, (\d+) exceptions, (\d+) suspension DTCs, (\S+) % single-bit flips "
+        r"rejected, (\d+) frames/s",
+        lines[-1],
+    )
     assert m, lines[-1]
     assert m.groups()[:4] == (str(FRAMES), "0", "0", "100")
     # one row per kind in the table, with its frame count

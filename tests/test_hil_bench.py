@@ -6,13 +6,13 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import bus_faults as bf
 import pytest
 
-import bus_faults as bf
 from ecu_fdi.contract.dbc import default_database
-from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.logio import CandumpWriter
+from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.shell.replay import replay
 from plant_sim.bench import checks, processes
 
@@ -54,27 +54,36 @@ def _det(dtc: str, t: float) -> dict:
     return {"dtc": dtc, "component": "Ks1", "detected_s": t}
 
 
-@pytest.mark.parametrize("bus, virtual, ok", [
-    ([_det("C1A10-92", 1.5671)], [_det("C1A10-92", 1.5625)], True),
-    ([_det("C1A10-92", 1.5800)], [_det("C1A10-92", 1.5625)], False),  # 17.5 ms apart
-    ([_det("C1A10-92", 1.5625), _det("C1A11-92", 2.0)], [_det("C1A10-92", 1.5625)], False),  # one more here
-    ([], [_det("C1A10-92", 1.5625)], False),  # missed
-    ([], [], True),
-])
+@pytest.mark.parametrize(
+    "bus, virtual, ok",
+    [
+        ([_det("C1A10-92", 1.5671)], [_det("C1A10-92", 1.5625)], True),
+        ([_det("C1A10-92", 1.5800)], [_det("C1A10-92", 1.5625)], False),  # 17.5 ms apart
+        ([_det("C1A10-92", 1.5625), _det("C1A11-92", 2.0)], [_det("C1A10-92", 1.5625)], False),  # one more here
+        ([], [_det("C1A10-92", 1.5625)], False),  # missed
+        ([], [], True),
+    ],
+)
 def test_the_reference_comparison_wants_the_same_dtcs_within_the_tolerance(bus, virtual, ok):
     out = checks.compare_reference(bus, virtual, 0.015)
     assert out["ok"] is ok
     assert out["same_dtcs"] is ([d["dtc"] for d in bus] == [d["dtc"] for d in virtual])
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--reference"], "expected a real bus"),
-    (["--extra-traffic", "cangen vcan0"], "expected a real bus"),
-    (["--time-scale", "0"], "--time-scale: expected a positive number"),
-    (["--interface", "socketcan", "--ref-tolerance", "-1"], "--ref-tolerance: expected a positive number"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--reference"], "expected a real bus"),
+        (["--extra-traffic", "cangen vcan0"], "expected a real bus"),
+        (["--time-scale", "0"], "--time-scale: expected a positive number"),
+        (["--interface", "socketcan", "--ref-tolerance", "-1"], "--ref-tolerance: expected a positive number"),
+    ],
+)
 def test_bad_bench_options_exit_2_with_a_message_and_no_traceback(argv, message):
-    proc = subprocess.run([sys.executable, "-m", "plant_sim.bench.hil", str(bf.FILES / "rb_nominal.toml"), *argv],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "plant_sim.bench.hil", str(bf.FILES / "rb_nominal.toml"), *argv],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2
     assert message in proc.stderr and "Traceback" not in proc.stderr

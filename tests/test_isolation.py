@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.core.isolation import HEALTHY, Isolator, consistent_columns
 from ecu_fdi.core.signature import FSM, columns_matching
-from ecu_fdi.contract.names import COMPONENTS
 
 CAL = load_calibration()
 DT = CAL.ecu.dt

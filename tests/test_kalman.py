@@ -13,8 +13,8 @@ import pytest
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-from ecu_fdi.core.calibration import KalmanConfig
 from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.core.calibration import KalmanConfig
 from ecu_fdi.core.kalman import KalmanBank, design, predict, q_over_r_for_bandwidth, steady_state, update
 
 DT = 0.005  # the core's default step (200 Hz)
@@ -62,7 +62,9 @@ def test_runtime_bank_matches_filterpy_on_a_recorded_noisy_signal(des):
     n_ch, n = 5, 1500
     t = np.arange(n) * DT
     # five recordings: sines of different frequency plus white noise
-    z = np.stack([np.sin(2 * np.pi * (0.5 + k) * t + k) * (1 + k) + rng.normal(0, 0.05, n) for k in range(n_ch)], axis=1)
+    z = np.stack(
+        [np.sin(2 * np.pi * (0.5 + k) * t + k) * (1 + k) + rng.normal(0, 0.05, n) for k in range(n_ch)], axis=1
+    )
     bank = KalmanBank(des, n_ch)
     bank.reset(z[0])
     filters = []

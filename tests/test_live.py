@@ -23,16 +23,16 @@ import threading
 import time
 from pathlib import Path
 
+import bus_faults as bf
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
 
-import bus_faults as bf
-from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.contract.dbc import ECU_NODE, default_database
+from ecu_fdi.contract.frame import Frame, from_message, to_message
+from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.core.dtc import OVERRUN
 from ecu_fdi.core.ecu import Ecu
-from ecu_fdi.contract.frame import Frame, from_message, to_message
 from ecu_fdi.shell.live import LiveEcu
 from ecu_fdi.shell.verdict import DtcMonitor
 
@@ -43,8 +43,7 @@ CAL = load_calibration()
 DT = CAL.ecu.dt
 STATUS = DB.get_message_by_name("FDI_Status")
 CONSUMED = frozenset(
-    m.frame_id for m in DB.messages
-    if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
+    m.frame_id for m in DB.messages if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
 )
 _channels = itertools.count()
 
@@ -119,8 +118,9 @@ class WatchedBus(VirtualBus):
 
     def shutdown(self) -> None:
         if self.notifier_threads_at_shutdown is None:
-            self.notifier_threads_at_shutdown = [t.name for t in threading.enumerate()
-                                                 if t.name.startswith("Notifier") and t.is_alive()]
+            self.notifier_threads_at_shutdown = [
+                t.name for t in threading.enumerate() if t.name.startswith("Notifier") and t.is_alive()
+            ]
         self.shutdown_calls += 1
         super().shutdown()
 
@@ -155,7 +155,8 @@ def test_ticks_run_at_the_fixed_rate_on_absolute_deadlines(time_scale):
     live.run(duration_s=0.5, on_tick=on_tick)
     n = round(0.5 / DT)
     assert live.ticks == len(ecu_t) == n, (
-        f"run(duration_s=0.5) at {1 / DT:g} Hz ran {live.ticks} ticks, the last at ECU time {ecu_t[-1]!r}")
+        f"run(duration_s=0.5) at {1 / DT:g} Hz ran {live.ticks} ticks, the last at ECU time {ecu_t[-1]!r}"
+    )
     assert live.overruns == 0
     # ECU time on the 5 ms grid, half a step behind the wall deadline (FrameClock's phase)
     assert ecu_t == pytest.approx([(k - 0.5) * DT for k in range(1, n + 1)], abs=1e-9)
@@ -328,7 +329,9 @@ def test_live_ecu_receives_a_plant_stream_and_stays_quiet():
     """2 s of the healthy plant fed to the live shell as time passes: every sensor frame is
     received (stamped on the shell's clock), no DTC, and the ECU's frames reach the bus."""
     ch = channel()
-    plant = [f for f in bf.plant_stream(bf.FILES / "rb_nominal.toml") if f.timestamp < 2.0]  # the tick at 2.0 s is the last
+    plant = [
+        f for f in bf.plant_stream(bf.FILES / "rb_nominal.toml") if f.timestamp < 2.0
+    ]  # the tick at 2.0 s is the last
     sender, observer = vbus(ch), vbus(ch)
     try:
         live, bus, clock = make_live(ch)
@@ -385,8 +388,10 @@ def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_b
     rng = random.Random(7)
     clock = FakeClock()
     # wall arrival on the loop's clock: stamp time plus a latency of 0..0.3 period, 0.7 for the first
-    arrivals = [clock.t0 + f.timestamp * scale + (0.7 if k == 0 else rng.uniform(0.0, 0.3)) * period
-                for k, f in enumerate(plant)]
+    arrivals = [
+        clock.t0 + f.timestamp * scale + (0.7 if k == 0 else rng.uniform(0.0, 0.3)) * period
+        for k, f in enumerate(plant)
+    ]
     stamped = [Frame(epoch0 + f.timestamp * scale, f.arbitration_id, f.data) for f in plant]
     sender = vbus(ch)
     bus = WatchedBus(ch)
@@ -402,7 +407,9 @@ def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_b
         # while the shell waits for traffic (1 ms sleeps) the first one goes at once
         while sent[0] < len(stamped) and (arrivals[sent[0]] < now + seconds or sent[0] == 0):
             f = stamped[sent[0]]
-            sender.send(can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
+            sender.send(
+                can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+            )
             sent[0] += 1
             if sent[0] == 1:
                 clock.t = arrivals[0]  # the first frame's late arrival is the origin
@@ -418,7 +425,11 @@ def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_b
             # what arrived meanwhile is in the kernel's buffer, and the Notifier queues it
             while sent[0] < len(stamped) and arrivals[sent[0]] < clock.t:
                 f = stamped[sent[0]]
-                sender.send(can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
+                sender.send(
+                    can.Message(
+                        timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False
+                    )
+                )
                 sent[0] += 1
             bus.wait_dispatched(sent[0])
 
@@ -444,7 +455,9 @@ def test_bus_stamps_time_the_frames_and_the_live_run_equals_the_replay_bit_for_b
     res = replay(stamped, Ecu(), time_scale=scale)
     replayed = [f for f in res.out_frames if f.timestamp < (n_ticks - 0.5) * DT + 1e-9]
     assert len(live_out) == len(replayed) > 0
-    assert [(f.timestamp, f.arbitration_id, f.data) for f in live_out] == [(f.timestamp, f.arbitration_id, f.data) for f in replayed]
+    assert [(f.timestamp, f.arbitration_id, f.data) for f in live_out] == [
+        (f.timestamp, f.arbitration_id, f.data) for f in replayed
+    ]
 
 
 def test_arrival_stamps_ignore_the_bus_timestamp():
@@ -461,7 +474,9 @@ def test_arrival_stamps_ignore_the_bus_timestamp():
     def before_sleep(now: float, seconds: float) -> None:
         if not done[0] and now - clock.t0 > 10 * DT:
             f = bf.plant_stream(bf.FILES / "rb_nominal.toml")[0]
-            sender.send(can.Message(timestamp=123.0, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
+            sender.send(
+                can.Message(timestamp=123.0, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+            )
             done[0] = True
             bus.wait_dispatched(1)
 

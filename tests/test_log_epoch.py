@@ -18,20 +18,28 @@ from plant_sim.cli import LOG_START
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "tests" / "files" / "rb_fault.toml"
-needs_can_utils = pytest.mark.skipif(shutil.which("log2asc") is None or shutil.which("asc2log") is None,
-                                     reason="can-utils not installed (apt-get install can-utils)")
+needs_can_utils = pytest.mark.skipif(
+    shutil.which("log2asc") is None or shutil.which("asc2log") is None,
+    reason="can-utils not installed (apt-get install can-utils)",
+)
 
 
 def _plant_log(path: Path, *extra: str) -> Path:
-    subprocess.run([sys.executable, "-m", "plant_sim.cli", "run", str(SCENARIO), "--no-realtime", "--log", str(path),
-                    *extra], check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "plant_sim.cli", "run", str(SCENARIO), "--no-realtime", "--log", str(path), *extra],
+        check=True,
+        capture_output=True,
+    )
     return path
 
 
 def _detections(trace: Path) -> list[tuple[str, float]]:
     report = trace.with_suffix(trace.suffix + ".json")
-    subprocess.run([sys.executable, "-m", "ecu_fdi.shell.cli", "replay", str(trace), "-q", "--report", str(report)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "ecu_fdi.shell.cli", "replay", str(trace), "-q", "--report", str(report)],
+        check=True,
+        capture_output=True,
+    )
     return [(d["dtc"], d["detected_s"]) for d in json.loads(report.read_text())["detections"]]
 
 

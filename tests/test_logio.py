@@ -15,12 +15,17 @@ from ecu_fdi.contract.logio import BadLine, CandumpWriter, parse_candump_line, r
 
 def sample_frames():
     p = Protector(default_database(), "CORNER_FL")
-    return [Frame(0.005 * k, 0x110, p.encode({"SpringForce_FL": 3800.0 + k, "WheelSpeedZ_FL": 0.01 * k})) for k in range(10)]
+    return [
+        Frame(0.005 * k, 0x110, p.encode({"SpringForce_FL": 3800.0 + k, "WheelSpeedZ_FL": 0.01 * k})) for k in range(10)
+    ]
 
 
 def test_round_trip_and_python_can_reads_it(tmp_path):
     path = tmp_path / "t.log"
-    frames = sample_frames() + [Frame(0.1, 0x1ABCDE, b"\x01", is_extended_id=True), Frame(0.2, 0x123, b"", is_remote_frame=True)]
+    frames = sample_frames() + [
+        Frame(0.1, 0x1ABCDE, b"\x01", is_extended_id=True),
+        Frame(0.2, 0x123, b"", is_remote_frame=True),
+    ]
     with CandumpWriter(path) as w:
         for f in frames:
             w.write(f)
@@ -81,7 +86,11 @@ def test_other_formats_go_through_python_can(tmp_path):
     path = tmp_path / "t.asc"
     with can.Logger(str(path)) as logger:
         for f in sample_frames()[:3]:
-            logger(can.Message(timestamp=100.0 + f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
+            logger(
+                can.Message(
+                    timestamp=100.0 + f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False
+                )
+            )
     frames = list(read_trace(path))
     assert [f.arbitration_id for f in frames] == [0x110] * 3
 

@@ -23,10 +23,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS
 from ecu_fdi.core.calibration import VehicleNominal, load_calibration
 from ecu_fdi.core.residuals import ResidualGenerator, residuals_exact, sensitivities_exact
 from ecu_fdi.core.signature import FSM, candidate_sets
-from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS
 
 M = pytest.importorskip("plant_sim.model")
 params_mod = pytest.importorskip("plant_sim.params")

@@ -66,8 +66,9 @@ def test_run_no_realtime_writes_a_log_that_python_can_and_cantools_read(tmp_path
     scen = short_scenario(tmp_path)
     log = tmp_path / "out.log"
     truth = tmp_path / "truth.npz"
-    rc = main(["run", str(scen), "--no-realtime", "--log", str(log), "--truth", str(truth),
-               "--channel", "plant_cli_test_1"])
+    rc = main(
+        ["run", str(scen), "--no-realtime", "--log", str(log), "--truth", str(truth), "--channel", "plant_cli_test_1"]
+    )
     out = capsys.readouterr().out
     assert rc == 0
     n = expected_frames(1.0)
@@ -79,8 +80,13 @@ def test_run_no_realtime_writes_a_log_that_python_can_and_cantools_read(tmp_path
     assert all(not m.is_extended_id for m in msgs)
     assert {m.arbitration_id for m in msgs} == {m.frame_id for m in SENSOR_MESSAGES}
     # cantools decode reads it and knows every frame
-    proc = subprocess.run([str(CANTOOLS), "decode", "--single-line", str(DEFAULT_DBC)], input=log.read_text(),
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [str(CANTOOLS), "decode", "--single-line", str(DEFAULT_DBC)],
+        input=log.read_text(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert len(lines) == n
@@ -96,7 +102,9 @@ def test_seed_and_noise_options_override_the_scenario(tmp_path, capsys):
     logs = []
     for i, extra in enumerate((["--noise", "none"], ["--noise", "none", "--seed", "9"], ["--seed", "9"])):
         log = tmp_path / f"{i}.log"
-        assert main(["run", str(scen), "--no-realtime", "--log", str(log), "--channel", "plant_cli_test_2", *extra]) == 0
+        assert (
+            main(["run", str(scen), "--no-realtime", "--log", str(log), "--channel", "plant_cli_test_2", *extra]) == 0
+        )
         logs.append([line.split()[2] for line in log.read_text().splitlines()])
     capsys.readouterr()
     assert logs[0] == logs[1]  # noise none: the seed does not matter
@@ -146,8 +154,12 @@ def test_bench_fault_on_the_bus_is_applied(tmp_path, capsys):
 def test_socketcan_on_a_kernel_without_can_is_an_error_exit_2():
     """This machine's kernel has no CAN: opening socketcan raises a bare OSError (errno 97)."""
     scen = Path(__file__).resolve().parent.parent / "scenarios" / "short.toml"
-    proc = subprocess.run([str(PLANT_SIM), "run", str(scen), "--interface", "socketcan", "--channel", "vcan0"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [str(PLANT_SIM), "run", str(scen), "--interface", "socketcan", "--channel", "vcan0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if proc.returncode == 0:
         pytest.skip("this kernel has SocketCAN and vcan0: the error path cannot be exercised here")
     assert proc.returncode == 2
@@ -191,8 +203,18 @@ def test_help_describes_the_scenario_file_and_gives_examples(capsys):
         main(["run", "--help"])
     assert info.value.code == 0
     text = capsys.readouterr().out
-    for needle in ("--interface", "--no-realtime", "--time-scale", "--log", "--truth", "duration_s", "[[faults]]",
-                   "component", "examples:", "plant-sim run scenarios/paper_fig16.toml"):
+    for needle in (
+        "--interface",
+        "--no-realtime",
+        "--time-scale",
+        "--log",
+        "--truth",
+        "duration_s",
+        "[[faults]]",
+        "component",
+        "examples:",
+        "plant-sim run scenarios/paper_fig16.toml",
+    ):
         assert needle in text, needle
 
 
@@ -209,8 +231,12 @@ def test_sigint_stops_cleanly_and_flushes_the_log(tmp_path):
     scen = short_scenario(tmp_path, duration=30.0)
     log = tmp_path / "int.log"
     truth = tmp_path / "int.npz"
-    proc = subprocess.Popen([str(PLANT_SIM), "run", str(scen), "--log", str(log), "--truth", str(truth)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [str(PLANT_SIM), "run", str(scen), "--log", str(log), "--truth", str(truth)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 10_000):

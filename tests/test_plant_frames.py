@@ -67,8 +67,9 @@ def decode_all(frames: list[Frame]) -> dict[str, list[tuple[float, dict]]]:
 
 @pytest.fixture(scope="module")
 def default_run():
-    session = PlantSession(scenario(faults=[{"component": "Ks1", "change": -0.05, "start_s": 0.5, "end_s": 1.0}]),
-                           record_truth=True)
+    session = PlantSession(
+        scenario(faults=[{"component": "Ks1", "change": -0.05, "start_s": 0.5, "end_s": 1.0}]), record_truth=True
+    )
     frames = run(session)
     return session, frames
 
@@ -152,8 +153,9 @@ def test_noise_std_and_bias_match_the_configuration():
 
 
 def test_values_are_clipped_to_the_dbc_range():
-    session = PlantSession(scenario(duration=0.2, noise="none", bias={"SpringForce_FL": 50_000.0,
-                                                                      "WheelSpeedZ_RR": -20.0}))
+    session = PlantSession(
+        scenario(duration=0.2, noise="none", bias={"SpringForce_FL": 50_000.0, "WheelSpeedZ_RR": -20.0})
+    )
     decoded = decode_all(run(session))
     sf = DB.get_message_by_name("CORNER_FL").get_signal_by_name("SpringForce_FL")
     wz = DB.get_message_by_name("CORNER_RR").get_signal_by_name("WheelSpeedZ_RR")
@@ -165,7 +167,9 @@ def test_chunking_does_not_change_the_frames():
     faults = [{"component": "Bs3", "change": 0.1, "start_s": 0.2, "end_s": 0.6}]
     one = run(PlantSession(scenario(duration=0.8, faults=faults), chunk_samples=1))
     many = run(PlantSession(scenario(duration=0.8, faults=faults), chunk_samples=37))
-    assert [(f.timestamp, f.arbitration_id, f.data) for f in one] == [(f.timestamp, f.arbitration_id, f.data) for f in many]
+    assert [(f.timestamp, f.arbitration_id, f.data) for f in one] == [
+        (f.timestamp, f.arbitration_id, f.data) for f in many
+    ]
 
 
 # ---- bench fault injection -----------------------------------------------------------------
@@ -187,7 +191,9 @@ def advance_to(session: PlantSession, t: float) -> None:
 
 
 def test_bench_fault_applies_from_its_instant_and_adds_to_the_scenario():
-    sc = scenario(duration=1.0, noise="none", faults=[{"component": "Ks2", "change": -0.05, "start_s": 0.5, "end_s": 1.0}])
+    sc = scenario(
+        duration=1.0, noise="none", faults=[{"component": "Ks2", "change": -0.05, "start_s": 0.5, "end_s": 1.0}]
+    )
     session = PlantSession(sc, record_truth=True)
     bench = Bench()
     advance_to(session, 0.3)
@@ -242,8 +248,9 @@ def test_truth_file_round_trip(tmp_path: Path, default_run):
     assert truth.output("BodyAccel").shape == (len(truth), 3)
     assert np.allclose(truth.fault_of("Ks1"), np.where((truth.t >= 0.5) & (truth.t < 1.0), -0.05, 0.0))
     # exact compression speed = wheel speed - corner speed (the convention of the preamble)
-    assert np.allclose(truth.output("CompressionSpeed_FL"),
-                       truth.output("WheelSpeedZ_FL") - truth.output("CornerSpeedZ_FL"))
+    assert np.allclose(
+        truth.output("CompressionSpeed_FL"), truth.output("WheelSpeedZ_FL") - truth.output("CornerSpeedZ_FL")
+    )
     assert truth.sigma["SpringForce_FL"] == 10.0 and truth.noise == "default"
     # the road speed column is the scenario's: sin(20 t) at wheel 1
     assert np.allclose(truth.road_speed[:, 0], np.sin(20.0 * truth.t))

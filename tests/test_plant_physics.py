@@ -109,7 +109,9 @@ def test_heave_and_wheel_hop_frequencies_match_quarter_car(vehicle):
     freqs = np.abs(ev[osc]) / (2 * math.pi)
     modes = vecs[:, osc]
     # body heave: the mode dominated by vertical CoM motion (lever-arm normalised vs pitch/roll)
-    heave_share = np.abs(modes[M.IZ]) / (np.abs(modes[M.IZ]) + p.a * np.abs(modes[M.ITHETA]) + p.c * np.abs(modes[M.IPHI]))
+    heave_share = np.abs(modes[M.IZ]) / (
+        np.abs(modes[M.IZ]) + p.a * np.abs(modes[M.ITHETA]) + p.c * np.abs(modes[M.IPHI])
+    )
     f_body = freqs[np.argmax(heave_share)]
     assert f_body == pytest.approx(f_heave, rel=0.05)
     # wheel hop of a front wheel: the mode dominated by s_1 with the body almost still
@@ -136,7 +138,9 @@ def mechanical_energy(p, X):
     ke += 0.5 * p.mu * (wheel_vz**2).sum(1) + 0.5 * p.Iw * (om**2).sum(1)
     pe = p.m * p.g * X[:, 2]
     for i in range(4):
-        z_i = np.array([(rotation(r[3], r[4], r[5]) @ np.array([xy[i, 0], xy[i, 1], r[12 + i]]))[2] for r in X]) + X[:, 2]
+        z_i = (
+            np.array([(rotation(r[3], r[4], r[5]) @ np.array([xy[i, 0], xy[i, 1], r[12 + i]]))[2] for r in X]) + X[:, 2]
+        )
         pe += p.mu * p.g * z_i + 0.5 * p.Kt * np.maximum(0.0, p.R - z_i) ** 2
     pe += 0.5 * (np.array(p.Ks) * (s - np.array(p.s_free())) ** 2).sum(1)
     return ke + pe
@@ -182,7 +186,9 @@ def test_straight_line_acceleration_matches_effective_mass(vehicle):
     vw = np.array([rotation(*r[3:6]) @ r[6:9] for r in traj[[2000, 3000]]])
     a_fd = (vw[1, 0] - vw[0, 0]) / 1.0
     v_mid = traj[2500, M.IVX]
-    assert a_fd == pytest.approx((sum(T) / p.R - 0.5 * p.rho * p.Cx * p.A * v_mid**2) / (p.m + 4 * p.Iw / p.R**2), rel=0.01)
+    assert a_fd == pytest.approx(
+        (sum(T) / p.R - 0.5 * p.rho * p.Cx * p.A * v_mid**2) / (p.m + 4 * p.Iw / p.R**2), rel=0.01
+    )
     # the drive makes the nose rise (squat, theta < 0 in ISO)
     assert traj[-1, M.ITHETA] < 0.0
 
@@ -246,8 +252,8 @@ def test_steady_cornering_kinematics_roll_and_load_transfer(set_a):
     lift = 0.0
     for i, c in enumerate(M.CORNERS):
         dl = u[M.IU_DELTA] if i < 2 else 0.0
-        f_body = np.array([np.cos(dl) * out[f"TyreForceLong_{c}"] - np.sin(dl) * out[f"TyreForceLat_{c}"],
-                           np.sin(dl) * out[f"TyreForceLong_{c}"] + np.cos(dl) * out[f"TyreForceLat_{c}"], 0.0])  # fmt: skip
+        fl, fs = out[f"TyreForceLong_{c}"], out[f"TyreForceLat_{c}"]
+        f_body = np.array([np.cos(dl) * fl - np.sin(dl) * fs, np.sin(dl) * fl + np.cos(dl) * fs, 0.0])
         lift += (R @ f_body)[2]
     assert lift > 0.0  # a left turn rolls the body right side down, so the lateral forces tilt upward
     # ... equals the weight plus the vertical inertia: the body's, and the struts' along the
@@ -312,17 +318,31 @@ def test_outputs_are_exact_derivatives_and_vectorised(set_a):
     # rates are the time derivatives of their signals (central differences, away from the fault steps)
     k = np.arange(300, 590)
     fs = out["SpringForce_RL"]
-    np.testing.assert_allclose((fs[k + 1] - fs[k - 1]) / (2 * DT), out["SpringForceRate_RL"][k], rtol=0, atol=2e-3 * np.abs(out["SpringForceRate_RL"]).max())
+    np.testing.assert_allclose(
+        (fs[k + 1] - fs[k - 1]) / (2 * DT),
+        out["SpringForceRate_RL"][k],
+        rtol=0,
+        atol=2e-3 * np.abs(out["SpringForceRate_RL"]).max(),
+    )
     vel = traj[:, M.IVX : M.IVZ + 1]
-    np.testing.assert_allclose((vel[k + 1] - vel[k - 1]) / (2 * DT), out["BodyAccel"][k], rtol=0, atol=2e-3 * np.abs(out["BodyAccel"]).max())
+    np.testing.assert_allclose(
+        (vel[k + 1] - vel[k - 1]) / (2 * DT), out["BodyAccel"][k], rtol=0, atol=2e-3 * np.abs(out["BodyAccel"]).max()
+    )
     rate = traj[:, M.IWX : M.IWZ + 1]
-    np.testing.assert_allclose((rate[k + 1] - rate[k - 1]) / (2 * DT), out["BodyAngAccel"][k], rtol=0, atol=2e-3 * np.abs(out["BodyAngAccel"]).max())
+    np.testing.assert_allclose(
+        (rate[k + 1] - rate[k - 1]) / (2 * DT),
+        out["BodyAngAccel"][k],
+        rtol=0,
+        atol=2e-3 * np.abs(out["BodyAngAccel"]).max(),
+    )
     # wheel vertical speed = body corner speed + compression speed (the paper's Res_i kinematics)
     for i, c in enumerate(M.CORNERS):
         x_i, y_i = p.corner_xy[i]
         corner = traj[:, M.IVZ] + y_i * traj[:, M.IWX] - x_i * traj[:, M.IWY]
         np.testing.assert_allclose(out[f"CornerSpeedZ_{c}"], corner, rtol=1e-14, atol=1e-15)
-        np.testing.assert_allclose(out[f"WheelSpeedZ_{c}"] - out[f"CornerSpeedZ_{c}"], out[f"CompressionSpeed_{c}"], atol=1e-14)
+        np.testing.assert_allclose(
+            out[f"WheelSpeedZ_{c}"] - out[f"CornerSpeedZ_{c}"], out[f"CompressionSpeed_{c}"], atol=1e-14
+        )
     # the paper's spring residual Res_i = Fs'/Ks_eff - (Z_i - WheelSpeedZ_i)... vanishes with the sign convention
     ks_eff = p.Ks[0] * (1 + Uk[:, M.IU_KS])
     res1 = out["SpringForceRate_FL"] / ks_eff - (out["WheelSpeedZ_FL"] - out["CornerSpeedZ_FL"])
@@ -343,11 +363,17 @@ def test_faults_through_inputs_scale_spring_and_damper(set_a):
     healthy = M.outputs(x, M.make_input(), p)
     faulty = M.outputs(x, M.make_input(ks_change=(-0.05, 0.0, 0.1, 0.0), bs_change=(0.0, 0.15, 0.0, -0.3)), p)
     # at fault onset the state is continuous, so the force jumps by change * force
-    assert faulty["SpringForce_FL"] - healthy["SpringForce_FL"] == pytest.approx(-0.05 * healthy["SpringForce_FL"], rel=1e-12)
-    assert faulty["SpringForce_RL"] - healthy["SpringForce_RL"] == pytest.approx(0.10 * healthy["SpringForce_RL"], rel=1e-12)
+    assert faulty["SpringForce_FL"] - healthy["SpringForce_FL"] == pytest.approx(
+        -0.05 * healthy["SpringForce_FL"], rel=1e-12
+    )
+    assert faulty["SpringForce_RL"] - healthy["SpringForce_RL"] == pytest.approx(
+        0.10 * healthy["SpringForce_RL"], rel=1e-12
+    )
     assert faulty["SpringForce_FR"] == healthy["SpringForce_FR"]
     assert abs(healthy["DamperForce_FR"]) > 1.0
-    assert faulty["DamperForce_FR"] - healthy["DamperForce_FR"] == pytest.approx(0.15 * healthy["DamperForce_FR"], rel=1e-12)
+    assert faulty["DamperForce_FR"] - healthy["DamperForce_FR"] == pytest.approx(
+        0.15 * healthy["DamperForce_FR"], rel=1e-12
+    )
     assert faulty["DamperForce_RR"] == pytest.approx(0.7 * healthy["DamperForce_RR"], rel=1e-12)
     assert faulty["SpringForceRate_FL"] == pytest.approx(0.95 * healthy["SpringForceRate_FL"], rel=1e-12)
     # a softer spring lets its corner sag: 20 % off Ks1 at rest lowers the FL wheel-to-body distance

@@ -22,16 +22,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import bus_faults as bf
 import can
 import pytest
 
-import bus_faults as bf
-from ecu_fdi.core.calibration import load_calibration
-from ecu_fdi.shell.cli import main as ecu_main
 from ecu_fdi.contract.dbc import ECU_NODE, default_database
-from ecu_fdi.core.dtc import component_dtc
 from ecu_fdi.contract.e2e import E2EStatus, check, counter_of, e2e_spec
 from ecu_fdi.contract.logio import read_candump
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.core.dtc import component_dtc
+from ecu_fdi.shell.cli import main as ecu_main
 from plant_sim.cli import main as plant_main
 from plant_sim.scenario import load_scenario
 
@@ -44,8 +44,7 @@ SCENARIO = load_scenario(FAULT)
 INJECTED = SCENARIO.faults[0]
 
 CONSUMED = frozenset(
-    m.frame_id for m in DB.messages
-    if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
+    m.frame_id for m in DB.messages if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
 )
 ECU_OUTPUT = {m.frame_id: m for m in DB.messages if ECU_NODE in m.senders}
 REJECT_KEYS = {"crc", "counter", "timeout", "range", "dlc"}
@@ -91,8 +90,14 @@ def replayed(work, plant_log) -> dict:
     out2, rep2 = work / "ecu2.log", work / "report2.json"
     proc = run_script(["replay", str(plant_log), "--out", str(out2), "--report", str(rep2)])
     assert proc.returncode == 0, proc.stderr
-    return {"out1": out1, "out2": out2, "report1": json.loads(rep1.read_text()),
-            "report2": json.loads(rep2.read_text()), "stdout2": proc.stdout, "stderr2": proc.stderr}
+    return {
+        "out1": out1,
+        "out2": out2,
+        "report1": json.loads(rep1.read_text()),
+        "report2": json.loads(rep2.read_text()),
+        "stdout2": proc.stdout,
+        "stderr2": proc.stderr,
+    }
 
 
 # ------------------------------------------------------------------------------ determinism
@@ -189,14 +194,18 @@ def test_replay_of_an_asc_conversion_gives_the_same_detections(replayed, plant_l
     asc = work / "plant.asc"
     with can.Logger(str(asc)) as logger:
         for f in read_candump(plant_log):
-            logger(can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data,
-                               is_extended_id=f.is_extended_id))
+            logger(
+                can.Message(
+                    timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, is_extended_id=f.is_extended_id
+                )
+            )
     rep = work / "asc.json"
     rc, _, err = run_cli(["replay", str(asc), "--report", str(rep), "-q"], capsys)
     assert rc == 0, err
     got = json.loads(rep.read_text())
     ref = replayed["report1"]
     assert got["frames"] == ref["frames"]
+
     def key(d):
         return d["dtc"], d["component"]
 

@@ -15,11 +15,18 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.contract.errors import ConfigError
-from ecu_fdi.core.residuals import DERIVATIVE_KEYS, ResidualGenerator, corner_force_map, corner_force_residuals, residuals_exact, sensitivities_exact
-from ecu_fdi.core.signature import FSM
 from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.core.residuals import (
+    DERIVATIVE_KEYS,
+    ResidualGenerator,
+    corner_force_map,
+    corner_force_residuals,
+    residuals_exact,
+    sensitivities_exact,
+)
+from ecu_fdi.core.signature import FSM
 
 DT = 0.005
 T_END = 3.0
@@ -47,12 +54,14 @@ def synthesize(nom, theta, t_end=T_END, dt=DT):
         b = dict(
             BodyVx=10 + 1.5 * t + 0.5 * np.sin(0.7 * t), d_BodyVx=1.5 + 0.35 * np.cos(0.7 * t),
             BodyVy=0.3 * np.sin(1.1 * t), d_BodyVy=0.33 * np.cos(1.1 * t),
-            BodyVz=0.1 * np.sin(20 * t) + 0.03 * np.sin(47 * t + 1), d_BodyVz=2.0 * np.cos(20 * t) + 1.41 * np.cos(47 * t + 1),
+            BodyVz=0.1 * np.sin(20 * t) + 0.03 * np.sin(47 * t + 1),
+            d_BodyVz=2.0 * np.cos(20 * t) + 1.41 * np.cos(47 * t + 1),
             BodyRateX=0.08 * np.sin(25 * t + 0.4) + 0.02 * np.sin(41 * t),
             d_BodyRateX=2.0 * np.cos(25 * t + 0.4) + 0.82 * np.cos(41 * t),
             BodyRateY=0.06 * np.sin(17 * t + 1.1) + 0.02 * np.sin(53 * t + 2),
             d_BodyRateY=1.02 * np.cos(17 * t + 1.1) + 1.06 * np.cos(53 * t + 2),
-            BodyRateZ=0.1 * np.sin(0.9 * t + 0.3), BodyRoll=0.02 * np.sin(1.3 * t), BodyPitch=0.01 * np.sin(0.8 * t + 1),
+            BodyRateZ=0.1 * np.sin(0.9 * t + 0.3),
+            BodyRoll=0.02 * np.sin(1.3 * t), BodyPitch=0.01 * np.sin(0.8 * t + 1),
         )  # fmt: skip
         T = np.array([95 + 10 * np.sin(2 * t), 95.0, 5 * np.sin(3 * t), 0.0])
         return b, T
@@ -275,7 +284,9 @@ def test_corner_loss_suspends_only_the_residuals_that_use_it(cal, healthy):
     assert np.isfinite(R).all() and np.isfinite(S).all()
     # after re-initialisation and settling the suspended residuals are healthy-small again
     late = t > back + cal.kalman.settle_s + 0.3
-    np.testing.assert_allclose(R[late][:, users], R_ref[late][:, users], atol=1e-3 * np.abs(R_ref[late][:, users]).max() + 1e-6)
+    np.testing.assert_allclose(
+        R[late][:, users], R_ref[late][:, users], atol=1e-3 * np.abs(R_ref[late][:, users]).max() + 1e-6
+    )
 
 
 def test_start_up_with_no_samples_yet(cal, healthy):

@@ -29,16 +29,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import bus_faults as bf
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-import bus_faults as bf
-from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.contract.dbc import ECU_NODE, default_database
-from ecu_fdi.core.dtc import OVERRUN, dtc_to_str, node_dtc
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import CHANNEL_INDEX, SENSOR_NODES
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.core.dtc import OVERRUN, dtc_to_str, node_dtc
 
 DB = default_database()
 CAL = load_calibration()
@@ -50,8 +50,7 @@ OVERRUN_CODE = OVERRUN.code
 
 #: Messages the ECU consumes, from the DBC: it receives a signal and is not a sender.
 CONSUMED = frozenset(
-    m.frame_id for m in DB.messages
-    if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
+    m.frame_id for m in DB.messages if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
 )
 
 #: Residuals (1..7) that use a node's signals (docs/method.md#inputs-of-each-residual).
@@ -97,8 +96,11 @@ def run(frames: list[Frame]) -> Outcome:
 
 def consumed_count(frames: list[Frame]) -> int:
     """Frames with a consumed id, as a receiver classifies them (standard id, data frame)."""
-    return sum(1 for f in frames if f.arbitration_id in CONSUMED
-               and not (f.is_extended_id or f.is_remote_frame or f.is_error_frame))
+    return sum(
+        1
+        for f in frames
+        if f.arbitration_id in CONSUMED and not (f.is_extended_id or f.is_remote_frame or f.is_error_frame)
+    )
 
 
 def failed_codes(out: Outcome) -> set[str]:
@@ -114,7 +116,7 @@ def assert_no_suspension_dtc(out: Outcome) -> None:
 
 def rejected(out: Outcome, **expected: int) -> None:
     """The report's rejection counts: the given ones, all others zero."""
-    want = {reason: expected.get(reason, 0) for reason in ("crc", "counter", "timeout", "range", "dlc")}
+    want = {reason: expected.get(reason, 0) for reason in ("crc", "counter", "timeout", "range", "gradient", "dlc")}
     assert out.report["rejected"] == want
 
 
@@ -145,11 +147,14 @@ def test_clean_stream_gives_no_dtc_and_counts_every_frame(stream):
 
 
 # ------------------------------------------------------------------------------ CRC
-@pytest.mark.parametrize("message, byte, mask", [
-    ("CORNER_FL", 0, 0x01),  # the CRC byte itself
-    ("BMU_Rate", 3, 0x80),  # a data bit (BodyRateX sign), CRC left as sent
-    ("PT_WheelTorque", 1, 0x0F),  # the alive counter nibble
-])
+@pytest.mark.parametrize(
+    "message, byte, mask",
+    [
+        ("CORNER_FL", 0, 0x01),  # the CRC byte itself
+        ("BMU_Rate", 3, 0x80),  # a data bit (BodyRateX sign), CRC left as sent
+        ("PT_WheelTorque", 1, 0x0F),  # the alive counter nibble
+    ],
+)
 def test_sparse_crc_errors_are_counted_and_raise_no_dtc(stream, message, byte, mask):
     """One corrupted frame in 20: rejected, the sample is simply missing; E2E stays VALID."""
     m = bf.corrupt(stream, bf.Select(bf.ids_of(DB, message), 1.0, 3.5, every=20), byte=byte, mask=mask)
@@ -161,16 +166,21 @@ def test_sparse_crc_errors_are_counted_and_raise_no_dtc(stream, message, byte, m
     # the bench sees the count on the bus: FDI_BusStats, every 100 ms
     t_last, last = out.bus_stats[-1]
     assert t_last > 3.5 and last["RxRejected"] == m.n and last["TxFailed"] == 0
-    assert [sig["RxRejected"] for t, sig in out.bus_stats if t < 1.0] == [0] * sum(1 for t, _ in out.bus_stats if t < 1.0)
+    assert [sig["RxRejected"] for t, sig in out.bus_stats if t < 1.0] == [0] * sum(
+        1 for t, _ in out.bus_stats if t < 1.0
+    )
 
 
-@pytest.mark.parametrize("node, message, kind", [
-    ("CORNER_FL", "CORNER_FL", "crc"),
-    ("BMU", "BMU_Rate", "crc"),
-    ("PTS", "PT_WheelTorque", "crc"),
-    ("CORNER_RR", "CORNER_RR", "range"),
-    ("BMU", "BMU_Velocity", "range"),
-])
+@pytest.mark.parametrize(
+    "node, message, kind",
+    [
+        ("CORNER_FL", "CORNER_FL", "crc"),
+        ("BMU", "BMU_Rate", "crc"),
+        ("PTS", "PT_WheelTorque", "crc"),
+        ("CORNER_RR", "CORNER_RR", "range"),
+        ("BMU", "BMU_Velocity", "range"),
+    ],
+)
 def test_dense_errors_on_one_node_make_it_invalid(stream, node, message, kind):
     """Every other frame bad for 1 s: E2E INVALID -> U code 0x81 of that node, its residuals
     not completed, no suspension DTC; good frames again -> VALID, testFailed clears."""
@@ -299,12 +309,15 @@ def test_every_node_silent_at_once_is_a_bus_off_without_c_codes(stream):
 
 
 # ------------------------------------------------------------------------------ range
-@pytest.mark.parametrize("message, signal, value", [
-    ("CORNER_RL", "SpringForce_RL", 16000.5),  # one LSB (0.5 N) above the DBC maximum 16000
-    ("CORNER_FR", "WheelSpeedZ_FR", -6.5002),  # one LSB below the minimum -6.5
-    ("BMU_Velocity", "BodyVz", 6.0002),
-    ("PT_WheelTorque", "MotorTorque_RR", -2000.5),
-])
+@pytest.mark.parametrize(
+    "message, signal, value",
+    [
+        ("CORNER_RL", "SpringForce_RL", 16000.5),  # one LSB (0.5 N) above the DBC maximum 16000
+        ("CORNER_FR", "WheelSpeedZ_FR", -6.5002),  # one LSB below the minimum -6.5
+        ("BMU_Velocity", "BodyVz", 6.0002),
+        ("PT_WheelTorque", "MotorTorque_RR", -2000.5),
+    ],
+)
 def test_sparse_out_of_range_frames_are_counted_and_raise_no_dtc(stream, message, signal, value):
     m = bf.set_signal(stream, DB, bf.Select(bf.ids_of(DB, message), 1.0, 3.5, every=25), **{signal: value})
     assert m.n > 0
@@ -320,8 +333,13 @@ def test_out_of_range_drops_the_whole_frame(stream):
     fid = DB.get_message_by_name("CORNER_RL").frame_id
     idx = [i for i, f in enumerate(stream) if f.arbitration_id == fid]
     last = stream[idx[-1]]
-    m = bf.set_signal(stream, DB, bf.Select(frozenset({fid}), last.timestamp, math.inf),
-                      SpringForce_RL=-16000.5, WheelSpeedZ_RL=1.2346)
+    m = bf.set_signal(
+        stream,
+        DB,
+        bf.Select(frozenset({fid}), last.timestamp, math.inf),
+        SpringForce_RL=-16000.5,
+        WheelSpeedZ_RL=1.2346,
+    )
     assert m.n == 1
     out = run(m.frames)
     rejected(out, range=1)
@@ -350,11 +368,17 @@ def test_foreign_frames_are_counted_and_ignored(stream):
     unknown = [Frame(t, bf.UNKNOWN_ID, bytes(8)) for t in times[::3]]
     extended = [Frame(t, fl, bytes(8), is_extended_id=True) for t in times[1::3]]
     names = ["HIL_FaultInject", "FDI_Status", "FDI_DTC", "FDI_Residual"] * 5
-    foreign = [Frame(t, DB.get_message_by_name(name).frame_id, bytes(8)) for t, name in zip(times[2::3], names)
-               if name == "HIL_FaultInject"]
+    foreign = [
+        Frame(t, DB.get_message_by_name(name).frame_id, bytes(8))
+        for t, name in zip(times[2::3], names)
+        if name == "HIL_FaultInject"
+    ]
     # the ECU's own frames, as a record of the bus holds them: not received live, ignored in replay
-    own = [Frame(t, DB.get_message_by_name(name).frame_id, bytes(8)) for t, name in zip(times[2::3], names)
-           if name != "HIL_FaultInject"]
+    own = [
+        Frame(t, DB.get_message_by_name(name).frame_id, bytes(8))
+        for t, name in zip(times[2::3], names)
+        if name != "HIL_FaultInject"
+    ]
     remote = [Frame(t + 0.001, fl, b"", is_remote_frame=True) for t in times[::4]]
     errors = [Frame(t + 0.002, 0x004, bytes(8), is_error_frame=True) for t in times[::5]]
     m = bf.insert(stream, unknown + extended + foreign + own + remote + errors)
@@ -426,7 +450,8 @@ def test_skipped_ticks_restart_the_filters_and_raise_no_suspension_dtc(stream, s
 # ------------------------------------------------------------------------------ property
 _ops = st.lists(
     st.builds(bf.Op, st.sampled_from(bf.OP_KINDS), st.floats(0.0, 1.0), st.integers(0, 10_000)),
-    min_size=1, max_size=12,
+    min_size=1,
+    max_size=12,
 )
 
 

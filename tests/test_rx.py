@@ -11,6 +11,7 @@ The property-based test is derandomized (fixed seed); to reproduce a failure run
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -20,14 +21,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ecu_fdi.core.calibration import DEFAULT_CALIBRATION, RxConfig
 from ecu_fdi.contract.config import from_table, read_toml
 from ecu_fdi.contract.dbc import DEFAULT_DBC, default_database, load_database
 from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, Protector
 from ecu_fdi.contract.errors import ConfigError, ContractError
 from ecu_fdi.contract.frame import Frame
-from ecu_fdi.core.rx import REASONS, Receiver
 from ecu_fdi.contract.names import CHANNEL_INDEX, CHANNELS, SENSOR_NODES
+from ecu_fdi.core.calibration import DEFAULT_CALIBRATION, RxConfig
+from ecu_fdi.core.rx import REASONS, Receiver
 from ecu_fdi.core.tick import NodeStatus
 
 DB = default_database()
@@ -43,8 +44,12 @@ NOMINAL = {
     "BMU_Velocity": {"BodyVx": 20.004, "BodyVy": -0.123, "BodyVz": 0.0142},
     "BMU_Rate": {"BodyRateX": 0.0123, "BodyRateY": -0.0456, "BodyRateZ": 0.1001},
     "BMU_Attitude": {"BodyRoll": 0.0101, "BodyPitch": -0.0202},
-    "PT_WheelTorque": {"MotorTorque_FL": 150.5, "MotorTorque_FR": 150.0, "MotorTorque_RL": -20.5,
-                       "MotorTorque_RR": 0.0},
+    "PT_WheelTorque": {
+        "MotorTorque_FL": 150.5,
+        "MotorTorque_FR": 150.0,
+        "MotorTorque_RL": -20.5,
+        "MotorTorque_RR": 0.0,
+    },
 }
 
 
@@ -445,8 +450,20 @@ def test_consumed_message_without_e2e_is_a_contract_error(tmp_path):
 
 
 def test_default_rx_table_matches_the_dataclass_defaults():
+    # the shipped table writes every default out, and adds the vehicle's gradient limits
+    # (a unit-level RxConfig checks no gradient: tests/test_gradient.py covers it)
     table = read_toml(DEFAULT_CALIBRATION)["rx"]
-    assert from_table(RxConfig, table, "default.toml: [rx]") == RxConfig()
+    shipped = from_table(RxConfig, table, "default.toml: [rx]")
+    assert set(shipped.max_rate) == {
+        "SpringForce",
+        "WheelSpeedZ",
+        "BodyV",
+        "BodyRate",
+        "BodyRoll",
+        "BodyPitch",
+        "MotorTorque",
+    }
+    assert dataclasses.replace(shipped, max_rate={}) == RxConfig()
 
 
 @pytest.mark.parametrize(

@@ -17,7 +17,7 @@ from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.contract.names import COMPONENTS
 from plant_sim.inputs import InputSchedule, half_step_times
 from plant_sim.model import INPUT_NAMES
-from plant_sim.scenario import DEFAULT_SIGMA, ISO8608_GD0, ISO8608_BAND, ISO8608_N0, load_scenario
+from plant_sim.scenario import DEFAULT_SIGMA, ISO8608_BAND, ISO8608_GD0, ISO8608_N0, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -71,16 +71,24 @@ def test_paper_scenarios_follow_reading_section_7():
     fig17 = load_scenario(SCENARIOS / "paper_fig17.toml")
     nominal = load_scenario(SCENARIOS / "nominal.toml")
     assert [(f.component, f.change, f.start_s, f.end_s) for f in fig16.faults] == [
-        ("Ks1", -0.05, 5.0, 11.5), ("Ks3", 0.05, 15.0, 22.0)]
+        ("Ks1", -0.05, 5.0, 11.5),
+        ("Ks3", 0.05, 15.0, 22.0),
+    ]
     assert [(f.component, f.change, f.start_s, f.end_s) for f in fig17.faults] == [
-        ("Bs2", 0.15, 5.0, 10.0), ("Bs1", -0.05, 15.0, 21.0)]
+        ("Bs2", 0.15, 5.0, 10.0),
+        ("Bs1", -0.05, 15.0, 21.0),
+    ]
     assert nominal.faults == ()
     for sc in (fig16, fig17, nominal):
         assert sc.duration_s == 25.0
         assert sc.inputs.motor_torque_nm == (95.0, 95.0, 0.0, 0.0)
         road = sc.inputs.road
         assert [(r.kind, r.amplitude_mps, r.omega_radps) for r in road] == [
-            ("sine", 1.0, 20.0), ("sine", 0.25, 30.0), ("sine", 0.3, 25.0), ("zero", None, None)]
+            ("sine", 1.0, 20.0),
+            ("sine", 0.25, 30.0),
+            ("sine", 0.3, 25.0),
+            ("zero", None, None),
+        ]
         assert sc.inputs == fig16.inputs  # same inputs in all three
 
 
@@ -110,22 +118,46 @@ def test_single_fault_scenarios_cover_every_component_with_road_at_every_wheel()
         ("end_s = 1.5", "end_s = 0.2", "faults[0].end_s", "expected > start_s"),
         ("change = -0.05", "change = -1.0", "faults[0].change", "(-1, 10]"),
         ('{ kind = "zero" },\n]', '{ kind = "bump" },\n]', "inputs.road[3].kind", "expected one of"),
-        ('{ kind = "zero" },\n]', '{ kind = "zero", amplitude_mps = 1.0 },\n]', "inputs.road[3].amplitude_mps",
-         "not a key of road kind 'zero'"),
-        ("amplitude_mps = 1.0, omega_radps = 20.0 }", "amplitude_mps = 1.0 }", "inputs.road[0]", "needs key 'omega_radps'"),
+        (
+            '{ kind = "zero" },\n]',
+            '{ kind = "zero", amplitude_mps = 1.0 },\n]',
+            "inputs.road[3].amplitude_mps",
+            "not a key of road kind 'zero'",
+        ),
+        (
+            "amplitude_mps = 1.0, omega_radps = 20.0 }",
+            "amplitude_mps = 1.0 }",
+            "inputs.road[0]",
+            "needs key 'omega_radps'",
+        ),
         ("delta_rad = [0, 0.04, 0]", "delta_rad = [0, 0.04]", "inputs.steering.delta_rad", "expected 3 values"),
         ("t_s = [0, 1, 2]", "t_s = [0, 2, 1]", "inputs.steering.t_s", "strictly increasing"),
         ('noise = "default"', 'noise = "loud"', "sensors.noise", "expected one of"),
-        ('noise = "default"', 'noise = "default"\nbias = { SpringForce_XX = 1.0 }', "sensors.bias.SpringForce_XX",
-         "expected a sensor signal"),
+        (
+            'noise = "default"',
+            'noise = "default"\nbias = { SpringForce_XX = 1.0 }',
+            "sensors.bias.SpringForce_XX",
+            "expected a sensor signal",
+        ),
         ('noise = "default"', 'noise = "default"\nsigma = { BodyVx = -1.0 }', "sensors.sigma.BodyVx", "sigma >= 0"),
-        ("motor_torque_nm = [95.0, 95.0, 0.0, 0.0]", "motor_torque_nm = [95.0, 95.0, 0.0]", "inputs.motor_torque_nm",
-         "expected an array of 4"),
-        ("motor_torque_nm = [95.0, 95.0, 0.0, 0.0]",
-         "motor_torque_nm = [95.0, 95.0, 0.0, 0.0]\nmotor_torque = { t_s = [0], nm = [[1, 1, 1, 1]] }",
-         "inputs.motor_torque", "got both"),
-        ('{ kind = "zero" },\n]', '{ kind = "iso8608", class = "Z", speed_mps = 10.0 },\n]', "inputs.road[3].class",
-         "expected one of A"),
+        (
+            "motor_torque_nm = [95.0, 95.0, 0.0, 0.0]",
+            "motor_torque_nm = [95.0, 95.0, 0.0]",
+            "inputs.motor_torque_nm",
+            "expected an array of 4",
+        ),
+        (
+            "motor_torque_nm = [95.0, 95.0, 0.0, 0.0]",
+            "motor_torque_nm = [95.0, 95.0, 0.0, 0.0]\nmotor_torque = { t_s = [0], nm = [[1, 1, 1, 1]] }",
+            "inputs.motor_torque",
+            "got both",
+        ),
+        (
+            '{ kind = "zero" },\n]',
+            '{ kind = "iso8608", class = "Z", speed_mps = 10.0 },\n]',
+            "inputs.road[3].class",
+            "expected one of A",
+        ),
     ],
 )
 def test_schema_errors_name_file_key_and_problem(tmp_path, old, new, key, problem):
@@ -144,8 +176,11 @@ def test_overlapping_windows_of_one_component_are_an_error(tmp_path):
 
 
 def test_adjacent_windows_and_other_components_may_share_time(tmp_path):
-    text = (BASE + '[[faults]]\ncomponent = "Ks1"\nchange = 0.1\nstart_s = 1.5\nend_s = 2.0\n'
-            + '[[faults]]\ncomponent = "Bs2"\nchange = 0.1\nstart_s = 0.0\nend_s = 3.0\n')
+    text = (
+        BASE
+        + '[[faults]]\ncomponent = "Ks1"\nchange = 0.1\nstart_s = 1.5\nend_s = 2.0\n'
+        + '[[faults]]\ncomponent = "Bs2"\nchange = 0.1\nstart_s = 0.0\nend_s = 3.0\n'
+    )
     sc = load_scenario(write(tmp_path, text))
     assert len(sc.faults) == 3
 
@@ -177,8 +212,16 @@ def test_defaults_and_sigma_table():
     assert sc.vehicle == "default" and sc.step_s == 0.001 and sc.faults == ()
     assert sc.sensors.sigmas() == DEFAULT_SIGMA
     # the plant's sensor-noise table (docs/calibration.md#the-plants-sensor-noise), 1 sigma
-    expect = {"SpringForce_FL": 10.0, "WheelSpeedZ_RR": 0.005, "BodyVx": 0.01, "BodyVy": 0.01, "BodyVz": 0.005,
-              "BodyRateZ": 0.002, "SteerAngle": 0.0005, "MotorTorque_FR": 1.0}
+    expect = {
+        "SpringForce_FL": 10.0,
+        "WheelSpeedZ_RR": 0.005,
+        "BodyVx": 0.01,
+        "BodyVy": 0.01,
+        "BodyVz": 0.005,
+        "BodyRateZ": 0.002,
+        "SteerAngle": 0.0005,
+        "MotorTorque_FR": 1.0,
+    }
     assert all(DEFAULT_SIGMA[k] == v for k, v in expect.items())
     assert set(sc.sensors.sigmas("none").values()) == {0.0}
 
@@ -205,8 +248,10 @@ def test_road_height_is_the_integral_of_the_road_speed(tmp_path):
 
 
 def test_profiles_interpolate_linearly_and_hold_at_the_ends(tmp_path):
-    text = BASE.replace("motor_torque_nm = [95.0, 95.0, 0.0, 0.0]",
-                        "motor_torque = { t_s = [1, 2], nm = [[100, 100, 0, 0], [0, 0, 50, 50]] }")
+    text = BASE.replace(
+        "motor_torque_nm = [95.0, 95.0, 0.0, 0.0]",
+        "motor_torque = { t_s = [1, 2], nm = [[100, 100, 0, 0], [0, 0, 50, 50]] }",
+    )
     sched = schedule(tmp_path, text)
     t = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.9])
     u = sched.evaluate(t)
@@ -237,9 +282,11 @@ def test_half_step_times_are_exact_multiples():
 
 
 def test_iso8608_road_has_the_variance_of_its_class(tmp_path):
-    text = BASE.replace('{ kind = "zero" },\n  { kind = "zero" },',
-                        '{ kind = "iso8608", class = "C", speed_mps = 10.0, seed = 3 },\n'
-                        '  { kind = "iso8608", class = "C", speed_mps = 10.0, seed = 3, delay_s = 0.25 },')
+    text = BASE.replace(
+        '{ kind = "zero" },\n  { kind = "zero" },',
+        '{ kind = "iso8608", class = "C", speed_mps = 10.0, seed = 3 },\n'
+        '  { kind = "iso8608", class = "C", speed_mps = 10.0, seed = 3, delay_s = 0.25 },',
+    )
     sched = schedule(tmp_path, text)
     t = np.arange(0.0, 2000.0, 0.05)
     h = sched.roads[2].height(t)
@@ -260,9 +307,11 @@ def test_iso8608_road_has_the_variance_of_its_class(tmp_path):
 
 
 def test_uniform_grid_evaluation_matches_the_direct_one(tmp_path):
-    text = BASE.replace('{ kind = "zero" },\n  { kind = "zero" },',
-                        '{ kind = "iso8608", class = "D", speed_mps = 15.0 },\n'
-                        '  { kind = "iso8608", class = "B", speed_mps = 5.0, delay_s = 0.1 },')
+    text = BASE.replace(
+        '{ kind = "zero" },\n  { kind = "zero" },',
+        '{ kind = "iso8608", class = "D", speed_mps = 15.0 },\n'
+        '  { kind = "iso8608", class = "B", speed_mps = 5.0, delay_s = 0.1 },',
+    )
     sched = schedule(tmp_path, text)
     for step0, dt, n in ((0, 0.001, 100), (1234, 0.001, 100), (40, 0.0005, 7)):
         t = half_step_times(step0, dt, n)

@@ -5,9 +5,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ecu_fdi.core.calibration import load_calibration
-from ecu_fdi.core.signature import DETECTABLE, FSM, ISOLABLE, RESIDUAL_DEFS, WARP, WARP_COMBINATIONS, candidate_sets, columns_matching, fault_signature_matrix, inputs_of, signature_of
 from ecu_fdi.contract.names import CHANNELS, COMPONENTS, RESIDUALS
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.core.signature import (
+    DETECTABLE,
+    FSM,
+    ISOLABLE,
+    RESIDUAL_DEFS,
+    WARP,
+    WARP_COMBINATIONS,
+    candidate_sets,
+    columns_matching,
+    fault_signature_matrix,
+    inputs_of,
+    signature_of,
+)
 
 # The paper's Table 2, corrected (docs/method.md#fault-signature-matrix): fault -> Res1..Res7,
 # Mb (detectable), Ib (isolable). Typed in from the page, not computed.

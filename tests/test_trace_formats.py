@@ -79,8 +79,15 @@ def relative(frames) -> list[Frame]:
 
 
 def message(f: Frame) -> can.Message:
-    return can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, data=f.data, dlc=len(f.data),
-                       is_extended_id=f.is_extended_id, is_remote_frame=f.is_remote_frame, is_fd=f.is_fd)
+    return can.Message(
+        timestamp=f.timestamp,
+        arbitration_id=f.arbitration_id,
+        data=f.data,
+        dlc=len(f.data),
+        is_extended_id=f.is_extended_id,
+        is_remote_frame=f.is_remote_frame,
+        is_fd=f.is_fd,
+    )
 
 
 def write(path: Path, frames, **kw) -> Path:
@@ -148,7 +155,7 @@ def assert_error(rc: int, err: str, pattern: str) -> None:
     assert rc == 2, err
     assert "Traceback" not in err, err
     assert err.count("\n") == 1 and err.startswith("error: "), err
-    assert re.match(pattern, err[len("error: "):]), f"{err!r} does not match {pattern!r}"
+    assert re.match(pattern, err[len("error: ") :]), f"{err!r} does not match {pattern!r}"
 
 
 def report_of(capsys, tmp_path: Path, trace: Path, *extra) -> dict:
@@ -269,7 +276,7 @@ def _blf_bad_signature(tmp: Path):
     p = _small_containers(tmp)
     at, _ = blf_objects(p)[2]
     data = bytearray(p.read_bytes())
-    data[at:at + 4] = b"XOBJ"
+    data[at : at + 4] = b"XOBJ"
     p.write_bytes(bytes(data))
     return p, rf"{re.escape(str(p))}:byte {at}: corrupt object: expected the signature b'LOBJ', got b'XOBJ'"
 
@@ -307,8 +314,11 @@ def test_a_truncated_or_corrupt_trace_is_an_error_with_its_position(make, tmp_pa
     assert out == "" and not (tmp_path / "never.log").exists()
 
 
-@pytest.mark.parametrize("make", [_blf_corrupt_container, _csv_garbage, pytest.param(_mf4_cut, marks=needs_asammdf)],
-                         ids=["blf", "csv", "mf4"])
+@pytest.mark.parametrize(
+    "make",
+    [_blf_corrupt_container, _csv_garbage, pytest.param(_mf4_cut, marks=needs_asammdf)],
+    ids=["blf", "csv", "mf4"],
+)
 def test_the_console_script_shows_one_error_line_and_no_traceback(make, tmp_path):
     """In a real interpreter: nothing the readers log or leave behind (asammdf logs its
     errors with tracebacks, and its half-built objects complain at exit) reaches stderr."""
@@ -365,7 +375,7 @@ def test_skip_bad_skips_and_counts_a_bad_line_in_every_text_format(fmt, tmp_path
     assert [(b["line"], b["position"]) for b in got["bad_lines"]] == [(line, str(line))]
     assert f"skipped 1 malformed line(s), first at line {line}: " in out
     # the same as the trace without that frame, read as a plain candump log
-    ref = report_of(capsys, tmp_path, write(tmp_path / "ref.log", frames[:k] + frames[k + 1:]))
+    ref = report_of(capsys, tmp_path, write(tmp_path / "ref.log", frames[:k] + frames[k + 1 :]))
     assert got["frames"] == ref["frames"]
 
 
@@ -431,8 +441,12 @@ def test_a_trace_whose_every_line_was_skipped_is_an_error(fmt, tmp_path, capsys)
     for line in lines:
         edit_line(path, line, SPOIL_ID[fmt])
     rc, out, err = run(capsys, path, "--skip-bad")
-    assert_error(rc, err, rf"{re.escape(str(path))}: no frames: every frame line was skipped as bad "
-                          rf"\(3 line\(s\), the first at line {lines[0]}: ")
+    assert_error(
+        rc,
+        err,
+        rf"{re.escape(str(path))}: no frames: every frame line was skipped as bad "
+        rf"\(3 line\(s\), the first at line {lines[0]}: ",
+    )
     assert "no DTC failed" not in out
 
 
@@ -462,7 +476,7 @@ def test_time_that_runs_backwards_is_an_error_at_its_position(fmt, tmp_path, cap
 
         def back(line: str) -> str:
             m = pattern.match(line)
-            return line[: m.start("t")] + f"{before - 0.1 / unit:.6f}" + line[m.end("t"):]
+            return line[: m.start("t")] + f"{before - 0.1 / unit:.6f}" + line[m.end("t") :]
 
         edit_line(path, lines[k], back)
         where = str(lines[k])
@@ -530,9 +544,11 @@ def _write_trc(path: Path, frames) -> Path:
             out.append(next(body))
             continue
         ident = f"{f.arbitration_id:07X}" if f.is_extended_id else f"{f.arbitration_id:04X}"
-        out.append(f"{n:>7} {(f.timestamp - classic[0].timestamp) * 1000:13.3f} FD {1:>2} {ident:>8} Rx -  "
-                   f"{len2dlc(len(f.data)):<4} {' '.join(f'{b:02X}' for b in f.data)}")
-    path.write_text("\n".join([*lines[: rows[0] - 1], *out, *lines[rows[-1]:]]) + "\n")
+        out.append(
+            f"{n:>7} {(f.timestamp - classic[0].timestamp) * 1000:13.3f} FD {1:>2} {ident:>8} Rx -  "
+            f"{len2dlc(len(f.data)):<4} {' '.join(f'{b:02X}' for b in f.data)}"
+        )
+    path.write_text("\n".join([*lines[: rows[0] - 1], *out, *lines[rows[-1] :]]) + "\n")
     return path
 
 
@@ -548,7 +564,7 @@ def test_can_fd_and_extended_frames_are_counted_alike_in_every_format(fmt, tmp_p
         base = [*frames]
         base[k] = dataclasses.replace(frames[k], is_fd=True)
         stream = [*base[:151], *extras, *base[151:]]
-        reference, fd = frames[:k] + frames[k + 1:], 2
+        reference, fd = frames[:k] + frames[k + 1 :], 2
     path = _write_trc(tmp_path / "t.trc", stream) if fmt == ".trc" else write(tmp_path / f"t{fmt}", stream)
 
     got = report_of(capsys, tmp_path, path)
@@ -584,14 +600,17 @@ def test_the_log_parser_reads_can_fd_frames_as_candump_writes_them():
     assert (back.arbitration_id, back.data, back.is_fd) == (0x110, fd.data, True)
 
 
-@pytest.mark.parametrize("line, reason", [
-    ("(0.1) vcan0 123##1" + "00" * 9, "expected a CAN FD length"),
-    ("(0.1) vcan0 123##G00", "expected a hex flags digit"),
-    ("(0.1) vcan0 800#00", "expected a standard id up to 7FF"),
-    ("(0.1) vcan0 1234567890#00", "at most 8 hex digits"),
-    ("(nan) vcan0 123#00", "expected a finite number"),
-    ("(inf) vcan0 123#00", "expected a finite number"),
-])
+@pytest.mark.parametrize(
+    "line, reason",
+    [
+        ("(0.1) vcan0 123##1" + "00" * 9, "expected a CAN FD length"),
+        ("(0.1) vcan0 123##G00", "expected a hex flags digit"),
+        ("(0.1) vcan0 800#00", "expected a standard id up to 7FF"),
+        ("(0.1) vcan0 1234567890#00", "at most 8 hex digits"),
+        ("(nan) vcan0 123#00", "expected a finite number"),
+        ("(inf) vcan0 123#00", "expected a finite number"),
+    ],
+)
 def test_the_log_parser_rejects_what_candump_would_not_write(line, reason):
     with pytest.raises(ValueError, match=reason):
         parse_candump_line(line)
@@ -602,6 +621,15 @@ def test_replay_help_says_what_bad_input_gets(capsys):
         ecu_main(["replay", "--help"])
     assert exc.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
-    for needle in ("error: TRACE[:POS]: what", "no frames", "--skip-bad counts and reports", "byte N", "frame N",
-                   "power cycle", "asammdf", "runs backwards", "counted as 'fd'"):
+    for needle in (
+        "error: TRACE[:POS]: what",
+        "no frames",
+        "--skip-bad counts and reports",
+        "byte N",
+        "frame N",
+        "power cycle",
+        "asammdf",
+        "runs backwards",
+        "counted as 'fd'",
+    ):
         assert needle in text, needle

@@ -55,8 +55,19 @@ def test_the_ecu_alone_runs_anywhere_and_the_bench_with_its_extra(wheel, venv, t
     work.mkdir()
     # a drive recorded by the plant of this tree, handed to the installed ECU
     log = work / "drive.log"
-    proc = _run([sys.executable, "-m", "plant_sim.cli", "run", ROOT / "tests" / "files" / "rb_fault.toml",
-                 "--no-realtime", "--log", log], work)
+    proc = _run(
+        [
+            sys.executable,
+            "-m",
+            "plant_sim.cli",
+            "run",
+            ROOT / "tests" / "files" / "rb_fault.toml",
+            "--no-realtime",
+            "--log",
+            log,
+        ],
+        work,
+    )
     assert proc.returncode == 0, proc.stderr
 
     proc = _run([venv / "pip", "install", "--quiet", wheel], work)
@@ -73,8 +84,10 @@ def test_the_ecu_alone_runs_anywhere_and_the_bench_with_its_extra(wheel, venv, t
     proc = _run([venv / "ecu-fdi", "replay", log, "-q", "--report", report], work)
     assert proc.returncode == 0, proc.stderr
     assert [d["component"] for d in json.loads(report.read_text())["detections"]] == ["Ks1"]
-    code = ("import sys; from ecu_fdi.shell.cli import main; main(['replay', 'drive.log', '-q']);"
-            "print(sorted(m for m in ('matplotlib', 'numba', 'tqdm', 'threadpoolctl', 'plant_sim') if m in sys.modules))")
+    code = (
+        "import sys; from ecu_fdi.shell.cli import main; main(['replay', 'drive.log', '-q']);"
+        "print(sorted(m for m in ('matplotlib', 'numba', 'tqdm', 'threadpoolctl', 'plant_sim') if m in sys.modules))"
+    )
     proc = _run([venv / "python", "-c", code], work)
     assert proc.returncode == 0 and proc.stdout.strip() == "[]", proc.stdout + proc.stderr
 

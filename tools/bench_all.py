@@ -57,8 +57,9 @@ def run_bench(name: str, quick: bool, index: int, total: int) -> dict:
         print(f"[{index}/{total}] {name}: {script} {' '.join(args)}".rstrip(), flush=True)
         t0 = time.perf_counter()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        with subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True, bufsize=1) as proc:
+        with subprocess.Popen(
+            cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
+        ) as proc:
             assert proc.stdout is not None
             tail: list[str] = []
             for line in proc.stdout:
@@ -75,8 +76,12 @@ def run_bench(name: str, quick: bool, index: int, total: int) -> dict:
     status = "done" if result is not None else f"CRASHED (exit {rc})"
     print(f"[{index}/{total}] {name}: {status} in {wall:.1f} s", flush=True)
     if result is None:
-        return {"bench": name, "crashed": f"{script} exit {rc}: {tail[-1] if tail else 'no output'}",
-                "rows": [], "checks": []}
+        return {
+            "bench": name,
+            "crashed": f"{script} exit {rc}: {tail[-1] if tail else 'no output'}",
+            "rows": [],
+            "checks": [],
+        }
     return result
 
 
@@ -123,10 +128,16 @@ def print_table(rows: list[tuple[str, ...]]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true",
-                    help="smaller sizes (fewer repeats, a shorter peer run, 12 campaign runs)")
-    ap.add_argument("--only", action="append", metavar="NAME", default=None,
-                    help=f"run only this benchmark ({', '.join(BENCHES)}); repeat or comma-separate for several")
+    ap.add_argument(
+        "--quick", action="store_true", help="smaller sizes (fewer repeats, a shorter peer run, 12 campaign runs)"
+    )
+    ap.add_argument(
+        "--only",
+        action="append",
+        metavar="NAME",
+        default=None,
+        help=f"run only this benchmark ({', '.join(BENCHES)}); repeat or comma-separate for several",
+    )
     args = ap.parse_args(argv)
     names = list(BENCHES)
     if args.only:
@@ -137,14 +148,19 @@ def main(argv: list[str] | None = None) -> int:
         names = [n for n in BENCHES if n in wanted]
 
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
-    print(f"benchmarks: {', '.join(names)}{' (quick sizes)' if args.quick else ''}; "
-          f"{len(os.sched_getaffinity(0))} CPU(s), load average {load}; Python {sys.version.split()[0]}", flush=True)
+    print(
+        f"benchmarks: {', '.join(names)}{' (quick sizes)' if args.quick else ''}; "
+        f"{len(os.sched_getaffinity(0))} CPU(s), load average {load}; Python {sys.version.split()[0]}",
+        flush=True,
+    )
     t0 = time.perf_counter()
     results = [run_bench(name, args.quick, i, len(names)) for i, name in enumerate(names, 1)]
 
     print()
-    print(f"All figures ({time.perf_counter() - t0:.0f} s; ratio = ours' speed / the peer's, "
-          "> 1: ours faster; campaign: 2 workers / 1):")
+    print(
+        f"All figures ({time.perf_counter() - t0:.0f} s; ratio = ours' speed / the peer's, "
+        "> 1: ours faster; campaign: 2 workers / 1):"
+    )
     print_table(table_rows(results))
     checks = [c for res in results for c in res["checks"]]
     if checks:
@@ -154,8 +170,11 @@ def main(argv: list[str] | None = None) -> int:
     crashed = [res["bench"] for res in results if res.get("crashed")]
     failed = [c["check"] for c in checks if not c["ok"]]
     if crashed or failed:
-        print(f"\nerror: {len(crashed)} benchmark(s) crashed ({', '.join(crashed) or 'none'}), "
-              f"{len(failed)} check(s) failed", file=sys.stderr)
+        print(
+            f"\nerror: {len(crashed)} benchmark(s) crashed ({', '.join(crashed) or 'none'}), "
+            f"{len(failed)} check(s) failed",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

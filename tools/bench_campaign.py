@@ -94,29 +94,58 @@ def bench(spec_path: Path, runs: int | None) -> dict:
         if r["status"] != "ok":
             failed.setdefault(r["index"], r)  # a run that fails in both executions counts once
     errors = [failed[i] for i in sorted(failed)]
-    return {"spec": str(spec_path), "name": spec.name, "runs": n, "duration_s": spec.duration_s,
-            "cpus": default_workers(), "warmup_s": warm_s, "wall_1": t1, "wall_2": t2,
-            "rpm_1": 60.0 * n / t1, "rpm_2": 60.0 * n / t2, "scaling": t1 / t2,
-            "ceiling_before": ceiling[0], "ceiling_after": ceiling[1], "load_start": load0,
-            "identical": json.dumps(rec1, sort_keys=True) == json.dumps(rec2, sort_keys=True),
-            "errors": [f"run {r['index']}: {r.get('error')}" for r in errors]}
+    return {
+        "spec": str(spec_path),
+        "name": spec.name,
+        "runs": n,
+        "duration_s": spec.duration_s,
+        "cpus": default_workers(),
+        "warmup_s": warm_s,
+        "wall_1": t1,
+        "wall_2": t2,
+        "rpm_1": 60.0 * n / t1,
+        "rpm_2": 60.0 * n / t2,
+        "scaling": t1 / t2,
+        "ceiling_before": ceiling[0],
+        "ceiling_after": ceiling[1],
+        "load_start": load0,
+        "identical": json.dumps(rec1, sort_keys=True) == json.dumps(rec2, sort_keys=True),
+        "errors": [f"run {r['index']}: {r.get('error')}" for r in errors],
+    }
 
 
 def rows(r: dict) -> tuple[list[dict], list[dict]]:
     """Table rows and checks for tools/bench_all.py."""
     table = [
-        {"figure": f"campaign {r['name']} ({r['runs']} runs), 1 worker", "unit": "runs/min",
-         "ours": r["rpm_1"], "peer": None, "ratio": None, "target": "—", "met": None},
-        {"figure": f"campaign {r['name']} ({r['runs']} runs), 2 workers vs 1", "unit": "runs/min",
-         "ours": r["rpm_2"], "peer": r["rpm_1"], "ratio": r["scaling"],
-         "target": f">= {TARGET_SCALING}x on 2 cores" + ("" if r["cpus"] >= 2 else f" (here {r['cpus']} CPU)"),
-         "met": r["scaling"] >= TARGET_SCALING,
-         "note": f"machine ceiling {min(r['ceiling_before'], r['ceiling_after']):.2f}.."
-                 f"{max(r['ceiling_before'], r['ceiling_after']):.2f}x"},
+        {
+            "figure": f"campaign {r['name']} ({r['runs']} runs), 1 worker",
+            "unit": "runs/min",
+            "ours": r["rpm_1"],
+            "peer": None,
+            "ratio": None,
+            "target": "—",
+            "met": None,
+        },
+        {
+            "figure": f"campaign {r['name']} ({r['runs']} runs), 2 workers vs 1",
+            "unit": "runs/min",
+            "ours": r["rpm_2"],
+            "peer": r["rpm_1"],
+            "ratio": r["scaling"],
+            "target": f">= {TARGET_SCALING}x on 2 cores" + ("" if r["cpus"] >= 2 else f" (here {r['cpus']} CPU)"),
+            "met": r["scaling"] >= TARGET_SCALING,
+            "note": f"machine ceiling {min(r['ceiling_before'], r['ceiling_after']):.2f}.."
+            f"{max(r['ceiling_before'], r['ceiling_after']):.2f}x",
+        },
     ]
-    checks = [{"check": "campaign records, 1 worker = 2 workers", "value": "identical" if r["identical"] else "DIFFER",
-               "ok": r["identical"]},
-              {"check": "campaign runs without error", "value": f"{len(r['errors'])} failed", "ok": not r["errors"]}]
+    checks = [
+        {
+            "check": "campaign records, 1 worker = 2 workers",
+            "value": "identical" if r["identical"] else "DIFFER",
+            "ok": r["identical"],
+        },
+        {"check": "campaign runs without error", "value": f"{len(r['errors'])} failed", "ok": not r["errors"]},
+    ]
     return table, checks
 
 
@@ -135,19 +164,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     sim = r["runs"] * r["duration_s"]
-    print(f"spec: {r['spec']} ({r['name']}), runs 0..{r['runs'] - 1} of {r['duration_s']:g} s each; "
-          f"{r['cpus']} CPU(s) available")
+    print(
+        f"spec: {r['spec']} ({r['name']}), runs 0..{r['runs'] - 1} of {r['duration_s']:g} s each; "
+        f"{r['cpus']} CPU(s) available"
+    )
     print(f"warm-up run in this process (imports, numba cache-load; excluded): {r['warmup_s']:.2f} s")
     print(f"1 worker : {r['wall_1']:7.2f} s wall, {r['rpm_1']:7.1f} runs/min ({sim / r['wall_1']:.1f}x real time)")
-    print(f"2 workers: {r['wall_2']:7.2f} s wall, {r['rpm_2']:7.1f} runs/min ({sim / r['wall_2']:.1f}x real time), "
-          "pool start-up included")
-    print(f"scaling  : {r['scaling']:.2f}x (target >= {TARGET_SCALING}x on 2 cores: "
-          f"{'met' if r['scaling'] >= TARGET_SCALING else 'NOT met'})")
-    print(f"machine  : 2 CPU-bound processes vs 1 scale {r['ceiling_before']:.2f}x just before the 2-worker run, "
-          f"{r['ceiling_after']:.2f}x just after (2.0 when both cores are free); load average "
-          f"{r['load_start']:.2f} at the start")
-    print(f"records  : 1 worker and 2 workers {'identical' if r['identical'] else 'DIFFER'}; "
-          f"{len(r['errors'])} run(s) failed" + "".join(f"\n  {e}" for e in r["errors"][:5]))
+    print(
+        f"2 workers: {r['wall_2']:7.2f} s wall, {r['rpm_2']:7.1f} runs/min ({sim / r['wall_2']:.1f}x real time), "
+        "pool start-up included"
+    )
+    print(
+        f"scaling  : {r['scaling']:.2f}x (target >= {TARGET_SCALING}x on 2 cores: "
+        f"{'met' if r['scaling'] >= TARGET_SCALING else 'NOT met'})"
+    )
+    print(
+        f"machine  : 2 CPU-bound processes vs 1 scale {r['ceiling_before']:.2f}x just before the 2-worker run, "
+        f"{r['ceiling_after']:.2f}x just after (2.0 when both cores are free); load average "
+        f"{r['load_start']:.2f} at the start"
+    )
+    print(
+        f"records  : 1 worker and 2 workers {'identical' if r['identical'] else 'DIFFER'}; "
+        f"{len(r['errors'])} run(s) failed" + "".join(f"\n  {e}" for e in r["errors"][:5])
+    )
     if args.json:
         table, checks = rows(r)
         args.json.write_text(json.dumps({"bench": "campaign", "rows": table, "checks": checks, "raw": r}, indent=1))

@@ -125,8 +125,9 @@ def run_filterpy(des, z: np.ndarray, u: np.ndarray, init: str, steadystate: bool
                 out[k, :, c] = kf.x[:, 0]
                 gains[k, :, c] = kf.K[:, 0]
         return out, gains
-    pairs = [(kf.predict_steadystate, kf.update_steadystate) if steadystate else (kf.predict, kf.update)
-             for kf in filters]
+    pairs = [
+        (kf.predict_steadystate, kf.update_steadystate) if steadystate else (kf.predict, kf.update) for kf in filters
+    ]
     t0 = time.perf_counter()
     for k in range(1, len(z)):
         zk, uk = zl[k], ul[k]
@@ -154,15 +155,23 @@ def verify(des, n_ch: int, z: np.ndarray, u: np.ndarray, init: str) -> dict:
     settle = int(math.ceil(des.settling_time(1e-12) / des.dt))
     start = k_gain + settle
     if start >= len(z) - 1:
-        raise SystemExit(f"error: --steps {len(z)} is too short to verify: filterpy's gain converges at step "
-                         f"{k_gain} and the filter settles in {settle} more steps; use --steps >= {start + 100}")
+        raise SystemExit(
+            f"error: --steps {len(z)} is too short to verify: filterpy's gain converges at step "
+            f"{k_gain} and the filter settles in {settle} more steps; use --steps >= {start + 100}"
+        )
     diff = np.abs(ours[start:] - theirs[start:]).max(axis=(0, 2))
     scale = np.abs(theirs[start:]).max(axis=(0, 2))
     rel = diff / scale
-    return {"gain_converged_step": k_gain, "settle_steps": settle, "window_start": start,
-            "max_abs_diff": diff.tolist(), "max_abs_state": scale.tolist(), "max_rel_diff": rel.tolist(),
-            "max_abs_diff_whole_run": np.abs(ours - theirs).max(axis=(0, 2)).tolist(),
-            "agree": bool(np.all(rel <= REL_TOL))}
+    return {
+        "gain_converged_step": k_gain,
+        "settle_steps": settle,
+        "window_start": start,
+        "max_abs_diff": diff.tolist(),
+        "max_abs_state": scale.tolist(),
+        "max_rel_diff": rel.tolist(),
+        "max_abs_diff_whole_run": np.abs(ours - theirs).max(axis=(0, 2)).tolist(),
+        "agree": bool(np.all(rel <= REL_TOL)),
+    }
 
 
 def bench(steps: int, repeat: int, init: str) -> dict:
@@ -173,26 +182,50 @@ def bench(steps: int, repeat: int, init: str) -> dict:
     fp_s = best_of(lambda: run_filterpy(des, z, u, init), repeat)
     fp_ss_s = best_of(lambda: run_filterpy(des, z, u, init, steadystate=True), repeat)
     per = 1e6 / (steps - 1)
-    return {"n_channels": n_ch, "steps": steps, "dt": des.dt, "init": init, "repeat": repeat,
-            "ours_us": ours_s * per, "filterpy_us": fp_s * per, "filterpy_steadystate_us": fp_ss_s * per,
-            "check": check}
+    return {
+        "n_channels": n_ch,
+        "steps": steps,
+        "dt": des.dt,
+        "init": init,
+        "repeat": repeat,
+        "ours_us": ours_s * per,
+        "filterpy_us": fp_s * per,
+        "filterpy_steadystate_us": fp_ss_s * per,
+        "check": check,
+    }
 
 
 def rows(r: dict) -> tuple[list[dict], list[dict]]:
     """Table rows and checks for tools/bench_all.py."""
     n = r["n_channels"]
     table = [
-        {"figure": f"Kalman step, {n} ch, vs filterpy predict+update", "unit": "us/step",
-         "ours": r["ours_us"], "peer": r["filterpy_us"], "ratio": r["filterpy_us"] / r["ours_us"],
-         "target": "none set (~100x expected, docs/method.md#the-filter)", "met": None},
-        {"figure": f"Kalman step, {n} ch, vs filterpy *_steadystate", "unit": "us/step",
-         "ours": r["ours_us"], "peer": r["filterpy_steadystate_us"],
-         "ratio": r["filterpy_steadystate_us"] / r["ours_us"], "target": "none set", "met": None},
+        {
+            "figure": f"Kalman step, {n} ch, vs filterpy predict+update",
+            "unit": "us/step",
+            "ours": r["ours_us"],
+            "peer": r["filterpy_us"],
+            "ratio": r["filterpy_us"] / r["ours_us"],
+            "target": "none set (~100x expected, docs/method.md#the-filter)",
+            "met": None,
+        },
+        {
+            "figure": f"Kalman step, {n} ch, vs filterpy *_steadystate",
+            "unit": "us/step",
+            "ours": r["ours_us"],
+            "peer": r["filterpy_steadystate_us"],
+            "ratio": r["filterpy_steadystate_us"] / r["ours_us"],
+            "target": "none set",
+            "met": None,
+        },
     ]
     c = r["check"]
-    checks = [{"check": f"Kalman estimates = filterpy's (from step {c['window_start']}, init {r['init']})",
-               "value": "max rel |diff| value/rate/acc " + " / ".join(f"{v:.1e}" for v in c["max_rel_diff"]),
-               "ok": c["agree"]}]
+    checks = [
+        {
+            "check": f"Kalman estimates = filterpy's (from step {c['window_start']}, init {r['init']})",
+            "value": "max rel |diff| value/rate/acc " + " / ".join(f"{v:.1e}" for v in c["max_rel_diff"]),
+            "ok": c["agree"],
+        }
+    ]
     return table, checks
 
 
@@ -200,8 +233,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=3000, help="filter steps per run (default 3000 = 15 s at 200 Hz)")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each; the best is reported (default 3)")
-    ap.add_argument("--init", choices=("steady", "cold"), default="steady",
-                    help="filterpy's initial covariance: the steady state (default) or 1e3 I")
+    ap.add_argument(
+        "--init",
+        choices=("steady", "cold"),
+        default="steady",
+        help="filterpy's initial covariance: the steady state (default) or 1e3 I",
+    )
     ap.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON to PATH")
     args = ap.parse_args(argv)
     if args.steps < 2 or args.repeat < 1:
@@ -210,20 +247,30 @@ def main(argv: list[str] | None = None) -> int:
     r = bench(args.steps, args.repeat, args.init)
     c = r["check"]
     n = r["n_channels"]
-    print(f"channels: {n} (the ECU's residual bank), {r['steps']} steps at {1 / r['dt']:g} Hz, "
-          f"seeded signals (seed {SEED}), best of {r['repeat']}")
+    print(
+        f"channels: {n} (the ECU's residual bank), {r['steps']} steps at {1 / r['dt']:g} Hz, "
+        f"seeded signals (seed {SEED}), best of {r['repeat']}"
+    )
     print(f"ours    : KalmanBank predict(u) + update(z)             : {r['ours_us']:9.2f} us/step")
-    print(f"peer    : {n} x filterpy KalmanFilter predict + update    : {r['filterpy_us']:9.2f} us/step  "
-          f"(ours {r['filterpy_us'] / r['ours_us']:.1f}x faster)")
-    print(f"also    : {n} x filterpy predict/update_steadystate       : {r['filterpy_steadystate_us']:9.2f} us/step  "
-          f"(ours {r['filterpy_steadystate_us'] / r['ours_us']:.1f}x faster)")
-    print(f"filterpy init: {'steady-state covariance' if r['init'] == 'steady' else f'P = {COLD_P0:g} I (cold)'}; "
-          f"its gains within 1e-9 of ours from step {c['gain_converged_step']}, "
-          f"+ {c['settle_steps']} steps to settle: compared from step {c['window_start']}")
-    for name, d, s, w in zip(("value", "rate", "acc"), c["max_abs_diff"], c["max_abs_state"],
-                             c["max_abs_diff_whole_run"], strict=True):
-        print(f"  {name:5s}: max |ours - filterpy| {d:.2e} (max |state| {s:.3g}, relative {d / s:.1e}); "
-              f"whole run {w:.2e}")
+    print(
+        f"peer    : {n} x filterpy KalmanFilter predict + update    : {r['filterpy_us']:9.2f} us/step  "
+        f"(ours {r['filterpy_us'] / r['ours_us']:.1f}x faster)"
+    )
+    print(
+        f"also    : {n} x filterpy predict/update_steadystate       : {r['filterpy_steadystate_us']:9.2f} us/step  "
+        f"(ours {r['filterpy_steadystate_us'] / r['ours_us']:.1f}x faster)"
+    )
+    print(
+        f"filterpy init: {'steady-state covariance' if r['init'] == 'steady' else f'P = {COLD_P0:g} I (cold)'}; "
+        f"its gains within 1e-9 of ours from step {c['gain_converged_step']}, "
+        f"+ {c['settle_steps']} steps to settle: compared from step {c['window_start']}"
+    )
+    for name, d, s, w in zip(
+        ("value", "rate", "acc"), c["max_abs_diff"], c["max_abs_state"], c["max_abs_diff_whole_run"], strict=True
+    ):
+        print(
+            f"  {name:5s}: max |ours - filterpy| {d:.2e} (max |state| {s:.3g}, relative {d / s:.1e}); whole run {w:.2e}"
+        )
     print(f"estimates agree (relative <= {REL_TOL:g}): {'yes' if c['agree'] else 'NO'}")
     if args.json:
         table, checks = rows(r)

@@ -73,9 +73,16 @@ def bench_ours(scenario_path: Path, bus_name: str | None, repeat: int) -> dict:
     finally:
         if bus is not None:
             bus.shutdown()
-    return {"sim_s": scenario.duration_s, "wall_s": best, "rtf": scenario.duration_s / best, "frames": frames,
-            "compile_s": compile_s, "dt": session.dt, "name": scenario.name,
-            "steering": scenario.inputs.steering_profile}
+    return {
+        "sim_s": scenario.duration_s,
+        "wall_s": best,
+        "rtf": scenario.duration_s / best,
+        "frames": frames,
+        "compile_s": compile_s,
+        "dt": session.dt,
+        "name": scenario.name,
+        "steering": scenario.inputs.steering_profile,
+    }
 
 
 def bench_peer(duration: float, steering, dt: float = 1e-3) -> dict:
@@ -123,13 +130,23 @@ PEER_MISSING = "peer not installed: pip install '.[bench]'"
 
 def rows(ours: dict, peer: dict | None) -> tuple[list[dict], list[dict]]:
     """Table rows and checks for tools/bench_all.py."""
-    row = {"figure": "plant real-time factor vs CommonRoad MB", "unit": "x real time", "ours": ours["rtf"],
-           "peer": None, "ratio": None, "target": ">= 20x RT, >= 2x the peer", "met": None}
+    row = {
+        "figure": "plant real-time factor vs CommonRoad MB",
+        "unit": "x real time",
+        "ours": ours["rtf"],
+        "peer": None,
+        "ratio": None,
+        "target": ">= 20x RT, >= 2x the peer",
+        "met": None,
+    }
     if peer is None:
         row["peer_missing"] = PEER_MISSING
     else:
-        row.update(peer=peer["rtf"], ratio=ours["rtf"] / peer["rtf"],
-                   met=ours["rtf"] >= 20.0 and ours["rtf"] / peer["rtf"] >= 2.0)
+        row.update(
+            peer=peer["rtf"],
+            ratio=ours["rtf"] / peer["rtf"],
+            met=ours["rtf"] >= 20.0 and ours["rtf"] / peer["rtf"] >= 2.0,
+        )
     return [row], []
 
 
@@ -144,18 +161,23 @@ def main(argv: list[str] | None = None) -> int:
 
     ours = bench_ours(args.scenario, args.bus, max(1, args.repeat))
     print(f"numba compile/cache-load (excluded): {ours['compile_s']:.2f} s")
-    print(f"ours : {ours['name']}, {ours['sim_s']:g} s simulated in {ours['wall_s']:.3f} s wall, "
-          f"RK4 dt {ours['dt'] * 1e3:g} ms, {ours['frames']} frames emitted"
-          f"{' and sent on a virtual bus' if args.bus else ''}: {ours['rtf']:.1f}x real time")
+    print(
+        f"ours : {ours['name']}, {ours['sim_s']:g} s simulated in {ours['wall_s']:.3f} s wall, "
+        f"RK4 dt {ours['dt'] * 1e3:g} ms, {ours['frames']} frames emitted"
+        f"{' and sent on a virtual bus' if args.bus else ''}: {ours['rtf']:.1f}x real time"
+    )
     peer = None
     if importlib.util.find_spec("vehiclemodels") is None:  # the bench extra is not installed
         print(f"peer : {PEER_MISSING}")
-        print(f"target (>= 20x real time): {'met' if ours['rtf'] >= 20.0 else 'NOT met'}; "
-              "the peer ratio is not measured")
+        print(
+            f"target (>= 20x real time): {'met' if ours['rtf'] >= 20.0 else 'NOT met'}; the peer ratio is not measured"
+        )
     else:
         peer = bench_peer(args.peer_duration, ours["steering"], ours["dt"])
-        print(f"peer : CommonRoad multi-body (29 states, BMW 320i), RK4 dt {ours['dt'] * 1e3:g} ms in Python, "
-              f"{peer['sim_s']:g} s simulated in {peer['wall_s']:.3f} s wall: {peer['rtf']:.1f}x real time")
+        print(
+            f"peer : CommonRoad multi-body (29 states, BMW 320i), RK4 dt {ours['dt'] * 1e3:g} ms in Python, "
+            f"{peer['sim_s']:g} s simulated in {peer['wall_s']:.3f} s wall: {peer['rtf']:.1f}x real time"
+        )
         ratio = ours["rtf"] / peer["rtf"]
         print(f"ratio: ours / peer = {ratio:.2f}")
         ok = ours["rtf"] >= 20.0 and ratio >= 2.0
@@ -163,8 +185,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         table, checks = rows(ours, peer)
         raw = {k: v for k, v in ours.items() if k != "steering"}
-        args.json.write_text(json.dumps({"bench": "plant", "rows": table, "checks": checks,
-                                         "raw": {"ours": raw, "peer": peer}}, indent=1))
+        args.json.write_text(
+            json.dumps(
+                {"bench": "plant", "rows": table, "checks": checks, "raw": {"ours": raw, "peer": peer}}, indent=1
+            )
+        )
     return 0
 
 

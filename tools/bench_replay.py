@@ -28,10 +28,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def make_trace(scenario_path: Path, out: Path) -> int:
+    from ecu_fdi.contract.logio import CandumpWriter
     from plant_sim.runner import PlantSession
     from plant_sim.scenario import load_scenario
-
-    from ecu_fdi.contract.logio import CandumpWriter
 
     session = PlantSession(load_scenario(scenario_path))
     n = 0
@@ -60,10 +59,24 @@ def rows(fig: dict) -> tuple[list[dict], list[dict]]:
     """Table rows and checks for tools/bench_all.py."""
     full, bare = fig["fps_replay"], fig["fps_logreader"]
     return [
-        {"figure": "replay all-in vs bare can.LogReader", "unit": "frames/s", "ours": full, "peer": bare,
-         "ratio": full / bare, "target": ">= 0.5x LogReader", "met": full / bare >= 0.5},
-        {"figure": "replay vs a full 1 Mbit/s bus (nominal)", "unit": "frames/s", "ours": full, "peer": FULL_BUS_FPS,
-         "ratio": full / FULL_BUS_FPS, "target": ">= 10x a full bus", "met": full / FULL_BUS_FPS >= 10.0},
+        {
+            "figure": "replay all-in vs bare can.LogReader",
+            "unit": "frames/s",
+            "ours": full,
+            "peer": bare,
+            "ratio": full / bare,
+            "target": ">= 0.5x LogReader",
+            "met": full / bare >= 0.5,
+        },
+        {
+            "figure": "replay vs a full 1 Mbit/s bus (nominal)",
+            "unit": "frames/s",
+            "ours": full,
+            "peer": FULL_BUS_FPS,
+            "ratio": full / FULL_BUS_FPS,
+            "target": ">= 10x a full bus",
+            "met": full / FULL_BUS_FPS >= 10.0,
+        },
     ], []
 
 
@@ -75,8 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON to PATH")
     args = ap.parse_args(argv)
 
-    from ecu_fdi.core.ecu import Ecu
     from ecu_fdi.contract.logio import read_trace
+    from ecu_fdi.core.ecu import Ecu
     from ecu_fdi.shell.replay import replay
 
     tmp = None
@@ -141,15 +154,28 @@ def main(argv: list[str] | None = None) -> int:
     print(f"trace: {trace.name}, {n_lines:,} frames, {ticks:,} ECU ticks")
     print(f"bare can.LogReader          : {fps_bare:12,.0f} frames/s")
     print(f"our candump reader alone    : {fps_read:12,.0f} frames/s  ({fps_read / fps_bare:.2f} x LogReader)")
-    print(f"replay all-in               : {fps_full:12,.0f} frames/s  ({fps_full / fps_bare:.2f} x LogReader; target >= 0.5)")
-    print(f"                              {fps_full / FULL_BUS_FPS:12.1f} x a full 1 Mbit/s bus "
-          f"({FULL_BUS_FPS:,} frames/s; target >= 10)")
+    print(
+        f"replay all-in               : {fps_full:12,.0f} frames/s  ({fps_full / fps_bare:.2f} x LogReader; target "
+        ">= 0.5)"
+    )
+    print(
+        f"                              {fps_full / FULL_BUS_FPS:12.1f} x a full 1 Mbit/s bus "
+        f"({FULL_BUS_FPS:,} frames/s; target >= 10)"
+    )
     print(f"core step (residuals, evaluation, Dem, TX): {core_us:8.1f} us/step")
     print(f"Kalman filter step ({n_channels} channels)           : {filt_us:8.2f} us/step")
     if args.json:
-        fig = {"trace": str(trace) if tmp is None else None, "frames": n_lines, "ticks": ticks,
-               "fps_logreader": fps_bare, "fps_reader": fps_read, "fps_replay": fps_full,
-               "core_us": core_us, "kalman_us": filt_us, "n_channels": n_channels}
+        fig = {
+            "trace": str(trace) if tmp is None else None,
+            "frames": n_lines,
+            "ticks": ticks,
+            "fps_logreader": fps_bare,
+            "fps_reader": fps_read,
+            "fps_replay": fps_full,
+            "core_us": core_us,
+            "kalman_us": filt_us,
+            "n_channels": n_channels,
+        }
         table, checks = rows(fig)
         args.json.write_text(json.dumps({"bench": "replay", "rows": table, "checks": checks, "raw": fig}, indent=1))
     if tmp is not None:

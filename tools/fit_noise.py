@@ -45,7 +45,9 @@ class NoiseFit:
         return f"sigma = [{sig}]\ncorr_ticks = [{gam}]"
 
 
-def fit_noise(r: np.ndarray, S: np.ndarray, usable: np.ndarray, cal: Calibration, window_s: float | None = None) -> NoiseFit:
+def fit_noise(
+    r: np.ndarray, S: np.ndarray, usable: np.ndarray, cal: Calibration, window_s: float | None = None
+) -> NoiseFit:
     """Fit ``sigma`` and ``corr_ticks`` from a healthy run: ``r`` (T, 7), ``S`` (T, 7, 8), ``usable`` (T, 7).
 
     ``sigma_j`` is 1.4826 MAD of Res_j over its usable ticks. ``gamma_j`` is measured the
@@ -60,8 +62,10 @@ def fit_noise(r: np.ndarray, S: np.ndarray, usable: np.ndarray, cal: Calibration
     S = np.asarray(S, dtype=float)
     usable = np.asarray(usable, dtype=bool) & np.isfinite(r)
     if r.ndim != 2 or r.shape[1] != N_RES or S.shape != (r.shape[0], N_RES, N_COMP) or usable.shape != r.shape:
-        raise EvaluationError(f"fit_noise: expected r (T, {N_RES}), S (T, {N_RES}, {N_COMP}), usable (T, {N_RES}), "
-                              f"got {r.shape}, {S.shape}, {usable.shape}")
+        raise EvaluationError(
+            f"fit_noise: expected r (T, {N_RES}), S (T, {N_RES}, {N_COMP}), usable (T, {N_RES}), "
+            f"got {r.shape}, {S.shape}, {usable.shape}"
+        )
     ev = Evaluator(cal)
     sigma = np.empty(N_RES)
     for j in range(N_RES):
@@ -124,17 +128,25 @@ def _main(args: argparse.Namespace) -> int:
     r, S, u = (np.concatenate(x) for x in zip(*parts, strict=True))
     keep = u.any(axis=1)
     fit = fit_noise(r[keep], S[keep], u[keep], cal)
-    print(f"# fitted on {len(args.traces)} trace(s), {int(keep.sum())} usable ticks; windows per residual: "
-          + ", ".join(f"{int(n)}" for n in fit.windows))
+    print(
+        f"# fitted on {len(args.traces)} trace(s), {int(keep.sum())} usable ticks; windows per residual: "
+        + ", ".join(f"{int(n)}" for n in fit.windows)
+    )
     print("[evaluation]")
     print(fit.toml())
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="fit_noise.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="fit_noise.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("traces", nargs="+", metavar="TRACE", help="healthy drives (any trace format ecu-fdi replay reads)")
-    p.add_argument("--calibration", metavar="CAL.toml", help="the calibration whose vehicle and filters to use (default: the shipped one)")
+    p.add_argument(
+        "--calibration",
+        metavar="CAL.toml",
+        help="the calibration whose vehicle and filters to use (default: the shipped one)",
+    )
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     args = p.parse_args(argv)
     try:

@@ -93,8 +93,7 @@ KINDS: dict[str, tuple[str, frozenset[str] | str | None]] = {
     "remote": ("remote frames (consumed, known and random ids)", frozenset({"remote"})),
     "error": ("error frames", frozenset({"error_frames"})),
     "random_id": ("random 11/29-bit id, DLC 0..8, payload", None),
-    "flood": ("20..200 frames at one instant: unknown ids, id 0, not consumed, repeats, flips",
-              NOT_ACCEPTED),
+    "flood": ("20..200 frames at one instant: unknown ids, id 0, not consumed, repeats, flips", NOT_ACCEPTED),
     "own": ("the ECU's own output frames echoed back", frozenset({"own"})),
 }
 
@@ -149,7 +148,9 @@ def _out_of_range(sig) -> list[tuple[int, int]]:
     """Raw intervals a signal can carry that lie outside its DBC [min|max] (none for [0|0])."""
     if sig.is_float or (sig.minimum in (None, 0) and sig.maximum in (None, 0)):
         return []
-    rep_lo, rep_hi = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+    rep_lo, rep_hi = (
+        (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+    )
     scale, offset = _exact(sig.scale), _exact(sig.offset)
     lo_phys, hi_phys = _exact(sig.minimum), _exact(sig.maximum)
     a, b = (lo_phys - offset) / scale, (hi_phys - offset) / scale
@@ -252,8 +253,7 @@ class Mutator:
     frame fed before the next is asked for.
     """
 
-    def __init__(self, rng: random.Random, contract: Contract, carrier: Carrier, receiver,
-                 last_tx: list) -> None:
+    def __init__(self, rng: random.Random, contract: Contract, carrier: Carrier, receiver, last_tx: list) -> None:
         self.rng = rng
         self.c = contract
         self.carrier = carrier
@@ -270,8 +270,9 @@ class Mutator:
                 acc += p
                 cum.append((acc, kind))
             self._tables[consumed] = cum
-        self._handlers: dict[str, Callable] = {k: getattr(self, "_op_" + _OP_NAMES.get(k, k)) for k, _, _ in OPS
-                                               if k != "reorder"}
+        self._handlers: dict[str, Callable] = {
+            k: getattr(self, "_op_" + _OP_NAMES.get(k, k)) for k, _, _ in OPS if k != "reorder"
+        }
         self._has_states = callable(getattr(receiver, "message_states", None))
         self._unknown_ids = [i for i in range(0x800) if i not in contract.known]
 
@@ -355,7 +356,7 @@ class Mutator:
     def _op_dlc(self, f, msg):
         rng = self.rng
         if rng.random() < 0.75:
-            data = f.data[:rng.randrange(len(f.data))]
+            data = f.data[: rng.randrange(len(f.data))]
         else:
             data = f.data + rng.randbytes(rng.randint(1, 7))
         return [("dlc", replace(f, data=data))]
@@ -429,15 +430,23 @@ class Mutator:
         if v == 0:
             err = replace(f, is_error_frame=True)  # a carrier's id and payload, flagged as error frame
         else:
-            err = replace(f, arbitration_id=rng.randrange(0x800) if v == 1 else 0,
-                          data=rng.randbytes(rng.randint(0, 8)), is_error_frame=True)
+            err = replace(
+                f,
+                arbitration_id=rng.randrange(0x800) if v == 1 else 0,
+                data=rng.randbytes(rng.randint(0, 8)),
+                is_error_frame=True,
+            )
         return [("error", err), ("valid", f)]
 
     def _op_random_id(self, f, msg):
         rng = self.rng
         ext = rng.random() < 0.2
-        fr = replace(f, arbitration_id=rng.randrange(1 << 29) if ext else rng.randrange(0x800),
-                     is_extended_id=ext, data=rng.randbytes(rng.randint(0, 8)))
+        fr = replace(
+            f,
+            arbitration_id=rng.randrange(1 << 29) if ext else rng.randrange(0x800),
+            is_extended_id=ext,
+            data=rng.randbytes(rng.randint(0, 8)),
+        )
         return [("random_id", fr), ("valid", f)]
 
     def _op_own(self, f, msg):
@@ -464,8 +473,9 @@ class Mutator:
             return [("valid", f)] + [("flood", f)] * n
         else:  # single-bit flips of the carrier
             nbits = 8 * len(f.data)
-            return [("valid", f)] + [("flood", replace(f, data=_flip(f.data, (rng.randrange(nbits),))))
-                                     for _ in range(n)]
+            return [("valid", f)] + [
+                ("flood", replace(f, data=_flip(f.data, (rng.randrange(nbits),)))) for _ in range(n)
+            ]
         return [("flood", fr) for fr in frames] + [("valid", f)]
 
 
@@ -547,8 +557,12 @@ class FuzzResult:
         return self.n_exceptions == 0 and self.n_suspension_dtcs == 0 and n > 0 and r == n
 
 
-def run(frames: int = DEFAULT_FRAMES, seed: int = DEFAULT_SEED, scenario: Path | str = DEFAULT_SCENARIO,
-        progress: Callable[[int, int, float], None] | None = None) -> FuzzResult:
+def run(
+    frames: int = DEFAULT_FRAMES,
+    seed: int = DEFAULT_SEED,
+    scenario: Path | str = DEFAULT_SCENARIO,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> FuzzResult:
     """Feed ``frames`` frames (carrier and mutations) to a fresh ECU; the counts of what happened."""
     from ecu_fdi.contract.dbc import ECU_NODE, default_database
     from ecu_fdi.core.dtc import dtc_to_str
@@ -661,13 +675,28 @@ def run(frames: int = DEFAULT_FRAMES, seed: int = DEFAULT_SEED, scenario: Path |
 
     final = snap()
     return FuzzResult(
-        frames=frames, seed=seed, scenario=str(scenario), per_kind=per_kind, unexpected=unexpected,
-        exceptions=exceptions, miscounted=miscounted, tracebacks=tracebacks, detections=monitor.detections(),
-        other_dtcs=monitor.other_dtcs(), c_test_failed=c_failed, receiver_counts=final,
-        counted=sum(v for k, v in final.items() if k not in NOT_FRAMES), count_keys=tuple(final),
-        laps=mutator.lap + 1, power_cycles=len(ticker.power_cycles), ticks=ticker.ticks,
-        valid_samples=valid_samples, all_valid_samples=all_valid, loop_s=loop_s,
-        plant_s=carrier.plant_s, setup_s=setup_s,
+        frames=frames,
+        seed=seed,
+        scenario=str(scenario),
+        per_kind=per_kind,
+        unexpected=unexpected,
+        exceptions=exceptions,
+        miscounted=miscounted,
+        tracebacks=tracebacks,
+        detections=monitor.detections(),
+        other_dtcs=monitor.other_dtcs(),
+        c_test_failed=c_failed,
+        receiver_counts=final,
+        counted=sum(v for k, v in final.items() if k not in NOT_FRAMES),
+        count_keys=tuple(final),
+        laps=mutator.lap + 1,
+        power_cycles=len(ticker.power_cycles),
+        ticks=ticker.ticks,
+        valid_samples=valid_samples,
+        all_valid_samples=all_valid,
+        loop_s=loop_s,
+        plant_s=carrier.plant_s,
+        setup_s=setup_s,
     )
 
 
@@ -693,11 +722,15 @@ def report_lines(r: FuzzResult) -> list[str]:
     """The printed report; the last line is the summary line of the module docstring."""
     lines = []
     ignored_keys = [k for k in r.count_keys if k not in (ACCEPTED, *REJECTED, *NOT_FRAMES)]
-    head = (f"{'kind':<10} {'frames':>8} {'accepted':>8} {'rejected':>8} {'crc':>7} {'counter':>7} "
-            f"{'range':>6} {'dlc':>6} {'ignored':>8} {'exc':>4}  {'expect':<13} unexpected")
-    lines.append(f"fuzz: seed {r.seed}, {r.frames} frames, carrier {Path(r.scenario).name} "
-                 f"({r.laps} lap{'s' if r.laps != 1 else ''}, {r.power_cycles} power cycles between laps), "
-                 f"{r.ticks} ticks")
+    head = (
+        f"{'kind':<10} {'frames':>8} {'accepted':>8} {'rejected':>8} {'crc':>7} {'counter':>7} "
+        f"{'range':>6} {'dlc':>6} {'ignored':>8} {'exc':>4}  {'expect':<13} unexpected"
+    )
+    lines.append(
+        f"fuzz: seed {r.seed}, {r.frames} frames, carrier {Path(r.scenario).name} "
+        f"({r.laps} lap{'s' if r.laps != 1 else ''}, {r.power_cycles} power cycles between laps), "
+        f"{r.ticks} ticks"
+    )
     lines.append(head)
     lines.append("-" * len(head))
     tot = Counter()
@@ -711,64 +744,88 @@ def report_lines(r: FuzzResult) -> list[str]:
         unexp_text = "0" if not unexp else ", ".join(f"{v} {k}" for k, v in sorted(unexp.items()))
         if expect is None:
             unexp_text = ""
-        lines.append(f"{kind:<10} {c['frames']:>8} {c[ACCEPTED]:>8} {r.rejected(kind):>8} {c['crc']:>7} "
-                     f"{c['counter']:>7} {c['range']:>6} {c['dlc']:>6} {ign:>8} {r.exceptions[kind]:>4}  "
-                     f"{_expect_text(expect):<13} {unexp_text}")
+        lines.append(
+            f"{kind:<10} {c['frames']:>8} {c[ACCEPTED]:>8} {r.rejected(kind):>8} {c['crc']:>7} "
+            f"{c['counter']:>7} {c['range']:>6} {c['dlc']:>6} {ign:>8} {r.exceptions[kind]:>4}  "
+            f"{_expect_text(expect):<13} {unexp_text}"
+        )
         tot.update(c)
         tot["ignored"] += ign
         if kind != "valid":
             mutated += c["frames"]
     lines.append("-" * len(head))
-    lines.append(f"{'total':<10} {tot['frames']:>8} {tot[ACCEPTED]:>8} {sum(tot[k] for k in REJECTED):>8} "
-                 f"{tot['crc']:>7} {tot['counter']:>7} {tot['range']:>6} {tot['dlc']:>6} {tot['ignored']:>8} "
-                 f"{r.n_exceptions:>4}")
-    lines.append(f"mutations: {mutated} of {r.frames} frames ({100 * mutated / max(r.frames, 1):.1f} %); "
-                 f"ignored = {' + '.join(ignored_keys)}: "
-                 + ", ".join(f"{k} {tot[k]}" for k in ignored_keys))
+    lines.append(
+        f"{'total':<10} {tot['frames']:>8} {tot[ACCEPTED]:>8} {sum(tot[k] for k in REJECTED):>8} "
+        f"{tot['crc']:>7} {tot['counter']:>7} {tot['range']:>6} {tot['dlc']:>6} {tot['ignored']:>8} "
+        f"{r.n_exceptions:>4}"
+    )
+    lines.append(
+        f"mutations: {mutated} of {r.frames} frames ({100 * mutated / max(r.frames, 1):.1f} %); "
+        f"ignored = {' + '.join(ignored_keys)}: " + ", ".join(f"{k} {tot[k]}" for k in ignored_keys)
+    )
     for kind in ("flip3+", "fd", "random_id"):
         if r.accepted(kind):
-            why = {"flip3+": "CRC-8 collisions, delivered to the core (E2E's residual error rate)",
-                   "fd": "CAN FD frames counted as classic frames by the receiver",
-                   "random_id": "random payloads that passed CRC, counter and ranges"}[kind]
+            why = {
+                "flip3+": "CRC-8 collisions, delivered to the core (E2E's residual error rate)",
+                "fd": "CAN FD frames counted as classic frames by the receiver",
+                "random_id": "random payloads that passed CRC, counter and ranges",
+            }[kind]
             lines.append(f"note: {r.accepted(kind)} {kind} frames accepted: {why}")
     lines.append(f"receiver: {', '.join(f'{k} {v}' for k, v in r.receiver_counts.items())}")
     ok_count = "yes" if r.counted == r.frames else f"NO ({r.counted} counts for {r.frames} frames)"
     if r.miscounted:
         ok_count += "; NO for " + ", ".join(f"{v} runs of {k}" for k, v in r.miscounted.items())
-    lines.append(f"receiver counted every frame exactly once: {ok_count} "
-                 f"(single-bit flips checked one by one)")
+    lines.append(f"receiver counted every frame exactly once: {ok_count} (single-bit flips checked one by one)")
     bad = {k: v for k, v in r.unexpected.items() if v and KINDS.get(k, (None, None))[1] is not None}
     if bad:
         lines.append("UNEXPECTED: " + "; ".join(f"{k}: {dict(v)}" for k, v in bad.items()))
     if r.valid_samples:
-        lines.append(f"E2E: every consumed message VALID and in time at "
-                     f"{100 * r.all_valid_samples / r.valid_samples:.1f} % of {r.valid_samples} samples")
-    lines.append(f"DTCs: {r.n_suspension_dtcs} suspension episodes, {r.c_test_failed} C-code testFailed "
-                 f"changes, {len(r.other_dtcs)} communication/ECU episodes"
-                 + (f" ({', '.join(sorted({d['dtc'] for d in r.other_dtcs}))})" if r.other_dtcs else ""))
+        lines.append(
+            f"E2E: every consumed message VALID and in time at "
+            f"{100 * r.all_valid_samples / r.valid_samples:.1f} % of {r.valid_samples} samples"
+        )
+    lines.append(
+        f"DTCs: {r.n_suspension_dtcs} suspension episodes, {r.c_test_failed} C-code testFailed "
+        f"changes, {len(r.other_dtcs)} communication/ECU episodes"
+        + (f" ({', '.join(sorted({d['dtc'] for d in r.other_dtcs}))})" if r.other_dtcs else "")
+    )
     for d in r.detections:
         lines.append(f"  SUSPENSION DTC {d['dtc']} {'/'.join(d['candidates'])} at {d['detected_s']} s")
     if r.exceptions:
         lines.append("exceptions: " + ", ".join(f"{k} {v}" for k, v in r.exceptions.items()))
     lines.append(f"time: fuzz loop {r.loop_s:.1f} s, plant {r.plant_s:.1f} s, ECU setup {r.setup_s:.1f} s")
     n, rej = r.flip1
-    lines.append(f"fuzz: {r.frames} frames, {r.n_exceptions} exceptions, {r.n_suspension_dtcs} suspension DTCs, "
-                 f"{pct(rej, n)} % single-bit flips rejected, {r.fps:.0f} frames/s")
+    lines.append(
+        f"fuzz: {r.frames} frames, {r.n_exceptions} exceptions, {r.n_suspension_dtcs} suspension DTCs, "
+        f"{pct(rej, n)} % single-bit flips rejected, {r.fps:.0f} frames/s"
+    )
     return lines
 
 
 def main(argv: list[str] | None = None) -> int:
-    legend = "\n".join(f"  {k:<10} {what}" + (f" (expect: {_expect_text(e)})" if e is not None else "")
-                       for k, (what, e) in KINDS.items())
+    legend = "\n".join(
+        f"  {k:<10} {what}" + (f" (expect: {_expect_text(e)})" if e is not None else "")
+        for k, (what, e) in KINDS.items()
+    )
     ap = argparse.ArgumentParser(
         description="Drive mutated CAN frames through the ECU's receive path and core; exit 1 unless there is "
-                    "no exception, no suspension DTC and every single-bit flip is rejected.",
-        epilog=f"kinds of frame in the table:\n{legend}", formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
-                    help=f"frames to feed, carrier and mutations (default {DEFAULT_FRAMES:_}; at least 1000)")
+        "no exception, no suspension DTC and every single-bit flip is rejected.",
+        epilog=f"kinds of frame in the table:\n{legend}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument(
+        "--frames",
+        type=int,
+        default=DEFAULT_FRAMES,
+        help=f"frames to feed, carrier and mutations (default {DEFAULT_FRAMES:_}; at least 1000)",
+    )
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"mutation seed (default {DEFAULT_SEED})")
-    ap.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO,
-                    help="the healthy drive the mutations ride on (default scenarios/nominal.toml)")
+    ap.add_argument(
+        "--scenario",
+        type=Path,
+        default=DEFAULT_SCENARIO,
+        help="the healthy drive the mutations ride on (default scenarios/nominal.toml)",
+    )
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
     ap.add_argument("--debug", action="store_true", help="a traceback for errors of the input")
     args = ap.parse_args(argv)
@@ -776,11 +833,16 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--frames: expected at least 1000, got {args.frames}")
     progress = None
     if not args.quiet and args.frames >= PROGRESS_MIN_FRAMES:
+
         def progress(done: int, total: int, elapsed: float) -> None:
             rate = done / elapsed if elapsed > 0 else 0.0
             eta = (total - done) / rate if rate > 0 else math.inf
-            print(f"fuzz: {done}/{total} frames ({100 * done / total:.0f} %), {rate:.0f} frames/s, "
-                  f"ETA {eta:.0f} s", file=sys.stderr, flush=True)
+            print(
+                f"fuzz: {done}/{total} frames ({100 * done / total:.0f} %), {rate:.0f} frames/s, ETA {eta:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+
     from ecu_fdi.contract.errors import FdiError
 
     try:

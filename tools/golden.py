@@ -60,8 +60,8 @@ def plant_log(scenario: Path) -> str:
 
 def ecu_log(trace: Path) -> str:
     """The ECU's frames replaying the gzipped log ``trace`` (``ecu-fdi replay TRACE --out``)."""
-    from ecu_fdi.core.ecu import Ecu
     from ecu_fdi.contract.logio import read_trace
+    from ecu_fdi.core.ecu import Ecu
     from ecu_fdi.shell.replay import replay
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -42,7 +42,10 @@ def main() -> int:
     ap.add_argument("--seeds", nargs="*", type=int, default=[None], help="noise seeds (default: the scenario's)")
     ap.add_argument("--noise", choices=("default", "none"), default="default")
     args = ap.parse_args()
-    print(f"smallest |change| confirmed for the right component within the window (noise {args.noise}, seeds {args.seeds})")
+    print(
+        f"smallest |change| confirmed for the right component within the window (noise {args.noise}, seeds "
+        f"{args.seeds})"
+    )
     print(f"{'component':10} {'decrease':>10} {'latency':>9} {'increase':>10} {'latency':>9}")
     for comp in args.components:
         row = [comp]

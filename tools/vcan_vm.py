@@ -90,9 +90,20 @@ KERNEL_META_PACKAGE = "linux-image-amd64"
 #: Modules the guest loads, in this order (each one's dependencies come first; the order
 #: is re-derived from the modules' own ``depends=`` at prepare time and checked).
 INSMOD_ORDER: tuple[str, ...] = (
-    "virtio_ring", "virtio", "virtio_pci_legacy_dev", "virtio_pci_modern_dev", "virtio_pci",
-    "netfs", "fscache", "9pnet", "9pnet_virtio", "9p",
-    "can", "can-raw", "can-dev", "vcan",
+    "virtio_ring",
+    "virtio",
+    "virtio_pci_legacy_dev",
+    "virtio_pci_modern_dev",
+    "virtio_pci",
+    "netfs",
+    "fscache",
+    "9pnet",
+    "9pnet_virtio",
+    "9p",
+    "can",
+    "can-raw",
+    "can-dev",
+    "vcan",
     "sch_tbf",  # a token-bucket qdisc on vcan0 makes a full TX queue (ENOBUFS) for the tests
 )
 
@@ -107,9 +118,22 @@ GUEST_JOB_DIR = "/tmp/vcan-job"
 
 #: Host environment variables passed to the guest command (when set on the host).
 FORWARDED_ENV: tuple[str, ...] = (
-    "PATH", "HOME", "USER", "LOGNAME", "LANG", "LANGUAGE", "LC_ALL", "LC_CTYPE", "TZ",
-    "TERM", "VIRTUAL_ENV", "PYTHONPATH", "PYTHONHASHSEED", "PYTHONDONTWRITEBYTECODE",
-    "PYTHONWARNINGS", "CI",
+    "PATH",
+    "HOME",
+    "USER",
+    "LOGNAME",
+    "LANG",
+    "LANGUAGE",
+    "LC_ALL",
+    "LC_CTYPE",
+    "TZ",
+    "TERM",
+    "VIRTUAL_ENV",
+    "PYTHONPATH",
+    "PYTHONHASHSEED",
+    "PYTHONDONTWRITEBYTECODE",
+    "PYTHONWARNINGS",
+    "CI",
 )
 
 #: Bump when the initramfs layout or the init script changes in a way the hash misses.
@@ -195,7 +219,9 @@ def _run_tool(argv: Sequence[str], cwd: Path | None = None, what: str = "") -> s
     try:
         proc = subprocess.run(list(argv), cwd=cwd, capture_output=True, text=True, check=False)
     except FileNotFoundError:
-        raise VmError(f"{argv[0]} not found ({what or 'needed by prepare'}); this tool needs Debian's apt and dpkg") from None
+        raise VmError(
+            f"{argv[0]} not found ({what or 'needed by prepare'}); this tool needs Debian's apt and dpkg"
+        ) from None
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
         raise VmError(f"`{shlex.join(argv)}` failed (exit {proc.returncode}): " + " | ".join(tail))
@@ -217,12 +243,12 @@ def elf_section(blob: bytes, name: str, what: str) -> bytes | None:
     shentsize, shnum, shstrndx = struct.unpack_from("<HHH", blob, 0x3A)
     headers = [struct.unpack_from("<IIQQQQ", blob, shoff + i * shentsize) for i in range(shnum)]
     _, _, _, _, str_off, str_size = headers[shstrndx]
-    names = blob[str_off:str_off + str_size]
+    names = blob[str_off : str_off + str_size]
     wanted = name.encode()
     for sh_name, _type, _flags, _addr, offset, size in headers:
         end = names.index(b"\0", sh_name)
         if names[sh_name:end] == wanted:
-            return blob[offset:offset + size]
+            return blob[offset : offset + size]
     return None
 
 
@@ -375,7 +401,9 @@ def find_busybox() -> Path:
         if path.is_file():
             if elf_is_static(path.read_bytes(), str(path)):
                 return path.resolve()
-            raise VmError(f"{path} is dynamically linked; the initramfs needs a static one: apt-get install busybox-static")
+            raise VmError(
+                f"{path} is dynamically linked; the initramfs needs a static one: apt-get install busybox-static"
+            )
     raise VmError("busybox not found; the initramfs needs it: apt-get install busybox-static")
 
 
@@ -384,7 +412,9 @@ def kernel_package() -> str:
     out = _run_tool(["apt-cache", "depends", KERNEL_META_PACKAGE], what="to find the current kernel")
     found = re.findall(r"Depends:\s*(linux-image-[0-9]\S*)", out)
     if not found:
-        raise VmError(f"`apt-cache depends {KERNEL_META_PACKAGE}` names no kernel image package; run `apt-get update` first")
+        raise VmError(
+            f"`apt-cache depends {KERNEL_META_PACKAGE}` names no kernel image package; run `apt-get update` first"
+        )
     return found[0]
 
 
@@ -395,8 +425,12 @@ def load_prepared(vm_dir: Path = DEFAULT_DIR) -> Prepared:
     try:
         manifest = json.loads(path.read_text())
         prepared = Prepared(
-            vm_dir, manifest["kernel_package"], manifest["kernel_version"],
-            vm_dir / manifest["vmlinuz"], vm_dir / manifest["initrd"], tuple(manifest["modules"]),
+            vm_dir,
+            manifest["kernel_package"],
+            manifest["kernel_version"],
+            vm_dir / manifest["vmlinuz"],
+            vm_dir / manifest["initrd"],
+            tuple(manifest["modules"]),
         )
     except FileNotFoundError:
         raise VmError(f"the VM is not prepared ({path} is missing): {how}") from None
@@ -412,7 +446,9 @@ def _inputs_key(busybox: bytes) -> str:
     return _sha256(json.dumps([BUILD_FORMAT, INSMOD_ORDER, _sha256(INIT_SCRIPT.encode()), _sha256(busybox)]).encode())
 
 
-def prepare(vm_dir: Path = DEFAULT_DIR, package: str | None = None, force: bool = False, log: Callable[[str], None] = _log) -> Prepared:
+def prepare(
+    vm_dir: Path = DEFAULT_DIR, package: str | None = None, force: bool = False, log: Callable[[str], None] = _log
+) -> Prepared:
     """Download and unpack the kernel and build the initramfs in ``vm_dir`` (cached)."""
     busybox_path = find_busybox()
     busybox = busybox_path.read_bytes()
@@ -469,7 +505,9 @@ def prepare(vm_dir: Path = DEFAULT_DIR, package: str | None = None, force: bool 
             key = _norm(name)
             if key not in infos:
                 if key not in index:
-                    raise VmError(f"{deb.name}: kernel module {name} not found (is it built as a module, =m, in this kernel?)")
+                    raise VmError(
+                        f"{deb.name}: kernel module {name} not found (is it built as a module, =m, in this kernel?)"
+                    )
                 infos[key] = modinfo(module_payload(index[key]), str(index[key]))
             return infos[key]
 
@@ -495,9 +533,14 @@ def prepare(vm_dir: Path = DEFAULT_DIR, package: str | None = None, force: bool 
         os.replace(vm_dir / (initrd_name + ".tmp"), vm_dir / initrd_name)
 
     manifest = {
-        "kernel_package": package, "kernel_version": version, "deb": deb.name,
-        "vmlinuz": vmlinuz_name, "initrd": initrd_name, "initrd_sha256": _sha256(initrd_bytes),
-        "modules": [name for name, _ in modules], "inputs": inputs,
+        "kernel_package": package,
+        "kernel_version": version,
+        "deb": deb.name,
+        "vmlinuz": vmlinuz_name,
+        "initrd": initrd_name,
+        "initrd_sha256": _sha256(initrd_bytes),
+        "modules": [name for name, _ in modules],
+        "inputs": inputs,
     }
     (vm_dir / (MANIFEST + ".tmp")).write_text(json.dumps(manifest, indent=1) + "\n")
     os.replace(vm_dir / (MANIFEST + ".tmp"), manifest_path)
@@ -627,7 +670,8 @@ def find_qemu() -> str:
 
 
 def vm_unavailable(vm_dir: Path = DEFAULT_DIR) -> str | None:
-    """None if the VM can run here, else a short reason why not (the fix is :func:`find_qemu`'s and :func:`load_prepared`'s)."""
+    """None if the VM can run here, else a short reason why not (the fix is :func:`find_qemu`'s and "
+    ":func:`load_prepared`'s)."""
     if shutil.which(QEMU) is None:
         return f"{QEMU} is not installed"
     try:
@@ -708,11 +752,24 @@ def qemu_command(prepared: Prepared, job_dir: Path, writable: Sequence[Path], qe
         # a process woken on the other one waited that long: at --time-scale 10 the plant
         # missed 74 deadlines (max 185 ms late) and the ECU overran; multi-threaded: 11 and 0,
         # imports no slower. max: SSE4.2/AVX for numpy
-        "-accel", "tcg,thread=multi", "-cpu", "max",
-        "-m", "2048", "-smp", "2",
-        "-nographic", "-no-reboot", "-net", "none",
-        "-kernel", str(prepared.vmlinuz), "-initrd", str(prepared.initrd),
-        "-append", "console=ttyS0 quiet panic=-1",
+        "-accel",
+        "tcg,thread=multi",
+        "-cpu",
+        "max",
+        "-m",
+        "2048",
+        "-smp",
+        "2",
+        "-nographic",
+        "-no-reboot",
+        "-net",
+        "none",
+        "-kernel",
+        str(prepared.vmlinuz),
+        "-initrd",
+        str(prepared.initrd),
+        "-append",
+        "console=ttyS0 quiet panic=-1",
     ]
     cmd += _virtfs(Path("/"), "hostroot", readonly=True)
     cmd += _virtfs(job_dir, "job", readonly=False)
@@ -762,10 +819,10 @@ class _ConsoleSplitter:
             if self.state == "boot":
                 at = data.find(self.begin + b"\n")
                 if at < 0:
-                    self._pending = data[-(len(self.begin) + 1):]
+                    self._pending = data[-(len(self.begin) + 1) :]
                     return
                 self.state, self.begin_at = "command", time.monotonic()
-                data = data[at + len(self.begin) + 1:]
+                data = data[at + len(self.begin) + 1 :]
             elif self.state == "command":
                 at = data.find(self.end_prefix)
                 if at >= 0:
@@ -775,7 +832,7 @@ class _ConsoleSplitter:
                         self._pending = data[at:]
                         return
                     self._emit(data[:at])
-                    code = data[at + len(self.end_prefix):nl].rstrip(b"@\r")
+                    code = data[at + len(self.end_prefix) : nl].rstrip(b"@\r")
                     self.end_code = int(code) if code.isdigit() else None
                     self.state, self.end_at = "done", time.monotonic()
                     return
@@ -785,8 +842,8 @@ class _ConsoleSplitter:
                     if self.end_prefix.startswith(data[-n:]):
                         keep = n
                         break
-                self._emit(data[:len(data) - keep])
-                self._pending = data[len(data) - keep:]
+                self._emit(data[: len(data) - keep])
+                self._pending = data[len(data) - keep :]
                 return
             else:
                 return
@@ -850,7 +907,9 @@ def run(
 
         splitter = _ConsoleSplitter(token, sink)
         result = RunResult(returncode=None)
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
+        proc = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent
+        )
         console_closed = False  # qemu closed the console: it is powering off
         try:
             assert proc.stdout is not None
@@ -896,7 +955,8 @@ def run(
         result.failure = f"timed out after {timeout:g} s ({'in the command' if splitter.begin_at else 'while booting'})"
     elif splitter.begin_at is None:
         m = re.search(r"vcan-vm init: error: (.*)", result.console)
-        result.failure = f"the VM failed to boot: {m.group(1).strip() if m else f'qemu exited with {proc.returncode} before the command started'}"
+        why = m.group(1).strip() if m else f"qemu exited with {proc.returncode} before the command started"
+        result.failure = f"the VM failed to boot: {why}"
     else:
         result.failure = f"the VM ended without the command's exit code (qemu exit {proc.returncode})"
     return result
@@ -911,8 +971,10 @@ def status_lines(vm_dir: Path = DEFAULT_DIR, channel: str = "vcan0") -> list[str
     lines = [f"native SocketCAN {channel}: {'yes' if ok else 'no (' + why + ')'}"]
     if not ok and os.geteuid() == 0:
         have, module_why = vcan_module()
-        lines.append(f"  as root: {module_why}" + (
-            f", so tools/with-vcan and the vcan tests will create {channel} (ensure_native_vcan)" if have else ""))
+        lines.append(
+            f"  as root: {module_why}"
+            + (f", so tools/with-vcan and the vcan tests will create {channel} (ensure_native_vcan)" if have else "")
+        )
     if os.environ.get(MARKER_ENV) == "1":
         lines.append(f"running inside the vcan VM ({MARKER_ENV}=1)")
     qemu = shutil.which(QEMU)
@@ -964,21 +1026,40 @@ def _parser() -> argparse.ArgumentParser:
     def with_dir(p: argparse.ArgumentParser) -> None:
         p.add_argument("--dir", type=Path, default=DEFAULT_DIR, help=f"VM folder (default: {DEFAULT_DIR})")
 
-    p = sub.add_parser("prepare", help="download the kernel, build the initramfs (cached)",
-                       description="Download the current Debian kernel (apt-get download), unpack it into a scratch "
-                       "folder (dpkg -x, never installed) and build the initramfs. Does nothing if it is up to date.")
+    p = sub.add_parser(
+        "prepare",
+        help="download the kernel, build the initramfs (cached)",
+        description="Download the current Debian kernel (apt-get download), unpack it into a scratch "
+        "folder (dpkg -x, never installed) and build the initramfs. Does nothing if it is up to date.",
+    )
     with_dir(p)
     p.add_argument("--kernel-package", help="kernel image package (default: the one linux-image-amd64 depends on)")
     p.add_argument("--force", action="store_true", help="rebuild even if up to date")
 
-    p = sub.add_parser("run", help="boot the VM and run a command with vcan0 up",
-                       description="Boot the VM, bring vcan0 up, run CMD in a chroot of the host root (read-only) with "
-                       "the project folder writable, stream its output and exit with its exit code.")
+    p = sub.add_parser(
+        "run",
+        help="boot the VM and run a command with vcan0 up",
+        description="Boot the VM, bring vcan0 up, run CMD in a chroot of the host root (read-only) with "
+        "the project folder writable, stream its output and exit with its exit code.",
+    )
     with_dir(p)
-    p.add_argument("--timeout", type=float, default=600.0, metavar="S", help="kill the VM after S seconds (default 600)")
-    p.add_argument("--workdir", type=Path, default=PROJECT_ROOT, help=f"folder shared writable (default: {PROJECT_ROOT})")
-    p.add_argument("--share-rw", type=Path, action="append", default=[], metavar="DIR", help="another folder to share writable (repeatable)")
-    p.add_argument("--env", action="append", default=[], metavar="NAME=VALUE", help="set a variable for CMD (repeatable)")
+    p.add_argument(
+        "--timeout", type=float, default=600.0, metavar="S", help="kill the VM after S seconds (default 600)"
+    )
+    p.add_argument(
+        "--workdir", type=Path, default=PROJECT_ROOT, help=f"folder shared writable (default: {PROJECT_ROOT})"
+    )
+    p.add_argument(
+        "--share-rw",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="another folder to share writable (repeatable)",
+    )
+    p.add_argument(
+        "--env", action="append", default=[], metavar="NAME=VALUE", help="set a variable for CMD (repeatable)"
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="show the boot console on stderr, and timings")
     p.add_argument("cmd", nargs=argparse.REMAINDER, metavar="-- CMD ARGS", help="the command to run in the guest")
 
@@ -1006,12 +1087,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             extra[name] = value
         workdir = args.workdir.resolve()
         result = run(
-            cmd, vm_dir=args.dir.resolve(), workdir=workdir, env=guest_environment(workdir=workdir, extra=extra),
-            writable=args.share_rw, timeout=args.timeout, output=sys.stdout.buffer,
+            cmd,
+            vm_dir=args.dir.resolve(),
+            workdir=workdir,
+            env=guest_environment(workdir=workdir, extra=extra),
+            writable=args.share_rw,
+            timeout=args.timeout,
+            output=sys.stdout.buffer,
             console=sys.stderr.buffer if args.verbose else None,
         )
         if args.verbose:
-            _log(f"boot {result.boot_s or float('nan'):.1f} s, command {result.command_s or float('nan'):.1f} s, total {result.total_s:.1f} s")
+            _log(
+                f"boot {result.boot_s or float('nan'):.1f} s, command {result.command_s or float('nan'):.1f} s, "
+                f"total {result.total_s:.1f} s"
+            )
         if result.returncode is not None:
             return result.returncode
         print(f"error: {result.failure}\n--- VM console (last lines) ---\n{result.console_tail()}", file=sys.stderr)

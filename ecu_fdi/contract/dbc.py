@@ -80,7 +80,9 @@ def raw_limits(sig: Signal) -> tuple[float | int, float | int]:
         lo = -math.inf if lo_phys is None else (lo_phys - sig.offset) / sig.scale
         hi = math.inf if hi_phys is None else (hi_phys - sig.offset) / sig.scale
         return lo, hi
-    bits_lo, bits_hi = (-(2 ** (sig.length - 1)), 2 ** (sig.length - 1) - 1) if sig.is_signed else (0, 2**sig.length - 1)
+    bits_lo, bits_hi = (
+        (-(2 ** (sig.length - 1)), 2 ** (sig.length - 1) - 1) if sig.is_signed else (0, 2**sig.length - 1)
+    )
     scale, offset = _exact(sig.scale), _exact(sig.offset)
     lo = bits_lo if lo_phys is None else max(bits_lo, math.ceil((_exact(lo_phys) - offset) / scale))
     hi = bits_hi if hi_phys is None else min(bits_hi, math.floor((_exact(hi_phys) - offset) / scale))

@@ -302,11 +302,16 @@ class _Watched:
         elif self._body_next:
             self._body_next = False
             if n < 0:
-                raise _Cut(self.obj_at, f"corrupt object: expected an object size of at least {_OBJ_HEAD} bytes, "
-                                        f"got {n + _OBJ_HEAD}")
+                raise _Cut(
+                    self.obj_at,
+                    f"corrupt object: expected an object size of at least {_OBJ_HEAD} bytes, got {n + _OBJ_HEAD}",
+                )
             if len(data) < n:
-                raise _Cut(self.obj_at, f"truncated: the object needs {n + _OBJ_HEAD} bytes, the file has only "
-                                        f"{len(data) + _OBJ_HEAD} from there")
+                raise _Cut(
+                    self.obj_at,
+                    f"truncated: the object needs {n + _OBJ_HEAD} bytes, the file has only "
+                    f"{len(data) + _OBJ_HEAD} from there",
+                )
         elif n == _OBJ_HEAD:
             self.obj_at, self.obj_head = at, data
             self._body_next = len(data) == n
@@ -464,8 +469,9 @@ class TraceReader:
     no frame.
     """
 
-    def __init__(self, path: str | Path, skip_bad: bool = False, bad: list[BadLine] | None = None,
-                 fmt: str | None = None) -> None:
+    def __init__(
+        self, path: str | Path, skip_bad: bool = False, bad: list[BadLine] | None = None, fmt: str | None = None
+    ) -> None:
         self.path = Path(path)
         self.skip_bad = skip_bad
         self.bad: list[BadLine] = [] if bad is None else bad
@@ -499,8 +505,10 @@ class TraceReader:
         if self.bad:
             first = self.bad[0]
             if first.lineno is not None:
-                return (f"every frame line was skipped as bad ({len(self.bad)} line(s), the first at line "
-                        f"{first.lineno}: {first.reason})")
+                return (
+                    f"every frame line was skipped as bad ({len(self.bad)} line(s), the first at line "
+                    f"{first.lineno}: {first.reason})"
+                )
             return f"nothing readable before {first.where}: {first.reason}"
         if self.text:
             return f"{self.lines} line(s), none of them a CAN frame of the {self.format} format"
@@ -517,8 +525,10 @@ class TraceReader:
                 raise self.error(f"{fmt} needs {module}: pip install 'suspension-fdi[{extra}]'")
         elif fmt not in TEXT_FORMATS and fmt not in BINARY_FORMATS and fmt not in _plugin_formats():
             known = " ".join((*TEXT_FORMATS, *BINARY_FORMATS))
-            raise self.error(f"unsupported trace format {''.join(self.path.suffixes) or '(no suffix)'!r}: "
-                             f"expected one of {known}, or one of them gzipped (.gz)")
+            raise self.error(
+                f"unsupported trace format {''.join(self.path.suffixes) or '(no suffix)'!r}: "
+                f"expected one of {known}, or one of them gzipped (.gz)"
+            )
         try:
             self._empty = self.path.stat().st_size == 0
         except FileNotFoundError:
@@ -644,8 +654,12 @@ class TraceReader:
                 return
             self.lines = feed.lineno
             if feed.trigger_line:
-                self._bad(feed.lineno, "", f"truncated: expected 'End TriggerBlock' for the 'Begin Triggerblock' of "
-                                           f"line {feed.trigger_line}, got the end of the file")
+                self._bad(
+                    feed.lineno,
+                    "",
+                    f"truncated: expected 'End TriggerBlock' for the 'Begin Triggerblock' of "
+                    f"line {feed.trigger_line}, got the end of the file",
+                )
 
     def _text_reason(self, exc: BaseException, line: str) -> str:
         fields = line.count(",") + 1
@@ -689,8 +703,11 @@ class TraceReader:
                 yield frame
             expected = getattr(reader, "file_size", 0)
             if expected and watched.offset < expected:
-                self._rest_skipped(f"truncated: the file header gives {expected} bytes, the file ends after "
-                                   f"{watched.offset} (after frame {k})", f"byte {watched.offset}")
+                self._rest_skipped(
+                    f"truncated: the file header gives {expected} bytes, the file ends after "
+                    f"{watched.offset} (after frame {k})",
+                    f"byte {watched.offset}",
+                )
 
     # .mf4 .db and reader plugins: python-can's reader as it comes
     def _python_can_other(self) -> Iterator[Frame]:

@@ -15,9 +15,14 @@ CORNERS = ("FL", "FR", "RL", "RR")
 CHANNELS: tuple[str, ...] = (
     *(f"SpringForce_{c}" for c in CORNERS),  # 0..3   N, compression positive
     *(f"WheelSpeedZ_{c}" for c in CORNERS),  # 4..7   m/s, along body z, up positive
-    "BodyVx", "BodyVy", "BodyVz",  # 8..10  m/s, body frame
-    "BodyRateX", "BodyRateY", "BodyRateZ",  # 11..13 rad/s, body frame
-    "BodyRoll", "BodyPitch",  # 14..15 rad
+    "BodyVx",
+    "BodyVy",
+    "BodyVz",  # 8..10  m/s, body frame
+    "BodyRateX",
+    "BodyRateY",
+    "BodyRateZ",  # 11..13 rad/s, body frame
+    "BodyRoll",
+    "BodyPitch",  # 14..15 rad
     *(f"MotorTorque_{c}" for c in CORNERS),  # 16..19 N m
 )
 CHANNEL_INDEX = {name: i for i, name in enumerate(CHANNELS)}

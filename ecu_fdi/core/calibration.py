@@ -10,7 +10,7 @@ table            dataclass               used by
 ===============  ======================  ==========================================
 ``[ecu]``        :class:`EcuConfig`      core (rate), shell
 ``[vehicle]``    :class:`VehicleNominal` residuals (nominal body and suspension)
-``[sensors]``    :class:`SensorConfig`   nothing yet: a record of the sensors' noise (the evaluation's is ``[evaluation]``)
+``[sensors]``    :class:`SensorConfig`   rx (the gradient check's noise band; the residuals' is ``[evaluation]``)
 ``[kalman]``     :class:`KalmanConfig`   kalman (derivative filter design)
 ``[rx]``         :class:`RxConfig`       rx (timeouts, E2E state machine)
 ``[evaluation]`` :class:`EvalConfig`     evaluation (tests, thresholds, identification)
@@ -100,7 +100,9 @@ class KalmanConfig:
     settle_s: float = 0.5
 
     def validate(self, where: str) -> None:
-        require(0.1 <= self.bandwidth_hz <= 100.0, f"{where}.bandwidth_hz", f"expected 0.1..100 Hz, got {self.bandwidth_hz}")
+        require(
+            0.1 <= self.bandwidth_hz <= 100.0, f"{where}.bandwidth_hz", f"expected 0.1..100 Hz, got {self.bandwidth_hz}"
+        )
         require(0.0 < self.settle_s <= 30.0, f"{where}.settle_s", f"expected 0 < settle_s <= 30 s, got {self.settle_s}")
 
 
@@ -130,32 +132,51 @@ class RxConfig:
     rate_band_sigmas: float = 6.0  # plus this many [sensors.sigma] of the difference of two samples (noise)
 
     def validate(self, where: str) -> None:
-        require(self.timeout_cycles > 1.0, f"{where}.timeout_cycles",
-                f"expected > 1 (a shorter timeout fires between two on-time frames), got {self.timeout_cycles}")
+        require(
+            self.timeout_cycles > 1.0,
+            f"{where}.timeout_cycles",
+            f"expected > 1 (a shorter timeout fires between two on-time frames), got {self.timeout_cycles}",
+        )
         require(self.first_timeout_s >= 0.0, f"{where}.first_timeout_s", f"expected >= 0 s, got {self.first_timeout_s}")
         require(1 <= self.window_size <= 64, f"{where}.window_size", f"expected 1..64, got {self.window_size}")
         for prefix, rate in self.max_rate.items():
             require(rate >= 0.0, f"{where}.max_rate.{prefix}", f"expected a rate >= 0 (0: not checked), got {rate}")
-        require(self.rate_band_sigmas >= 0.0, f"{where}.rate_band_sigmas", f"expected >= 0, got {self.rate_band_sigmas}")
-        for name in ("min_ok_state_init", "max_error_state_init", "min_ok_state_valid", "max_error_state_valid",
-                     "min_ok_state_invalid", "max_error_state_invalid"):
+        require(
+            self.rate_band_sigmas >= 0.0, f"{where}.rate_band_sigmas", f"expected >= 0, got {self.rate_band_sigmas}"
+        )
+        for name in (
+            "min_ok_state_init",
+            "max_error_state_init",
+            "min_ok_state_valid",
+            "max_error_state_valid",
+            "min_ok_state_invalid",
+            "max_error_state_invalid",
+        ):
             require(getattr(self, name) >= 0, f"{where}.{name}", f"expected >= 0, got {getattr(self, name)}")
         # AUTOSAR E2E_SMConfigType constraints: leaving VALID is the hardest, re-entering it the hardest to earn.
-        require(self.min_ok_state_valid >= 1, f"{where}.min_ok_state_valid",
-                f"expected >= 1, got {self.min_ok_state_valid}")
-        require(self.min_ok_state_valid <= self.min_ok_state_init <= self.min_ok_state_invalid,
-                f"{where}.min_ok_state_init",
-                "expected min_ok_state_valid <= min_ok_state_init <= min_ok_state_invalid, got "
-                f"{self.min_ok_state_valid}, {self.min_ok_state_init}, {self.min_ok_state_invalid}")
-        require(self.max_error_state_valid >= self.max_error_state_init >= self.max_error_state_invalid,
-                f"{where}.max_error_state_init",
-                "expected max_error_state_valid >= max_error_state_init >= max_error_state_invalid, got "
-                f"{self.max_error_state_valid}, {self.max_error_state_init}, {self.max_error_state_invalid}")
+        require(
+            self.min_ok_state_valid >= 1, f"{where}.min_ok_state_valid", f"expected >= 1, got {self.min_ok_state_valid}"
+        )
+        require(
+            self.min_ok_state_valid <= self.min_ok_state_init <= self.min_ok_state_invalid,
+            f"{where}.min_ok_state_init",
+            "expected min_ok_state_valid <= min_ok_state_init <= min_ok_state_invalid, got "
+            f"{self.min_ok_state_valid}, {self.min_ok_state_init}, {self.min_ok_state_invalid}",
+        )
+        require(
+            self.max_error_state_valid >= self.max_error_state_init >= self.max_error_state_invalid,
+            f"{where}.max_error_state_init",
+            "expected max_error_state_valid >= max_error_state_init >= max_error_state_invalid, got "
+            f"{self.max_error_state_valid}, {self.max_error_state_init}, {self.max_error_state_invalid}",
+        )
         for state in ("init", "valid", "invalid"):
             ok, err = getattr(self, f"min_ok_state_{state}"), getattr(self, f"max_error_state_{state}")
-            require(ok + err <= self.window_size, f"{where}.min_ok_state_{state}",
-                    f"expected min_ok_state_{state} + max_error_state_{state} <= window_size {self.window_size}, "
-                    f"got {ok} + {err}")
+            require(
+                ok + err <= self.window_size,
+                f"{where}.min_ok_state_{state}",
+                f"expected min_ok_state_{state} + max_error_state_{state} <= window_size {self.window_size}, "
+                f"got {ok} + {err}",
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,13 +227,17 @@ class EvalConfig:
     # identification: least squares since the test started failing, growing, then capped
     id_window_max_s: float = 2.0
     id_min_s: float = 0.02  # isolation waits for this much identification data
-    id_settle_s: float = 0.15  # this long after the alarm, the identification restarts if the latest data disagree; 0 = never
+    id_settle_s: float = (
+        0.15  # this long after the alarm, the identification restarts if the latest data disagree; 0 = never
+    )
     id_misfit: float = 4.0  # ...or if its fit error exceeds the noise model's this many times (an onset transient)
     id_hold_s: float = 1.0  # the estimate is kept (frozen) this long after the alarm falls, across alarm gaps
     id_prior: float = 0.3  # prior 1-sigma of a relative change (regularises unexcited dampers)
     id_z: float = 3.0  # a joint damper estimate is significant above id_z sigma and theta_min
     id_consistency_alpha: float = 1e-3  # latest data inconsistent with the estimate at this level are not fed to it
-    id_stale_llr: float = 2.0  # ...nor, without a firing short window, data favouring "no change" by this log-likelihood
+    id_stale_llr: float = (
+        2.0  # ...nor, without a firing short window, data favouring "no change" by this log-likelihood
+    )
     id_reanchor_s: float = 0.8  # inconsistent this long while the fault still shows: the estimate restarts
     # isolating one damper waits while another resolvable damper has |theta| + exclude_z sigma >= theta_min
     # (0: its estimate is not below the tolerance; -0.5: it is half a sigma beyond it; -1: a sigma beyond)
@@ -225,31 +250,80 @@ class EvalConfig:
     isolate_partial: bool = True
 
     def validate(self, where: str) -> None:
-        require(len(self.windows_s) >= 1 and all(0.0 < w <= 30.0 for w in self.windows_s), f"{where}.windows_s",
-                f"expected 1 or more windows of 0..30 s, got {self.windows_s}")
-        require(list(self.windows_s) == sorted(set(self.windows_s)), f"{where}.windows_s",
-                f"expected strictly increasing windows, got {self.windows_s}")
-        require(0.0 < self.decision_s <= min(self.windows_s), f"{where}.decision_s",
-                f"expected 0 < decision_s <= the shortest window {min(self.windows_s)} s, got {self.decision_s}")
+        require(
+            len(self.windows_s) >= 1 and all(0.0 < w <= 30.0 for w in self.windows_s),
+            f"{where}.windows_s",
+            f"expected 1 or more windows of 0..30 s, got {self.windows_s}",
+        )
+        require(
+            list(self.windows_s) == sorted(set(self.windows_s)),
+            f"{where}.windows_s",
+            f"expected strictly increasing windows, got {self.windows_s}",
+        )
+        require(
+            0.0 < self.decision_s <= min(self.windows_s),
+            f"{where}.decision_s",
+            f"expected 0 < decision_s <= the shortest window {min(self.windows_s)} s, got {self.decision_s}",
+        )
         require(0.0 < self.alpha < 0.5, f"{where}.alpha", f"expected 0 < alpha < 0.5, got {self.alpha}")
-        require(all(0.0 <= t < 1.0 for t in self.theta_min), f"{where}.theta_min", f"expected 0..1, got {self.theta_min}")
-        require(0.0 < self.release_ratio <= 1.0, f"{where}.release_ratio", f"expected 0 < r <= 1, got {self.release_ratio}")
-        require(0.1 <= self.threshold_factor <= 10.0, f"{where}.threshold_factor", f"expected 0.1..10, got {self.threshold_factor}")
+        require(
+            all(0.0 <= t < 1.0 for t in self.theta_min), f"{where}.theta_min", f"expected 0..1, got {self.theta_min}"
+        )
+        require(
+            0.0 < self.release_ratio <= 1.0, f"{where}.release_ratio", f"expected 0 < r <= 1, got {self.release_ratio}"
+        )
+        require(
+            0.1 <= self.threshold_factor <= 10.0,
+            f"{where}.threshold_factor",
+            f"expected 0.1..10, got {self.threshold_factor}",
+        )
         require(all(s > 0.0 for s in self.sigma), f"{where}.sigma", f"expected 7 values > 0, got {self.sigma}")
-        require(all(g >= 1.0 for g in self.corr_ticks), f"{where}.corr_ticks", f"expected 7 values >= 1, got {self.corr_ticks}")
-        require(all(k >= 0.0 for k in self.model_uncertainty), f"{where}.model_uncertainty",
-                f"expected 7 values >= 0, got {self.model_uncertainty}")
+        require(
+            all(g >= 1.0 for g in self.corr_ticks),
+            f"{where}.corr_ticks",
+            f"expected 7 values >= 1, got {self.corr_ticks}",
+        )
+        require(
+            all(k >= 0.0 for k in self.model_uncertainty),
+            f"{where}.model_uncertainty",
+            f"expected 7 values >= 0, got {self.model_uncertainty}",
+        )
         require(self.min_speed_rms > 0.0, f"{where}.min_speed_rms", f"expected > 0 m/s, got {self.min_speed_rms}")
-        require(0.0 < self.max_collinearity < 1.0, f"{where}.max_collinearity", f"expected 0..1, got {self.max_collinearity}")
+        require(
+            0.0 < self.max_collinearity < 1.0,
+            f"{where}.max_collinearity",
+            f"expected 0..1, got {self.max_collinearity}",
+        )
         require(0.0 < self.min_fill <= 1.0, f"{where}.min_fill", f"expected 0 < f <= 1, got {self.min_fill}")
-        require(-self.id_z < self.exclude_z <= self.id_z, f"{where}.exclude_z",
-                f"expected -id_z < exclude_z <= id_z ({self.id_z}), got {self.exclude_z}")
+        require(
+            -self.id_z < self.exclude_z <= self.id_z,
+            f"{where}.exclude_z",
+            f"expected -id_z < exclude_z <= id_z ({self.id_z}), got {self.exclude_z}",
+        )
         require(self.resolve_ratio > 0.0, f"{where}.resolve_ratio", f"expected > 0, got {self.resolve_ratio}")
-        require(self.exclude_sigma_ratio > 0.0, f"{where}.exclude_sigma_ratio", f"expected > 0, got {self.exclude_sigma_ratio}")
-        require(0.0 < self.id_consistency_alpha < 0.5, f"{where}.id_consistency_alpha",
-                f"expected 0 < alpha < 0.5, got {self.id_consistency_alpha}")
-        for name in ("sigma_tau_s", "huber_k", "band_z", "id_window_max_s", "id_min_s", "id_prior", "id_z",
-                     "id_reanchor_s", "id_stale_llr", "release_llr", "id_misfit"):
+        require(
+            self.exclude_sigma_ratio > 0.0,
+            f"{where}.exclude_sigma_ratio",
+            f"expected > 0, got {self.exclude_sigma_ratio}",
+        )
+        require(
+            0.0 < self.id_consistency_alpha < 0.5,
+            f"{where}.id_consistency_alpha",
+            f"expected 0 < alpha < 0.5, got {self.id_consistency_alpha}",
+        )
+        for name in (
+            "sigma_tau_s",
+            "huber_k",
+            "band_z",
+            "id_window_max_s",
+            "id_min_s",
+            "id_prior",
+            "id_z",
+            "id_reanchor_s",
+            "id_stale_llr",
+            "release_llr",
+            "id_misfit",
+        ):
             require(getattr(self, name) > 0.0, f"{where}.{name}", f"expected > 0, got {getattr(self, name)}")
         for name in ("sigma_warmup_s", "id_hold_s", "isolation_timeout_s", "id_settle_s"):
             require(getattr(self, name) >= 0.0, f"{where}.{name}", f"expected >= 0 s, got {getattr(self, name)}")
@@ -278,9 +352,18 @@ class DemConfig:
     comm_startup_s: float = 0.5  # comm tests start when a node was once OK or after this long (a node never heard of)
 
     def validate(self, where: str) -> None:
-        for name in ("suspension_fail_s", "suspension_pass_s", "comm_fail_s", "comm_pass_s", "ecu_fail_s",
-                     "ecu_pass_s", "comm_startup_s"):
-            require(0.0 <= getattr(self, name) <= 600.0, f"{where}.{name}", f"expected 0..600 s, got {getattr(self, name)}")
+        for name in (
+            "suspension_fail_s",
+            "suspension_pass_s",
+            "comm_fail_s",
+            "comm_pass_s",
+            "ecu_fail_s",
+            "ecu_pass_s",
+            "comm_startup_s",
+        ):
+            require(
+                0.0 <= getattr(self, name) <= 600.0, f"{where}.{name}", f"expected 0..600 s, got {getattr(self, name)}"
+            )
         for name in ("confirm_cycles", "aging_cycles", "healing_cycles"):
             require(1 <= getattr(self, name) <= 255, f"{where}.{name}", f"expected 1..255, got {getattr(self, name)}")
 

@@ -20,9 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ecu_fdi.core.calibration import DemConfig
-from ecu_fdi.core.dtc import DTC_TABLE, DtcDef, DtcError, Kind, dtc_to_str
-from ecu_fdi.core.tick import DtcEvent
 from ecu_fdi.contract.uds import (
     CONFIRMED_DTC,
     PENDING_DTC,
@@ -34,6 +31,9 @@ from ecu_fdi.contract.uds import (
     TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE,
     WARNING_INDICATOR_REQUESTED,
 )
+from ecu_fdi.core.calibration import DemConfig
+from ecu_fdi.core.dtc import DTC_TABLE, DtcDef, DtcError, Kind, dtc_to_str
+from ecu_fdi.core.tick import DtcEvent
 
 _FAILED_SET = TEST_FAILED | TEST_FAILED_THIS_OPERATION_CYCLE | PENDING_DTC | TEST_FAILED_SINCE_LAST_CLEAR
 _NOT_COMPLETED = TEST_NOT_COMPLETED_SINCE_LAST_CLEAR | TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE
@@ -120,7 +120,9 @@ class Dem:
         try:
             return self.index[dtc]
         except KeyError:
-            raise DtcError(f"Dem: expected a DTC of the table, got {dtc_to_str(dtc) if 0 <= dtc <= 0xFFFFFF else dtc}") from None
+            raise DtcError(
+                f"Dem: expected a DTC of the table, got {dtc_to_str(dtc) if 0 <= dtc <= 0xFFFFFF else dtc}"
+            ) from None
 
     def status(self, dtc: int) -> int:
         """The UDS status byte of ``dtc``."""
@@ -128,8 +130,10 @@ class Dem:
 
     def active(self) -> list[tuple[int, int, float, tuple[str, ...]]]:
         """``(dtc, status, est_change, candidates)`` of every DTC with testFailed set, in table order."""
-        return [(self.table[i].dtc, int(self.status_bytes[i]), float(self.est[i]), self.candidates[i])
-                for i in np.flatnonzero(self.status_bytes & TEST_FAILED)]
+        return [
+            (self.table[i].dtc, int(self.status_bytes[i]), float(self.est[i]), self.candidates[i])
+            for i in np.flatnonzero(self.status_bytes & TEST_FAILED)
+        ]
 
     def confirmed(self) -> list[int]:
         """DTCs with confirmedDTC set (what ReadDTCInformation 0x02 / mask 0x08 lists)."""
@@ -149,8 +153,12 @@ class Dem:
                 events.append(ev)
         return tuple(events)
 
-    def process(self, results: np.ndarray, est: Mapping[int, float] | None = None,
-                candidates: Mapping[int, tuple[str, ...]] | None = None) -> tuple[DtcEvent, ...]:
+    def process(
+        self,
+        results: np.ndarray,
+        est: Mapping[int, float] | None = None,
+        candidates: Mapping[int, tuple[str, ...]] | None = None,
+    ) -> tuple[DtcEvent, ...]:
         """One tick for every slot: ``results`` (n,) TestResult values in table order.
 
         ``est`` and ``candidates`` map slots to this tick's estimate and candidate set.
@@ -176,8 +184,9 @@ class Dem:
                 events.append(ev)
         return tuple(events)
 
-    def report(self, i: int, result: int, est_change: float = math.nan,
-               candidates: tuple[str, ...] | None = None) -> DtcEvent | None:
+    def report(
+        self, i: int, result: int, est_change: float = math.nan, candidates: tuple[str, ...] | None = None
+    ) -> DtcEvent | None:
         """One report for slot ``i``."""
         self.idle = False
         fresh = i in self._fresh_est
@@ -291,4 +300,3 @@ class Dem:
             if ev is not None:
                 events.append(ev)
         return tuple(events)
-

@@ -71,7 +71,9 @@ class Diagnostics:
         self._comp_rows = self.evaluator.comp_rows
         springs = [int(c) for c in self.evaluator.spring_comp]
         # identification group of each component: one per spring, one for the four dampers
-        self._comp_group = [springs.index(k) if k in springs else self.evaluator.n_groups - 1 for k in range(len(COMPONENTS))]  # (8, 7) residuals of each component
+        self._comp_group = [
+            springs.index(k) if k in springs else self.evaluator.n_groups - 1 for k in range(len(COMPONENTS))
+        ]  # (8, 7) residuals of each component
         self._startup = ticks(cal.dem.comm_startup_s, cal.ecu.dt) if cal.dem.comm_startup_s > 0 else 0
         self.reset()
 
@@ -87,11 +89,26 @@ class Diagnostics:
         self._nis_cands: tuple[str, ...] | None = None
         self.dem.idle = False
 
-    def step(self, r: np.ndarray, S: np.ndarray, usable: np.ndarray, scale: np.ndarray | None,
-             node_status: np.ndarray, overrun: bool = False) -> DiagResult:
+    def step(
+        self,
+        r: np.ndarray,
+        S: np.ndarray,
+        usable: np.ndarray,
+        scale: np.ndarray | None,
+        node_status: np.ndarray,
+        overrun: bool = False,
+    ) -> DiagResult:
         ev = self.evaluator.step(r, S, usable, scale)
-        iso = self.isolator.step(ev.alarms, ev.completed, ev.estimates, ev.est_sigma, ev.id_ready,
-                                 ev.component_completed, ev.sigma_reach, ev.version)
+        iso = self.isolator.step(
+            ev.alarms,
+            ev.completed,
+            ev.estimates,
+            ev.est_sigma,
+            ev.id_ready,
+            ev.component_completed,
+            ev.sigma_reach,
+            ev.version,
+        )
         res = self._results
         dirty = False  # did any monitor's result change since the last tick?
         est: dict[int, float] | None = None
@@ -136,7 +153,9 @@ class Diagnostics:
             self._seen_ok |= ok
             on = self._seen_ok | enabled
             res[self._missing] = np.where(on, np.where(ns == NodeStatus.MISSING, _FAILED, _PASSED), _NC)
-            res[self._invalid] = np.where(on, np.where(ns == NodeStatus.INVALID, _FAILED, np.where(ok, _PASSED, _NC)), _NC)
+            res[self._invalid] = np.where(
+                on, np.where(ns == NodeStatus.INVALID, _FAILED, np.where(ok, _PASSED, _NC)), _NC
+            )
         value = _FAILED if overrun else _PASSED
         if res[self._overrun] != value:
             res[self._overrun] = value
@@ -156,7 +175,7 @@ class Diagnostics:
         ``active``: the list :meth:`active` returned this tick, if the caller has it already.
         """
         flags = [False] * N_COMP
-        for dtc, status, _est, cands in self.dem.active() if active is None else active:
+        for _dtc, status, _est, cands in self.dem.active() if active is None else active:
             if status & CONFIRMED_DTC:
                 for c in cands:
                     flags[COMPONENTS.index(c)] = True

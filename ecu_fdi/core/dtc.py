@@ -96,8 +96,10 @@ def str_to_dtc(text: str) -> int:
     """Inverse of :func:`dtc_to_str`: ``"C1A10-92" -> 0x5A1092`` (case-insensitive)."""
     m = _DTC_RE.match(text.strip().upper()) if isinstance(text, str) else None
     if m is None:
-        raise DtcError(f"DTC text: expected a letter PCBU, a digit 0-3, three hex digits, '-' and the failure-type byte "
-                       f"(e.g. 'C1A10-92'), got {text!r}")
+        raise DtcError(
+            f"DTC text: expected a letter PCBU, a digit 0-3, three hex digits, '-' and the failure-type byte "
+            f"(e.g. 'C1A10-92'), got {text!r}"
+        )
     letter, first, rest, ftb = m.groups()
     base = (_LETTERS.index(letter) << 14) | (int(first) << 12) | int(rest, 16)
     return (base << 8) | int(ftb, 16)
@@ -109,44 +111,96 @@ _CORNER_TEXT = {"FL": "front left", "FR": "front right", "RL": "rear left", "RR"
 def _table() -> tuple[DtcDef, ...]:
     rows: list[DtcDef] = []
     for i, corner in enumerate(CORNERS):
-        rows.append(DtcDef(
-            make_dtc("C", f"1A1{i}", FTB_PERFORMANCE), Kind.COMPONENT, f"Ks{i + 1}", Severity.CHECK_AT_NEXT_HALT, True,
-            f"Suspension spring {corner} ({_CORNER_TEXT[corner]}): stiffness out of tolerance",
-            f"Res{i + 1} (spring force rate vs compression speed) shows a stiffness change beyond the "
-            "nominal tolerance: broken coil, sagged or wrong spring"))
+        rows.append(
+            DtcDef(
+                make_dtc("C", f"1A1{i}", FTB_PERFORMANCE),
+                Kind.COMPONENT,
+                f"Ks{i + 1}",
+                Severity.CHECK_AT_NEXT_HALT,
+                True,
+                f"Suspension spring {corner} ({_CORNER_TEXT[corner]}): stiffness out of tolerance",
+                f"Res{i + 1} (spring force rate vs compression speed) shows a stiffness change beyond the "
+                "nominal tolerance: broken coil, sagged or wrong spring",
+            )
+        )
     for i, corner in enumerate(CORNERS):
-        rows.append(DtcDef(
-            make_dtc("C", f"1A2{i}", FTB_PERFORMANCE), Kind.COMPONENT, f"Bs{i + 1}", Severity.CHECK_AT_NEXT_HALT, True,
-            f"Suspension damper {corner} ({_CORNER_TEXT[corner]}): damping rate out of tolerance",
-            "the damper residuals (body forces vs suspension forces) show a damping change beyond the "
-            "nominal tolerance: oil loss, worn valve, seized or wrong damper"))
-    rows.append(DtcDef(
-        make_dtc("C", "1A30", FTB_PERFORMANCE), Kind.NOT_ISOLABLE, "SUSPENSION", Severity.CHECK_AT_NEXT_HALT, True,
-        "Suspension fault not isolable (see candidates)",
-        "residuals fire in a pattern no single component explains (several faults, e.g. two dampers "
-        "with the signature of one, or a partial signature); the candidate mask lists the suspects"))
-    comm_base = {"CORNER_FL": "1A10", "CORNER_FR": "1A11", "CORNER_RL": "1A12", "CORNER_RR": "1A13", "BMU": "0125",
-                 "PTS": "1A14"}
-    comm_name = {"CORNER_FL": "corner sensor module FL", "CORNER_FR": "corner sensor module FR",
-                 "CORNER_RL": "corner sensor module RL", "CORNER_RR": "corner sensor module RR",
-                 "BMU": "body motion unit (multi-axis acceleration sensor module)",
-                 "PTS": "powertrain and steering node"}
+        rows.append(
+            DtcDef(
+                make_dtc("C", f"1A2{i}", FTB_PERFORMANCE),
+                Kind.COMPONENT,
+                f"Bs{i + 1}",
+                Severity.CHECK_AT_NEXT_HALT,
+                True,
+                f"Suspension damper {corner} ({_CORNER_TEXT[corner]}): damping rate out of tolerance",
+                "the damper residuals (body forces vs suspension forces) show a damping change beyond the "
+                "nominal tolerance: oil loss, worn valve, seized or wrong damper",
+            )
+        )
+    rows.append(
+        DtcDef(
+            make_dtc("C", "1A30", FTB_PERFORMANCE),
+            Kind.NOT_ISOLABLE,
+            "SUSPENSION",
+            Severity.CHECK_AT_NEXT_HALT,
+            True,
+            "Suspension fault not isolable (see candidates)",
+            "residuals fire in a pattern no single component explains (several faults, e.g. two dampers "
+            "with the signature of one, or a partial signature); the candidate mask lists the suspects",
+        )
+    )
+    comm_base = {
+        "CORNER_FL": "1A10",
+        "CORNER_FR": "1A11",
+        "CORNER_RL": "1A12",
+        "CORNER_RR": "1A13",
+        "BMU": "0125",
+        "PTS": "1A14",
+    }
+    comm_name = {
+        "CORNER_FL": "corner sensor module FL",
+        "CORNER_FR": "corner sensor module FR",
+        "CORNER_RL": "corner sensor module RL",
+        "CORNER_RR": "corner sensor module RR",
+        "BMU": "body motion unit (multi-axis acceleration sensor module)",
+        "PTS": "powertrain and steering node",
+    }
     for node in SENSOR_NODES:
-        rows.append(DtcDef(
-            make_dtc("U", comm_base[node], FTB_MISSING_MESSAGE), Kind.COMM, node, Severity.MAINTENANCE_ONLY, False,
-            f"Lost communication with {comm_name[node]}: missing message",
-            "a message of the node timed out or never arrived (deadline monitoring); the residuals that "
-            "use its signals are suspended"))
-        rows.append(DtcDef(
-            make_dtc("U", comm_base[node], FTB_INVALID_DATA), Kind.COMM, node, Severity.MAINTENANCE_ONLY, False,
-            f"Invalid data received from {comm_name[node]}",
-            "frames of the node arrive but fail the end-to-end checks (CRC, alive counter), so its E2E "
-            "state is INVALID; the residuals that use its signals are suspended"))
-    rows.append(DtcDef(
-        make_dtc("U", "3000", FTB_SUPERVISION_SW), Kind.ECU, "ECU", Severity.MAINTENANCE_ONLY, False,
-        "Control module: cycle deadline overrun",
-        "the live shell's deadline supervision saw a cycle finish after its deadline (CPU overload); "
-        "that cycle's verdicts may be late"))
+        rows.append(
+            DtcDef(
+                make_dtc("U", comm_base[node], FTB_MISSING_MESSAGE),
+                Kind.COMM,
+                node,
+                Severity.MAINTENANCE_ONLY,
+                False,
+                f"Lost communication with {comm_name[node]}: missing message",
+                "a message of the node timed out or never arrived (deadline monitoring); the residuals that "
+                "use its signals are suspended",
+            )
+        )
+        rows.append(
+            DtcDef(
+                make_dtc("U", comm_base[node], FTB_INVALID_DATA),
+                Kind.COMM,
+                node,
+                Severity.MAINTENANCE_ONLY,
+                False,
+                f"Invalid data received from {comm_name[node]}",
+                "frames of the node arrive but fail the end-to-end checks (CRC, alive counter), so its E2E "
+                "state is INVALID; the residuals that use its signals are suspended",
+            )
+        )
+    rows.append(
+        DtcDef(
+            make_dtc("U", "3000", FTB_SUPERVISION_SW),
+            Kind.ECU,
+            "ECU",
+            Severity.MAINTENANCE_ONLY,
+            False,
+            "Control module: cycle deadline overrun",
+            "the live shell's deadline supervision saw a cycle finish after its deadline (CPU overload); "
+            "that cycle's verdicts may be late",
+        )
+    )
     return tuple(rows)
 
 
@@ -194,8 +248,10 @@ def node_dtc(node: str, failure: str) -> DtcDef:
 def format_table() -> str:
     """The DTC table as text (what ``ecu-fdi dtcs`` prints)."""
     head = ("DTC", "hex", "subject", "severity", "lamp", "text")
-    rows = [(d.code, f"0x{d.dtc:06X}", d.subject, d.severity.text, "yes" if d.warning_indicator else "no", d.text)
-            for d in DTC_TABLE]
+    rows = [
+        (d.code, f"0x{d.dtc:06X}", d.subject, d.severity.text, "yes" if d.warning_indicator else "no", d.text)
+        for d in DTC_TABLE
+    ]
     widths = [max(len(r[i]) for r in (head, *rows)) for i in range(len(head) - 1)]
     lines = []
     for r, d in zip((head, *rows), (None, *DTC_TABLE), strict=True):

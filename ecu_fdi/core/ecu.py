@@ -131,8 +131,10 @@ class FrameTicker:
         t = clock.ecu_time(frame.timestamp)
         last = self.t_last_frame
         if last is not None and t < last:
-            raise TimeError(f"time runs backwards: a frame stamped {frame.timestamp:.6f} after one at "
-                            f"{last * clock.scale + clock.origin:.6f}")
+            raise TimeError(
+                f"time runs backwards: a frame stamped {frame.timestamp:.6f} after one at "
+                f"{last * clock.scale + clock.origin:.6f}"
+            )
         outs: list[TickOutput] = []
         if t - clock.next_time() > self.max_gap_s:
             # the tick before the gap, so that the frames before it are seen, then power off and on

@@ -39,12 +39,16 @@ class EvalResult:
     alarms: np.ndarray  # (7,) bool: the residual's test fails
     completed: np.ndarray  # (7,) bool: False = not completed (no verdict this tick)
     thresholds: np.ndarray  # (7,) displayed adaptive threshold, residual units
-    stat: np.ndarray  # (7,) T / critical value of the most significant complete window (>1: significant), NaN if not completed
+    stat: (
+        np.ndarray
+    )  # (7,) T / critical value of the most significant complete window (>1: significant), NaN if not completed
     estimates: np.ndarray  # (8,) identified relative change, NaN outside an identification
     est_sigma: np.ndarray  # (8,) its standard deviation, NaN outside an identification
     id_ready: np.ndarray  # (8,) bool: the identification has at least id_min_s of data
     component_completed: np.ndarray  # (8,) bool: every residual of the component completed with it excited
-    sigma_reach: np.ndarray | None = None  # (8,) the sigma the identification reaches over id_window_max_s at this excitation
+    sigma_reach: np.ndarray | None = (
+        None  # (8,) the sigma the identification reaches over id_window_max_s at this excitation
+    )
     version: int = 0  # changes whenever any field other than the thresholds changes (cheap change detection)
 
 
@@ -68,8 +72,10 @@ class Evaluator:
         dt = self.dt = cal.ecu.dt
         fsm = self.fsm = np.asarray(fsm, dtype=bool)
         if fsm.shape != (N_RES, N_COMP) or fsm.sum(axis=1).max() > 2:
-            raise EvaluationError(f"fault signature matrix: expected ({N_RES}, {N_COMP}) with at most 2 faults per "
-                                  f"residual, got shape {fsm.shape}")
+            raise EvaluationError(
+                f"fault signature matrix: expected ({N_RES}, {N_COMP}) with at most 2 faults per "
+                f"residual, got shape {fsm.shape}"
+            )
         # -- row structure: the (up to 2) components of each residual, in slots 0 and 1
         self.comp_idx = np.zeros((N_RES, 2), dtype=np.intp)
         self.slot_valid = np.zeros((N_RES, 2), dtype=bool)
@@ -128,8 +134,10 @@ class Evaluator:
         self.prior_eye = self.prior_info * np.eye(len(self.damper_comp))
         self.gamma_d = float(self.gamma[self.damper_rows].mean())
         # component -> its (row, slot) pairs, padded with a pointer to a constant True
-        pairs = [[j * 2 + s for j in range(N_RES) for s in range(2) if self.slot_valid[j, s] and self.comp_idx[j, s] == k]
-                 for k in range(N_COMP)]
+        pairs = [
+            [j * 2 + s for j in range(N_RES) for s in range(2) if self.slot_valid[j, s] and self.comp_idx[j, s] == k]
+            for k in range(N_COMP)
+        ]
         width = max(len(p) for p in pairs)
         self.comp_pairs = np.array([p + [N_RES * 2] * (width - len(p)) for p in pairs], dtype=np.intp)
         self.comp_rows = fsm.T.copy()  # (8, 7) residuals of each component
@@ -188,8 +196,16 @@ class Evaluator:
 
     def _freeze(self) -> None:
         """Read-only snapshots of the held verdicts (returned unchanged until the next block)."""
-        held = [self.alarm, self.completed, self.stat, self.est.copy(), self.est_sig.copy(), self.id_ready.copy(),
-                self.comp_completed, self.sig_reach.copy()]
+        held = [
+            self.alarm,
+            self.completed,
+            self.stat,
+            self.est.copy(),
+            self.est_sig.copy(),
+            self.id_ready.copy(),
+            self.comp_completed,
+            self.sig_reach.copy(),
+        ]
         for a in held:
             a.flags.writeable = False
         self._held = held
@@ -207,9 +223,11 @@ class Evaluator:
             if scale is not None:
                 self.Cb[i] = scale
         except (ValueError, TypeError) as exc:
-            raise EvaluationError(f"evaluator input: expected r ({N_RES},), S ({N_RES}, {N_COMP}), usable ({N_RES},) and "
-                                  f"scale ({N_RES},), got shapes {np.shape(r)}, {np.shape(S)}, {np.shape(usable)}, "
-                                  f"{np.shape(scale)}: {exc}") from None
+            raise EvaluationError(
+                f"evaluator input: expected r ({N_RES},), S ({N_RES}, {N_COMP}), usable ({N_RES},) and "
+                f"scale ({N_RES},), got shapes {np.shape(r)}, {np.shape(S)}, {np.shape(usable)}, "
+                f"{np.shape(scale)}: {exc}"
+            ) from None
         # tau_j = sum_k (theta_min_k + z sigma_theta_k) |x_k(t)| + z sigma_j sqrt(nu_j): the adaptive threshold
         thresholds = np.einsum("jk,jk->j", self.thr_coef, np.abs(self.Sb[i])) + self.thr0
         self.bi = i + 1
@@ -227,13 +245,17 @@ class Evaluator:
                 self._masked = [alarm & u, completed & u, np.where(u, stat, np.nan), comp_completed & ~lost]
             alarm, completed, stat, comp_completed = self._masked
             thresholds = np.where(u, thresholds, self.thr0)  # no regressor without inputs: the noise band
-        return EvalResult(alarm, completed, thresholds, stat, est, est_sig, id_ready, comp_completed, reach, self.version)
+        return EvalResult(
+            alarm, completed, thresholds, stat, est, est_sig, id_ready, comp_completed, reach, self.version
+        )
 
     def _block(self, with_scale: bool) -> None:
         """Fold the block into the windows; update tests, noise level and identification."""
         cfg = self.cfg
         R, U = self.Rb, self.Ub
-        X = self.Sb.reshape(self.B, -1)[:, self.flat] * self.slot_valid  # (B, 7, 2) regressors of each residual's faults
+        X = (
+            self.Sb.reshape(self.B, -1)[:, self.flat] * self.slot_valid
+        )  # (B, 7, 2) regressors of each residual's faults
         u = U & np.isfinite(R) & np.isfinite(X).all(axis=2)
         if not u.all():
             R = np.where(u, R, 0.0)
@@ -419,8 +441,11 @@ class Evaluator:
                 continue
             changed = True
             self.id_age[g] += B
-            if (self.id_settle and self.id_settle <= self.id_age[g] < self.id_settle + B
-                    and (not g_ok[g] or self.id_s2[g] > self.cfg.id_misfit)):
+            if (
+                self.id_settle
+                and self.id_settle <= self.id_age[g] < self.id_settle + B
+                and (not g_ok[g] or self.id_s2[g] > self.cfg.id_misfit)
+            ):
                 self._restart(g)  # once: the early data were the filters' response to the onset
             if not a:  # frozen while the alarm is off, dropped id_hold_s later
                 off[g] += B
@@ -473,8 +498,9 @@ class Evaluator:
                 self.est_sig[self.damper_comp] = np.sqrt(var * s2)
                 # information of the data alone, scaled to the capped window: the sigma it would reach
                 grow = self.id_cap / max(int(n_acc[g]), 1) if n_acc[g] < self.id_cap else 1.0
-                self.sig_reach[self.damper_comp] = np.sqrt(s2 / (np.maximum(1.0 / var - self.prior_info, 0.0) * grow
-                                                                 + self.prior_info))
+                self.sig_reach[self.damper_comp] = np.sqrt(
+                    s2 / (np.maximum(1.0 / var - self.prior_info, 0.0) * grow + self.prior_info)
+                )
         if not changed:
             return
         est, sig = self.est, self.est_sig

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.core.calibration import EvalConfig
 from ecu_fdi.core.signature import FSM
-from ecu_fdi.contract.names import COMPONENTS
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,7 +45,9 @@ class Isolation:
 HEALTHY = Isolation(None, (), math.nan, True)
 
 
-def consistent_columns(alarms: np.ndarray, completed: np.ndarray, fsm: np.ndarray = FSM) -> tuple[np.ndarray, np.ndarray]:
+def consistent_columns(
+    alarms: np.ndarray, completed: np.ndarray, fsm: np.ndarray = FSM
+) -> tuple[np.ndarray, np.ndarray]:
     """``(match, explains)`` per column (bool, one per component).
 
     ``match[k]``: column k equals the alarms on every completed residual and covers all
@@ -70,7 +72,9 @@ class Isolator:
         self.z = float(cfg.id_z)
         self.exclude_z = float(cfg.exclude_z)
         self.exclude_sigma = cfg.exclude_sigma_ratio * self.theta_min  # an estimate this uncertain shows nothing
-        self.resolve = cfg.resolve_ratio * self.theta_min  # the identification resolves a damper that reaches this sigma
+        self.resolve = (
+            cfg.resolve_ratio * self.theta_min
+        )  # the identification resolves a damper that reaches this sigma
         self.partial = bool(cfg.isolate_partial)
         self.timeout_ticks = int(cfg.isolation_timeout_s / dt + 1e-9)
         # dampers: the components whose residuals hold more than one component (identified jointly)
@@ -98,8 +102,9 @@ class Isolator:
         """Components changed beyond the tolerance with confidence: ``|theta| - id_z sigma > theta_min``."""
         return np.abs(estimates) - self.z * sigma > self.theta_min
 
-    def unresolved(self, estimates: np.ndarray, sigma: np.ndarray, sig: np.ndarray, excited: np.ndarray,
-                   reach: np.ndarray) -> np.ndarray:
+    def unresolved(
+        self, estimates: np.ndarray, sigma: np.ndarray, sig: np.ndarray, excited: np.ndarray, reach: np.ndarray
+    ) -> np.ndarray:
         """Dampers that block isolating another one: the identification resolves them at the
         tolerance within its window (excited, ``sigma_reach <= resolve_ratio theta_min``: a
         change of theirs would show) and not shown unchanged: ``|theta| + exclude_z sigma < theta_min`` with
@@ -109,9 +114,17 @@ class Isolator:
         shown_unchanged = (mag + self.exclude_z * sigma < self.theta_min) & (sigma <= self.exclude_sigma)
         return self.damper & ~sig & excited & (reach <= self.resolve) & ~shown_unchanged
 
-    def step(self, alarms: np.ndarray, completed: np.ndarray, estimates: np.ndarray, est_sigma: np.ndarray,
-             id_ready: np.ndarray, excited: np.ndarray | None = None, sigma_reach: np.ndarray | None = None,
-             version: int | None = None) -> Isolation:
+    def step(
+        self,
+        alarms: np.ndarray,
+        completed: np.ndarray,
+        estimates: np.ndarray,
+        est_sigma: np.ndarray,
+        id_ready: np.ndarray,
+        excited: np.ndarray | None = None,
+        sigma_reach: np.ndarray | None = None,
+        version: int | None = None,
+    ) -> Isolation:
         """This tick's verdict. ``excited`` (8,): the component's corner moves enough for its
         tests; ``sigma_reach`` (8,): the sigma its identification reaches over the capped window
         (defaults: all excited, reach = est_sigma). ``version`` (EvalResult.version): equal to
@@ -121,7 +134,9 @@ class Isolator:
         else:
             excited = np.ones(len(COMPONENTS), dtype=bool) if excited is None else np.asarray(excited, dtype=bool)
             reach = est_sigma if sigma_reach is None else sigma_reach
-            raw = self._decide(np.asarray(alarms, dtype=bool), completed, estimates, est_sigma, id_ready, excited, reach)
+            raw = self._decide(
+                np.asarray(alarms, dtype=bool), completed, estimates, est_sigma, id_ready, excited, reach
+            )
             self._version, self._raw = version, raw
         if raw is None:
             self.undecided_ticks = 0
@@ -169,8 +184,12 @@ class Isolator:
                 strong_fit = bool(np.array_equal(self.fsm[:, strong].any(axis=1)[known], alarms[known]))
                 if (strong.sum() >= 2 and strong_fit) or n_match >= 2:
                     pass  # a double damper fault, or a signature several columns match: candidate set
-                elif (held is not None and sig[held] and strong.sum() <= int(strong[held])
-                      and not (alarms & ~self.fsm[:, held]).any()):
+                elif (
+                    held is not None
+                    and sig[held]
+                    and strong.sum() <= int(strong[held])
+                    and not (alarms & ~self.fsm[:, held]).any()
+                ):
                     # the isolated damper, while the evidence stays consistent (a fading signature,
                     # another damper's estimate wandering near the tolerance): only a second damper
                     # beyond tolerance or an alarm outside its column revokes it
@@ -181,9 +200,13 @@ class Isolator:
                         decided, suspects = False, suspects | blockers  # another damper may be changed too: wait
                     else:
                         component = COMPONENTS[int(np.flatnonzero(match)[0])]
-                elif (self.partial and sig.sum() == 1 and not (strong & ~sig).any()
-                      and not (alarms & ~self.fsm[:, sig].any(axis=1)).any()
-                      and not self.unresolved(estimates, est_sigma, sig, excited, reach).any()):
+                elif (
+                    self.partial
+                    and sig.sum() == 1
+                    and not (strong & ~sig).any()
+                    and not (alarms & ~self.fsm[:, sig].any(axis=1)).any()
+                    and not self.unresolved(estimates, est_sigma, sig, excited, reach).any()
+                ):
                     # the joint estimate names one damper and the alarms lie within its column: the
                     # rest of its tests are just slower (Bs1 shows in three residuals, each weaker than
                     # the joint estimate that pools them)

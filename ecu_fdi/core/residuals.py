@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ecu_fdi.core.calibration import Calibration, VehicleNominal
 from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS, RESIDUALS
+from ecu_fdi.core.calibration import Calibration, VehicleNominal
 from ecu_fdi.core.kalman import KalmanBank, SteadyState, design
 from ecu_fdi.core.signature import BODY_DERIVATIVE_CHANNELS, BODY_VALUE_CHANNELS, RESIDUAL_DEFS, channel_mask
-from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS, RESIDUALS
 
 N_RES = len(RESIDUALS)
 N_COMP = len(COMPONENTS)
@@ -68,9 +68,12 @@ def generalised_forces(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.nd
     """[Fz', Tx', Ty'] that the body motion requires from the suspension, shape (..., 3)."""
     n = nominal
     vx, vy, vz, wx, wy, wz, ph, th = (
-        _get(sig, k, "sig") for k in ("BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY", "BodyRateZ", "BodyRoll", "BodyPitch")
+        _get(sig, k, "sig")
+        for k in ("BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY", "BodyRateZ", "BodyRoll", "BodyPitch")
     )
-    dvx, dvy, dvz, dwx, dwy = (_get(deriv, k, "deriv") for k in ("BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY"))
+    dvx, dvy, dvz, dwx, dwy = (
+        _get(deriv, k, "deriv") for k in ("BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY")
+    )
     torque = sum(_get(sig, f"MotorTorque_{c}", "sig") for c in CORNERS)
     # Euler's equations in the body frame (total force and moment on the sprung mass)
     Fx = n.m * (dvx + wy * vz - wz * vy)
@@ -233,7 +236,9 @@ class ResidualGenerator:
         self._S_flat = self._S.reshape(-1)
         self._usable = np.zeros(N_RES, dtype=bool)
         self._scale = np.zeros(N_RES)
-        self._sample = ResidualSample(_readonly(self._r), _readonly(self._S), _readonly(self._usable), _readonly(self._scale))
+        self._sample = ResidualSample(
+            _readonly(self._r), _readonly(self._S), _readonly(self._usable), _readonly(self._scale)
+        )
         self.reset()
 
     # -- construction ---------------------------------------------------------------------
@@ -256,11 +261,15 @@ class ResidualGenerator:
         # p rows act on u_p = [Fs(4), g(3)], q rows on u_q = [v(4), b(3), Fs(4)]
         for i, rd in enumerate(springs):
             # y_i = Fs_i / Ks_i + int(-v_i)
-            chans.append((i, rd.channels, rd.derivative_channels, np.r_[e4[i] / Ks[i], z3], np.r_[-e4[i], z3, z4], False))
+            chans.append(
+                (i, rd.channels, rd.derivative_channels, np.r_[e4[i] / Ks[i], z3], np.r_[-e4[i], z3, z4], False)
+            )
         for j, rd in enumerate(dampers):
             cP = C[j] @ P
             # y_j = c.P g + int(c.P b - c.Fs - c.(Bs v))  (c: the warp-free combination of ResA..D)
-            chans.append((4 + j, rd.channels, rd.derivative_channels, np.r_[z4, cP], np.r_[-C[j] * Bs, cP, -C[j]], False))
+            chans.append(
+                (4 + j, rd.channels, rd.derivative_channels, np.r_[z4, cP], np.r_[-C[j] * Bs, cP, -C[j]], False)
+            )
         s_map: list[tuple[int, int, float, int]] = []  # (S row, S column, coefficient, channel)
         for i, rd in enumerate(springs):
             # regressor int v_i: dRes_i/dtheta(Ks_i) = v_i

@@ -21,12 +21,21 @@ from typing import Any
 import numpy as np
 from cantools.database.can import Database, Message, Signal
 
-from ecu_fdi.core.calibration import RxConfig
 from ecu_fdi.contract.dbc import ECU_NODE, cycle_time_s, raw_limits
-from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, E2ESpec, E2EStatus, check, counter_of, e2e_spec
+from ecu_fdi.contract.e2e import (
+    COUNTER_MODULO,
+    COUNTER_SIGNAL,
+    CRC_SIGNAL,
+    E2ESpec,
+    E2EStatus,
+    check,
+    counter_of,
+    e2e_spec,
+)
 from ecu_fdi.contract.errors import ContractError
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import CHANNELS, SENSOR_NODES
+from ecu_fdi.core.calibration import RxConfig
 from ecu_fdi.core.tick import NodeStatus, TickInput
 
 #: Rejection reasons, in report order.
@@ -67,18 +76,45 @@ class _Slot:
 
     __slots__ = (
         # tables
-        "name", "frame_id", "length", "spec", "decode", "ranges", "chans", "channel_idx",
-        "node", "cycle_s", "timeout_s",
+        "name",
+        "frame_id",
+        "length",
+        "spec",
+        "decode",
+        "ranges",
+        "chans",
+        "channel_idx",
+        "node",
+        "cycle_s",
+        "timeout_s",
         # state
-        "last_counter", "last_valid_t", "timed_out", "new", "sm", "win", "win_i", "ok", "err",
+        "last_counter",
+        "last_valid_t",
+        "timed_out",
+        "new",
+        "sm",
+        "win",
+        "win_i",
+        "ok",
+        "err",
         # counts
-        "n_received", "n_crc", "n_counter", "n_range", "n_dlc", "n_timeout", "n_gradient",
+        "n_received",
+        "n_crc",
+        "n_counter",
+        "n_range",
+        "n_dlc",
+        "n_timeout",
+        "n_gradient",
         # gradient plausibility: (signal, max rate, noise band, scale, offset), the reference frame's values
-        "grad", "ref_t", "ref",
+        "grad",
+        "ref_t",
+        "ref",
+        "ref_counter",
     )
 
-    def __init__(self, message: Message, spec: E2ESpec, node: int, cycle_s: float | None, timeout_s: float | None,
-                 window: int) -> None:
+    def __init__(
+        self, message: Message, spec: E2ESpec, node: int, cycle_s: float | None, timeout_s: float | None, window: int
+    ) -> None:
         self.name = message.name
         self.frame_id = message.frame_id
         self.length = message.length
@@ -108,6 +144,7 @@ class _Slot:
         self.grad: tuple[tuple[str, float, float, float, float], ...] = ()
         self.ref_t: float | None = None
         self.ref: list[float] = []
+        self.ref_counter = 0
 
 
 def _receivers(message: Message) -> set[str]:
@@ -125,8 +162,9 @@ class Receiver:
     the frames stamped before ``t``.
     """
 
-    def __init__(self, db: Database, cal_rx: RxConfig, node: str = ECU_NODE,
-                 sensor_sigma: dict[str, float] | None = None) -> None:
+    def __init__(
+        self, db: Database, cal_rx: RxConfig, node: str = ECU_NODE, sensor_sigma: dict[str, float] | None = None
+    ) -> None:
         node_names = [n.name for n in db.nodes]
         if node not in node_names:
             raise ContractError(f"DBC: receiving node {node!r} not found, expected one of {', '.join(node_names)}")
@@ -159,8 +197,9 @@ class Receiver:
                 raise ContractError(f"{where}: expected at most one sensor node as sender, got {', '.join(senders)}")
             cycle = cycle_time_s(message)
             timeout = None if cycle is None else cal_rx.timeout_cycles * cycle
-            self._slots[key] = _Slot(message, spec, SENSOR_NODES.index(senders[0]) if senders else -1, cycle, timeout,
-                                     self._window)
+            self._slots[key] = _Slot(
+                message, spec, SENSOR_NODES.index(senders[0]) if senders else -1, cycle, timeout, self._window
+            )
         self._slot_list = tuple(self._slots.values())
 
         # Channel -> message mapping by signal name, every channel exactly once.
@@ -177,8 +216,10 @@ class Receiver:
             if len(found) != 1:
                 got = "none" if not found else ", ".join(s.name for s in found)
                 raise ContractError(
-                    f"DBC: channel {name!r} of ecu_fdi.contract.names.CHANNELS: expected a signal received by {node} in "
-                    f"exactly one message it consumes ({', '.join(s.name for s in self._slot_list)}), got {got}")
+                    f"DBC: channel {name!r} of ecu_fdi.contract.names.CHANNELS: expected a signal received by {node} "
+                    "in "
+                    f"exactly one message it consumes ({', '.join(s.name for s in self._slot_list)}), got {got}"
+                )
             sig = signals[name]
             chans.setdefault(found[0], []).append((name, ci, float(sig.scale), float(sig.offset)))
         for slot, entries in chans.items():
@@ -196,8 +237,10 @@ class Receiver:
         for ni, sensor in enumerate(SENSOR_NODES):
             if not any(s.node == ni for s in self._slot_list):
                 raise ContractError(
-                    f"DBC: sensor node {sensor!r} of ecu_fdi.contract.names.SENSOR_NODES: expected it to send at least one "
-                    f"message that {node} consumes, got none")
+                    f"DBC: sensor node {sensor!r} of ecu_fdi.contract.names.SENSOR_NODES: expected it to send at "
+                    "least one "
+                    f"message that {node} consumes, got none"
+                )
 
         self._values = [math.nan] * len(CHANNELS)
         self._t0: float | None = None
@@ -273,15 +316,20 @@ class Receiver:
             t = frame.timestamp
             ref, ref_t = s.ref, s.ref_t
             values = [raw[name] * scale + offset for name, _, _, scale, offset in grad]
+            counter = counter_of(data)
             if ref_t is not None:
+                # time since the reference: its stamps, but at least the cycles its alive
+                # counter says passed (frames queued and stamped on arrival come in bursts)
                 dt = t - ref_t
+                if s.cycle_s is not None:
+                    dt = max(dt, ((counter - s.ref_counter) % COUNTER_MODULO) * s.cycle_s)
                 for k, (_, rate, band, _, _) in enumerate(grad):
                     if abs(values[k] - ref[k]) > rate * dt + band:
                         s.n_gradient += 1
                         self._n_rejected += 1
                         self._sm_check(s, _P_ERROR)
                         return
-            s.ref, s.ref_t = values, t
+            s.ref, s.ref_t, s.ref_counter = values, t, counter
         s.n_received += 1
         s.last_valid_t = frame.timestamp
         s.timed_out = False
@@ -471,8 +519,13 @@ class Receiver:
                 "cycle_s": s.cycle_s,
                 "timeout_s": s.timeout_s,
                 "received": s.n_received,
-                "rejected": {"crc": s.n_crc, "counter": s.n_counter, "timeout": s.n_timeout, "range": s.n_range,
-                             "gradient": s.n_gradient,
-                             "dlc": s.n_dlc},
+                "rejected": {
+                    "crc": s.n_crc,
+                    "counter": s.n_counter,
+                    "timeout": s.n_timeout,
+                    "range": s.n_range,
+                    "gradient": s.n_gradient,
+                    "dlc": s.n_dlc,
+                },
             }
         return out

@@ -128,7 +128,10 @@ DETECTABLE: np.ndarray = FSM.any(axis=0)
 
 #: Ib: a single fault of the component has a signature no other single fault has.
 ISOLABLE: np.ndarray = np.array(
-    [DETECTABLE[k] and not any(np.array_equal(FSM[:, k], FSM[:, m]) for m in range(FSM.shape[1]) if m != k) for k in range(FSM.shape[1])]
+    [
+        DETECTABLE[k] and not any(np.array_equal(FSM[:, k], FSM[:, m]) for m in range(FSM.shape[1]) if m != k)
+        for k in range(FSM.shape[1])
+    ]
 )
 DETECTABLE.flags.writeable = False
 ISOLABLE.flags.writeable = False

@@ -18,6 +18,7 @@ import numpy as np
 
 from ecu_fdi.contract.frame import Frame
 
+
 class NodeStatus(enum.IntEnum):
     """Communication status of one sensor node, as seen by the receive path."""
 

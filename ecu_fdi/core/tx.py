@@ -30,7 +30,7 @@ import numpy as np
 from cantools.database.can import Database, Signal
 
 from ecu_fdi.contract.dbc import cycle_time_s
-from ecu_fdi.contract.e2e import CRC_SIGNAL, COUNTER_SIGNAL, Protector
+from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, Protector
 from ecu_fdi.contract.errors import ContractError
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import COMPONENTS, RESIDUALS, SENSOR_NODES
@@ -55,8 +55,10 @@ def ecu_states(db: Database) -> EcuStates:
     by_name = {str(name): int(raw) for raw, name in (sig.choices or {}).items()}
     missing = [name for name in EcuStates._fields if name not in by_name]
     if missing:
-        raise ContractError(f"DBC signal FDI_Status.EcuState: expected value-table entries "
-                            f"{', '.join(EcuStates._fields)}, missing {', '.join(missing)}")
+        raise ContractError(
+            f"DBC signal FDI_Status.EcuState: expected value-table entries "
+            f"{', '.join(EcuStates._fields)}, missing {', '.join(missing)}"
+        )
     return EcuStates(**{name: by_name[name] for name in EcuStates._fields})
 
 
@@ -102,8 +104,10 @@ def real_limits(sig: Signal) -> tuple[float, float]:
         return na + lsb, hi  # one LSB above "not available"
     if abs(na - hi) < lsb / 2:
         return lo, na - lsb
-    raise ContractError(f"DBC signal {sig.name}: its {NOT_AVAILABLE!r} value {na} must be the minimum or the "
-                        f"maximum of its range [{lo}, {hi}], so that no real value saturates onto it")
+    raise ContractError(
+        f"DBC signal {sig.name}: its {NOT_AVAILABLE!r} value {na} must be the minimum or the "
+        f"maximum of its range [{lo}, {hi}], so that no real value saturates onto it"
+    )
 
 
 class _Saturator:
@@ -111,9 +115,7 @@ class _Saturator:
 
     def __init__(self, protector: Protector) -> None:
         self.limits = {
-            s.name: real_limits(s)
-            for s in protector.message.signals
-            if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
+            s.name: real_limits(s) for s in protector.message.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
         }
 
     def __call__(self, signals: dict[str, float]) -> dict[str, float]:
@@ -164,7 +166,14 @@ class Transmitter:
         return Frame(t, self._ids[protector], protector.encode(signals, strict=False))
 
     def dtc_frame(self, t: float, dtc: int, status: int, est_change: float, candidates: tuple[str, ...]) -> Frame:
-        signals = self._clip_dtc({"DTC": float(dtc), "DTC_Status": float(status), "DTC_EstChange": est_change, "DTC_Candidates": float(candidate_mask(candidates))})
+        signals = self._clip_dtc(
+            {
+                "DTC": float(dtc),
+                "DTC_Status": float(status),
+                "DTC_EstChange": est_change,
+                "DTC_Candidates": float(candidate_mask(candidates)),
+            }
+        )
         if est_change != est_change:  # NaN: no estimate yet -> the DBC's "not available" value
             signals["DTC_EstChange"] = self.est_not_available
         return self._frame(self._dtc, t, signals)
@@ -199,7 +208,11 @@ class Transmitter:
             self._rr_dtc += 1
             frames.append(self.dtc_frame(t, dtc, status, est, cands))
         if tick % self._status_every == 0:
-            sig: dict[str, float] = {"EcuState": float(ecu_state), "OverrunCount": float(min(overrun_count, 255)), "ActiveDtcCount": float(len(active))}
+            sig: dict[str, float] = {
+                "EcuState": float(ecu_state),
+                "OverrunCount": float(min(overrun_count, 255)),
+                "ActiveDtcCount": float(len(active)),
+            }
             for name, flag in zip(COMPONENTS, component_flags, strict=True):
                 sig[f"Fault_{name}"] = float(flag)
             for j in range(len(RESIDUALS)):
@@ -223,7 +236,11 @@ class Transmitter:
             frames.append(self._frame(self._res, t, self._clip_res(sig)))
         if tick % self._stats_every == 0:
             unknown, not_consumed, rejected = rx_counts
-            sig = {"RxUnknown": float(unknown), "RxNotConsumed": float(not_consumed),
-                   "RxRejected": float(rejected), "TxFailed": float(tx_failed)}
+            sig = {
+                "RxUnknown": float(unknown),
+                "RxNotConsumed": float(not_consumed),
+                "RxRejected": float(rejected),
+                "TxFailed": float(tx_failed),
+            }
             frames.append(self._frame(self._stats, t, self._clip_stats(sig)))
         return frames

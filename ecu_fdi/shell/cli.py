@@ -63,7 +63,11 @@ record runs the core on the same inputs (bit for bit, unless a tick overran).
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--calibration", metavar="CAL.toml", help="diagnoser calibration (default: the shipped one for the default vehicle)")
+    p.add_argument(
+        "--calibration",
+        metavar="CAL.toml",
+        help="diagnoser calibration (default: the shipped one for the default vehicle)",
+    )
     p.add_argument("--dbc", metavar="FILE.dbc", help="bus contract (default: dbc/fdi_vehicle.dbc)")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
 
@@ -77,31 +81,76 @@ def build_parser() -> argparse.ArgumentParser:
     add_version(parser)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("replay", help="run the diagnoser offline over a recorded trace", epilog=EPILOG_REPLAY, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("trace", metavar="TRACE", help="candump -L log (.log) or any python-can format by suffix (.asc .blf .trc .csv .mf4 ...)")
+    p = sub.add_parser(
+        "replay",
+        help="run the diagnoser offline over a recorded trace",
+        epilog=EPILOG_REPLAY,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "trace",
+        metavar="TRACE",
+        help="candump -L log (.log) or any python-can format by suffix (.asc .blf .trc .csv .mf4 ...)",
+    )
     p.add_argument("--out", metavar="OUT.log", help="write the frames the ECU would have sent, as a candump -L log")
     p.add_argument("--report", metavar="REPORT.json", help="write detections and frame counts as JSON")
     p.add_argument("--plot", metavar="PNG", help="plot residuals and thresholds (needs matplotlib)")
-    p.add_argument("--skip-bad", action="store_true",
-                   help="count and report malformed lines (in a binary trace: bad frames, the unreadable rest) "
-                        "instead of stopping")
-    p.add_argument("--time-scale", type=float, metavar="X",
-                   help="the trace was recorded X times slower than real time (a live run with --time-scale X): "
-                        "ECU time = (t - first timestamp) / X, as the live ECU computed it")
+    p.add_argument(
+        "--skip-bad",
+        action="store_true",
+        help="count and report malformed lines (in a binary trace: bad frames, the unreadable rest) "
+        "instead of stopping",
+    )
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        metavar="X",
+        help="the trace was recorded X times slower than real time (a live run with --time-scale X): "
+        "ECU time = (t - first timestamp) / X, as the live ECU computed it",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no timeline")
-    p.add_argument("-v", "--verbose", action="store_true", help="timeline of every status-bit change (also the test-completed bits)")
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="timeline of every status-bit change (also the test-completed bits)",
+    )
     _common(p)
 
-    p = sub.add_parser("run", help="run the live ECU on a CAN bus", epilog=EPILOG_RUN, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "run",
+        help="run the live ECU on a CAN bus",
+        epilog=EPILOG_RUN,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--interface", default="virtual", help="python-can interface (default: virtual)")
     p.add_argument("--channel", default="vcan0", help="channel (default: vcan0)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of ECU time (default: run until SIGINT/SIGTERM)")
-    p.add_argument("--time-scale", type=float, default=1.0, metavar="X", help="run X times slower than real time (for slow machines; default 1)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds of ECU time (default: run until SIGINT/SIGTERM)",
+    )
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="run X times slower than real time (for slow machines; default 1)",
+    )
     p.add_argument("--report", metavar="REPORT.json", help="write detections and frame counts as JSON at the end")
-    p.add_argument("--start-on-traffic", action="store_true", help="start the fixed-rate schedule at the first received frame (bench use: the sensors boot after the ECU)")
-    p.add_argument("--timestamps", choices=("auto", "bus", "arrival"), default="auto",
-                   help="frame time: the bus's receive timestamp (SocketCAN: the kernel's, as candump records it) "
-                        "or the arrival in this process; auto = bus on socketcan, arrival otherwise")
+    p.add_argument(
+        "--start-on-traffic",
+        action="store_true",
+        help="start the fixed-rate schedule at the first received frame (bench use: the sensors boot after the ECU)",
+    )
+    p.add_argument(
+        "--timestamps",
+        choices=("auto", "bus", "arrival"),
+        default="auto",
+        help="frame time: the bus's receive timestamp (SocketCAN: the kernel's, as candump records it) "
+        "or the arrival in this process; auto = bus on socketcan, arrival otherwise",
+    )
     _common(p)
 
     p = sub.add_parser("dtcs", help="print the DTC table")
@@ -110,8 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace):
-    from ecu_fdi.core.calibration import load_calibration
     from ecu_fdi.contract.dbc import default_database, load_database
+    from ecu_fdi.core.calibration import load_calibration
 
     cal = load_calibration(args.calibration)
     db = load_database(args.dbc) if args.dbc else default_database()
@@ -173,9 +222,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         for line in lines:
             print("  " + line)
         fr = report["frames"]
-        print(f"frames: {res.frames_in} read, {fr['received']} accepted, rejected {fr['rejected']}, ignored "
-              f"{fr.get('unknown', 0)} unknown / {fr.get('not_consumed', 0)} not consumed / {fr.get('own', 0)} the "
-              f"ECU's own / {fr.get('fd', 0)} CAN FD with a DBC id")
+        print(
+            f"frames: {res.frames_in} read, {fr['received']} accepted, rejected {fr['rejected']}, ignored "
+            f"{fr.get('unknown', 0)} unknown / {fr.get('not_consumed', 0)} not consumed / {fr.get('own', 0)} the "
+            f"ECU's own / {fr.get('fd', 0)} CAN FD with a DBC id"
+        )
         if bad:
             first = bad[0]
             by_line = first.lineno is not None
@@ -184,8 +235,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if res.power_cycles:
             gaps = ", ".join(f"{a:.3f} s -> {b:.3f} s" for a, b in res.power_cycles[:5])
             more = f" and {len(res.power_cycles) - 5} more" if len(res.power_cycles) > 5 else ""
-            print(f"power cycles: {len(res.power_cycles)} (gaps of more than {MAX_GAP_S:g} s between frames: the ECU "
-                  f"powered off and on, not ticked through): {gaps}{more}")
+            print(
+                f"power cycles: {len(res.power_cycles)} (gaps of more than {MAX_GAP_S:g} s between frames: the ECU "
+                f"powered off and on, not ticked through): {gaps}{more}"
+            )
         print(f"{res.ticks} ticks in {wall:.2f} s ({res.frames_in / wall if wall > 0 else 0:,.0f} frames/s)")
     if args.report:
         _write_json(args.report, report)
@@ -227,14 +280,36 @@ def _run_live(args: argparse.Namespace, cal, db, ecu, bus, stamps: str) -> int:
             if len(dtcs.main_timeline) > n:  # a main status change: print it as it happens
                 print("  " + dtcs.timeline_lines()[-1], flush=True)
 
-    print(f"ecu-fdi: running on {args.interface}:{args.channel} at {cal.ecu.rate_hz:g} Hz (Ctrl-C stops)", file=sys.stderr, flush=True)
+    print(
+        f"ecu-fdi: running on {args.interface}:{args.channel} at {cal.ecu.rate_hz:g} Hz (Ctrl-C stops)",
+        file=sys.stderr,
+        flush=True,
+    )
     live.run(duration_s=args.duration, on_tick=watch, start_on_traffic=args.start_on_traffic)
     fr = ecu.receiver.report()
-    print(f"ticks {live.ticks}, overruns {live.overruns} (late but caught up {live.late_ticks}, worst {live.max_late_s * 1e3:.1f} ms), frames sent {live.sent} (send errors {live.send_errors}), received {fr['received']}, rejected {fr['rejected']}", file=sys.stderr)
+    print(
+        f"ticks {live.ticks}, overruns {live.overruns} (late but caught up {live.late_ticks}, worst "
+        f"{live.max_late_s * 1e3:.1f} ms), frames sent {live.sent} (send errors {live.send_errors}), received "
+        f"{fr['received']}, rejected {fr['rejected']}",
+        file=sys.stderr,
+    )
     if args.report:
-        _write_json(args.report, {"interface": args.interface, "detections": dtcs.detections(), "other_dtcs": dtcs.other_dtcs(), "frames": fr, "ticks": live.ticks, "overruns": live.overruns,
-                                  "late_ticks": live.late_ticks, "max_late_s": round(live.max_late_s, 6),
-                                  "sent": live.sent, "send_errors": live.send_errors, "timestamps": stamps})
+        _write_json(
+            args.report,
+            {
+                "interface": args.interface,
+                "detections": dtcs.detections(),
+                "other_dtcs": dtcs.other_dtcs(),
+                "frames": fr,
+                "ticks": live.ticks,
+                "overruns": live.overruns,
+                "late_ticks": live.late_ticks,
+                "max_late_s": round(live.max_late_s, 6),
+                "sent": live.sent,
+                "send_errors": live.send_errors,
+                "timestamps": stamps,
+            },
+        )
     return 0
 
 

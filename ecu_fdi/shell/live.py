@@ -28,8 +28,8 @@ from typing import Literal
 
 import can
 
-from ecu_fdi.core.ecu import Ecu, FrameClock
 from ecu_fdi.contract.frame import Frame, to_message
+from ecu_fdi.core.ecu import Ecu, FrameClock
 from ecu_fdi.core.tick import TickOutput
 
 
@@ -140,8 +140,14 @@ class LiveEcu:
         self.stamp0 = stamp0
         return origin, FrameClock(self.ecu.dt, self.time_scale, origin=stamp0)
 
-    def _loop(self, inbox: _Inbox, frame_clock: FrameClock, origin: float, duration_s: float | None,
-              on_tick: Callable[[TickOutput], None] | None) -> None:
+    def _loop(
+        self,
+        inbox: _Inbox,
+        frame_clock: FrameClock,
+        origin: float,
+        duration_s: float | None,
+        on_tick: Callable[[TickOutput], None] | None,
+    ) -> None:
         period = self.ecu.dt * self.time_scale  # wall seconds per tick
         # with bus stamps a late tick still sees exactly its frames: catch up short stalls
         overrun_after = period * (1 + (self.catch_up_ticks if self.stamps == "bus" else 0))
@@ -190,8 +196,16 @@ class LiveEcu:
             if t_frame >= t_ecu and arrival > stale:
                 break
             queue.popleft()
-            on_frame(Frame(t_frame, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame,
-                           msg.is_error_frame))
+            on_frame(
+                Frame(
+                    t_frame,
+                    msg.arbitration_id,
+                    bytes(msg.data),
+                    msg.is_extended_id,
+                    msg.is_remote_frame,
+                    msg.is_error_frame,
+                )
+            )
 
     def _send(self, out: TickOutput) -> None:
         for f in out.frames:

@@ -51,9 +51,17 @@ def plot_residuals(
             for ax in axes:
                 ax.axvline(det["detected_s"], color="green", lw=0.8)
             label = det["component"] or "/".join(det["candidates"])
-            axes[0].annotate(label, (det["detected_s"], 1.0), xycoords=("data", "axes fraction"), fontsize=8, color="green")
+            axes[0].annotate(
+                label, (det["detected_s"], 1.0), xycoords=("data", "axes fraction"), fontsize=8, color="green"
+            )
     for inj in injected:
-        axes[0].annotate(f"{inj['component']} {inj['change'] * 100:+.0f} %", (inj["start_s"], 1.08), xycoords=("data", "axes fraction"), fontsize=8, color="darkorange")
+        axes[0].annotate(
+            f"{inj['component']} {inj['change'] * 100:+.0f} %",
+            (inj["start_s"], 1.08),
+            xycoords=("data", "axes fraction"),
+            fontsize=8,
+            color="darkorange",
+        )
     axes[0].legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(title or "DBG residuals")

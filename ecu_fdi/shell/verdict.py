@@ -18,11 +18,11 @@ from dataclasses import dataclass, field
 
 from cantools.database.can import Database
 
-from ecu_fdi.contract.uds import CONFIRMED_DTC, PENDING_DTC, TEST_FAILED, status_text
-from ecu_fdi.core.dtc import dtc_to_str
 from ecu_fdi.contract.e2e import E2EStatus, check, e2e_spec
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import COMPONENTS
+from ecu_fdi.contract.uds import CONFIRMED_DTC, PENDING_DTC, TEST_FAILED, status_text
+from ecu_fdi.core.dtc import dtc_to_str
 from ecu_fdi.core.tx import est_not_available, mask_candidates
 
 _MAIN_BITS = TEST_FAILED | PENDING_DTC | CONFIRMED_DTC
@@ -176,5 +176,11 @@ class ResidualMonitor:
         j = int(sig["ResIndex"])
         if j in self.series:
             self.series[j].append(
-                (frame.timestamp - self.t0, float(sig[f"Res{j}_Value"]), float(sig[f"Res{j}_Threshold"]), bool(sig["Res_Alarm"]), bool(sig["Res_NotCompleted"]))
+                (
+                    frame.timestamp - self.t0,
+                    float(sig[f"Res{j}_Value"]),
+                    float(sig[f"Res{j}_Threshold"]),
+                    bool(sig["Res_Alarm"]),
+                    bool(sig["Res_NotCompleted"]),
+                )
             )

@@ -11,13 +11,33 @@ def compare_reference(bus: list[dict], virtual: list[dict], tolerance_s: float) 
     pairs = []
     for b, v in zip(bus, virtual):
         delta = b["detected_s"] - v["detected_s"]
-        pairs.append({"dtc": b["dtc"], "component": b["component"], "bus_s": b["detected_s"],
-                      "virtual_s": v["detected_s"], "delta_s": round(delta, 6)})
+        pairs.append(
+            {
+                "dtc": b["dtc"],
+                "component": b["component"],
+                "bus_s": b["detected_s"],
+                "virtual_s": v["detected_s"],
+                "delta_s": round(delta, 6),
+            }
+        )
     ok = same and all(abs(pr["delta_s"]) <= tolerance_s for pr in pairs)
-    return {"same_dtcs": same, "virtual_dtcs": [d["dtc"] for d in virtual], "pairs": pairs, "tolerance_s": tolerance_s, "ok": ok}
+    return {
+        "same_dtcs": same,
+        "virtual_dtcs": [d["dtc"] for d in virtual],
+        "pairs": pairs,
+        "tolerance_s": tolerance_s,
+        "ok": ok,
+    }
 
 
-def checks(injected: list[dict], detections: list[dict], other: list[dict], max_latency: float, max_clear: float, max_est: float) -> list[dict]:
+def checks(
+    injected: list[dict],
+    detections: list[dict],
+    other: list[dict],
+    max_latency: float,
+    max_clear: float,
+    max_est: float,
+) -> list[dict]:
     """Compare injected faults with detections; one entry per injected fault plus one for unexpected DTCs."""
     out = []
     used = set()
@@ -36,8 +56,18 @@ def checks(injected: list[dict], detections: list[dict], other: list[dict], max_
             latency = det["detected_s"] - inj["start_s"]
             clear = None if det["cleared_s"] is None else det["cleared_s"] - inj["end_s"]
             est_err = None if det["estimated_change"] is None else det["estimated_change"] - inj["change"]
-            entry.update(latency_s=round(latency, 4), clear_after_s=None if clear is None else round(clear, 4), estimate_error=None if est_err is None else round(est_err, 4))
-            entry["ok"] = latency <= max_latency and clear is not None and clear <= max_clear and est_err is not None and abs(est_err) <= max_est
+            entry.update(
+                latency_s=round(latency, 4),
+                clear_after_s=None if clear is None else round(clear, 4),
+                estimate_error=None if est_err is None else round(est_err, 4),
+            )
+            entry["ok"] = (
+                latency <= max_latency
+                and clear is not None
+                and clear <= max_clear
+                and est_err is not None
+                and abs(est_err) <= max_est
+            )
         else:
             entry["ok"] = False
         out.append(entry)

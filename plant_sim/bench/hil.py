@@ -45,33 +45,88 @@ anything that was not injected. Exit code 0 when all checks pass, 1 otherwise, 2
 bad input.
 """
 
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fdi-hil",
-        description="Run the plant simulator and the FDI ECU together on a CAN bus and judge the ECU from its DTC frames.",
+        description=(
+            "Run the plant simulator and the FDI ECU together on a CAN bus and judge the ECU from its DTC frames."
+        ),
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("scenario", metavar="SCENARIO", help="scenario TOML (see scenarios/); with --trace, the drive's truth TOML "
-                   "(name and [[faults]] as in a scenario, times from the trace's first frame)")
-    p.add_argument("--trace", metavar="DRIVE.log", help="virtual interface: play this recorded drive (any trace format) "
-                   "instead of simulating; SCENARIO is then its truth file")
+    p.add_argument(
+        "scenario",
+        metavar="SCENARIO",
+        help="scenario TOML (see scenarios/); with --trace, the drive's truth TOML "
+        "(name and [[faults]] as in a scenario, times from the trace's first frame)",
+    )
+    p.add_argument(
+        "--trace",
+        metavar="DRIVE.log",
+        help="virtual interface: play this recorded drive (any trace format) "
+        "instead of simulating; SCENARIO is then its truth file",
+    )
     p.add_argument("--interface", default="virtual", help="python-can interface (default: virtual, in one process)")
     p.add_argument("--channel", default="vcan0", help="channel (default: vcan0)")
-    p.add_argument("--report", metavar="REPORT.json", help="write injected faults, detections, checks and frame counts as JSON")
+    p.add_argument(
+        "--report", metavar="REPORT.json", help="write injected faults, detections, checks and frame counts as JSON"
+    )
     p.add_argument("--plot", metavar="PNG", help="plot residuals with thresholds and fault windows (needs matplotlib)")
     p.add_argument("--log", metavar="OUT.log", help="record every bus frame as a candump -L log")
     p.add_argument("--noise", choices=("default", "none"), help="override the scenario's sensor noise")
     p.add_argument("--seed", type=int, help="override the scenario's noise seed")
     p.add_argument("--calibration", metavar="CAL.toml", help="diagnoser calibration")
-    p.add_argument("--bench-faults", action="store_true", help="inject the scenario's faults from the bench over the bus (HIL_FaultInject) instead of inside the plant")
-    p.add_argument("--time-scale", type=float, default=1.0, metavar="X", help="non-virtual interfaces: run X times slower than real time")
-    p.add_argument("--extra-traffic", metavar="CMD", help="non-virtual interfaces: also run CMD beside the plant, e.g. 'cangen vcan0 -g 5' (bus sharing)")
-    p.add_argument("--reference", action="store_true", help="non-virtual interfaces: also run the scenario on the virtual bus and check that the detections match")
-    p.add_argument("--ref-tolerance", type=float, default=0.015, metavar="S", help="check with --reference: |detection time on the bus - on the virtual bus| (default 0.015)")
-    p.add_argument("--max-latency", type=float, default=1.0, metavar="S", help="check: confirmation latency after onset (default 1.0)")
-    p.add_argument("--max-clear", type=float, default=1.5, metavar="S", help="check: testFailed cleared after the window (default 1.5)")
-    p.add_argument("--max-est-error", type=float, default=0.03, metavar="X", help="check: |estimated - injected| change (default 0.03)")
+    p.add_argument(
+        "--bench-faults",
+        action="store_true",
+        help="inject the scenario's faults from the bench over the bus (HIL_FaultInject) instead of inside the plant",
+    )
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="non-virtual interfaces: run X times slower than real time",
+    )
+    p.add_argument(
+        "--extra-traffic",
+        metavar="CMD",
+        help="non-virtual interfaces: also run CMD beside the plant, e.g. 'cangen vcan0 -g 5' (bus sharing)",
+    )
+    p.add_argument(
+        "--reference",
+        action="store_true",
+        help="non-virtual interfaces: also run the scenario on the virtual bus and check that the detections match",
+    )
+    p.add_argument(
+        "--ref-tolerance",
+        type=float,
+        default=0.015,
+        metavar="S",
+        help="check with --reference: |detection time on the bus - on the virtual bus| (default 0.015)",
+    )
+    p.add_argument(
+        "--max-latency",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="check: confirmation latency after onset (default 1.0)",
+    )
+    p.add_argument(
+        "--max-clear",
+        type=float,
+        default=1.5,
+        metavar="S",
+        help="check: testFailed cleared after the window (default 1.5)",
+    )
+    p.add_argument(
+        "--max-est-error",
+        type=float,
+        default=0.03,
+        metavar="X",
+        help="check: |estimated - injected| change (default 0.03)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     add_version(p)
@@ -90,8 +145,14 @@ def sim_progress(total_s: float, desc: str, quiet: bool):
         return
     from tqdm import tqdm
 
-    bar = tqdm(total=total_s, unit=" sim-s", file=sys.stderr, desc=desc, leave=False,
-               bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
+    bar = tqdm(
+        total=total_s,
+        unit=" sim-s",
+        file=sys.stderr,
+        desc=desc,
+        leave=False,
+        bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]",
+    )
     try:
         yield bar.update
     finally:
@@ -106,7 +167,9 @@ def _main(args) -> int:
     if args.time_scale <= 0:
         raise FdiError(f"--time-scale: expected a positive number, got {args.time_scale}")
     if args.interface == "virtual" and (args.extra_traffic or args.reference):
-        raise FdiError("--extra-traffic and --reference: expected a real bus (--interface socketcan ...), got the virtual one")
+        raise FdiError(
+            "--extra-traffic and --reference: expected a real bus (--interface socketcan ...), got the virtual one"
+        )
     if not args.ref_tolerance > 0:
         raise FdiError(f"--ref-tolerance: expected a positive number of seconds, got {args.ref_tolerance}")
     path = Path(args.scenario)
@@ -122,11 +185,15 @@ def _main(args) -> int:
         noise = args.noise or scenario.sensors.noise
         seed = args.seed if args.seed is not None else scenario.seed
     name = scenario.name
-    injected = [{"component": f.component, "change": f.change, "start_s": f.start_s, "end_s": f.end_s} for f in scenario.faults]
+    injected = [
+        {"component": f.component, "change": f.change, "start_s": f.start_s, "end_s": f.end_s} for f in scenario.faults
+    ]
     if args.trace is not None:
         if args.interface != "virtual":
-            raise FdiError("--trace: expected the virtual interface (a recorded drive is played in one process), "
-                           f"got {args.interface!r}")
+            raise FdiError(
+                "--trace: expected the virtual interface (a recorded drive is played in one process), "
+                f"got {args.interface!r}"
+            )
         if args.bench_faults or args.noise or args.seed is not None:
             raise FdiError("--trace: a recorded drive takes no --bench-faults, --noise or --seed")
         from plant_sim.bench.inprocess import run_plant
@@ -140,12 +207,22 @@ def _main(args) -> int:
         from plant_sim.bench.inprocess import run_virtual
 
         with sim_progress(duration, name, args.quiet) as progress:
-            res = run_virtual(scenario, cal=cal, noise=args.noise, seed=args.seed, channel=args.channel,
-                              bench_faults=args.bench_faults, log=args.log, progress=progress)
+            res = run_virtual(
+                scenario,
+                cal=cal,
+                noise=args.noise,
+                seed=args.seed,
+                channel=args.channel,
+                bench_faults=args.bench_faults,
+                log=args.log,
+                progress=progress,
+            )
     else:
         if args.bench_faults:
-            raise FdiError("--bench-faults: only with --interface virtual for now (the separate-process plant reads "
-                           "HIL_FaultInject frames itself; send them with cansend)")
+            raise FdiError(
+                "--bench-faults: only with --interface virtual for now (the separate-process plant reads "
+                "HIL_FaultInject frames itself; send them with cansend)"
+            )
         from plant_sim.bench.processes import run_processes
 
         with sim_progress(duration, f"{name} on {args.interface}:{args.channel}", args.quiet) as progress:
@@ -170,29 +247,46 @@ def _main(args) -> int:
     if args.reference and args.interface != "virtual":
         from plant_sim.bench.inprocess import run_virtual
 
-        ref = run_virtual(scenario, cal=cal, noise=args.noise, seed=args.seed, channel=f"fdi-hil-reference-{os.getpid()}")
+        ref = run_virtual(
+            scenario, cal=cal, noise=args.noise, seed=args.seed, channel=f"fdi-hil-reference-{os.getpid()}"
+        )
         report["reference"] = compare_reference(detections, ref.dtcs.detections(), args.ref_tolerance)
         ok = ok and report["reference"]["ok"]
-    print(f"{name}: {args.interface}, noise {noise}, seed {seed}, {duration:g} s {'played' if args.trace else 'simulated'} in {res.wall_s:.1f} s")
+    print(
+        f"{name}: {args.interface}, noise {noise}, seed {seed}, {duration:g} s "
+        f"{'played' if args.trace else 'simulated'} in {res.wall_s:.1f} s"
+    )
     for line in res.dtcs.timeline_lines():
         print("  " + line)
     for c in report["checks"][:-1]:
         if c["detected"]:
-            print(f"  {c['component']} @ {c['start_s']:g} s: detected after {c['latency_s']:.3f} s, cleared {c['clear_after_s']} s after the window, estimate error {c['estimate_error']}  {'ok' if c['ok'] else 'FAIL'}")
+            print(
+                f"  {c['component']} @ {c['start_s']:g} s: detected after {c['latency_s']:.3f} s, cleared "
+                f"{c['clear_after_s']} s after the window, estimate error {c['estimate_error']}  "
+                f"{'ok' if c['ok'] else 'FAIL'}"
+            )
         else:
             print(f"  {c['component']} @ {c['start_s']:g} s: NOT detected  FAIL")
     unexpected = report["checks"][-1]["unexpected_dtcs"]
-    print(f"  unexpected DTCs: {len(unexpected)}" + ("" if not unexpected else "  " + ", ".join(d["dtc"] for d in unexpected)))
+    print(
+        f"  unexpected DTCs: {len(unexpected)}"
+        + ("" if not unexpected else "  " + ", ".join(d["dtc"] for d in unexpected))
+    )
     fr = res.frames
     if fr:
-        print(f"  ECU frames: {fr.get('received')} accepted, rejected {fr.get('rejected')}, unknown {fr.get('unknown')}")
+        print(
+            f"  ECU frames: {fr.get('received')} accepted, rejected {fr.get('rejected')}, unknown {fr.get('unknown')}"
+        )
     if res.processes:
         pr = res.processes
         print(f"  record: {pr['record']} by {pr['recorder']}; ECU {pr['ecu']}")
     if "reference" in report:
         ref = report["reference"]
         for pair in ref["pairs"]:
-            print(f"  vs virtual bus: {pair['dtc']} {pair['bus_s']:.4f} s here, {pair['virtual_s']:.4f} s there (delta {pair['delta_s'] * 1e3:+.1f} ms)")
+            print(
+                f"  vs virtual bus: {pair['dtc']} {pair['bus_s']:.4f} s here, {pair['virtual_s']:.4f} s there (delta "
+                f"{pair['delta_s'] * 1e3:+.1f} ms)"
+            )
         if not ref["same_dtcs"]:
             print(f"  vs virtual bus: different DTCs there: {ref['virtual_dtcs']}")
         print(f"  vs virtual bus: {'ok' if ref['ok'] else 'FAIL'} (tolerance {ref['tolerance_s'] * 1e3:g} ms)")
@@ -205,7 +299,9 @@ def _main(args) -> int:
     if args.plot:
         from ecu_fdi.shell.plot import plot_residuals
 
-        plot_residuals(args.plot, res.residuals, res.dtcs, injected, title=f"{name} ({args.interface}, noise {noise}, seed {seed})")
+        plot_residuals(
+            args.plot, res.residuals, res.dtcs, injected, title=f"{name} ({args.interface}, noise {noise}, seed {seed})"
+        )
     return 0 if ok else 1
 
 

@@ -33,8 +33,9 @@ class HilResult:
     processes: dict | None = None  # separate-process runs: the plant's summary, the ECU's overruns
 
 
-def run_virtual(scenario, *, cal=None, db=None, noise=None, seed=None, channel="vcan0", bench_faults=False, log=None,
-                progress=None) -> HilResult:
+def run_virtual(
+    scenario, *, cal=None, db=None, noise=None, seed=None, channel="vcan0", bench_faults=False, log=None, progress=None
+) -> HilResult:
     """A scenario's plant, the ECU and the bench in one process on the virtual bus, in simulated
     time. ``bench_faults``: the scenario's faults are injected by the bench over the bus
     (``HIL_FaultInject`` at the window edges) instead of inside the plant."""
@@ -51,7 +52,9 @@ def run_virtual(scenario, *, cal=None, db=None, noise=None, seed=None, channel="
     return run_plant(plant, cal=cal, db=db, channel=channel, fault_edges=edges, log=log, progress=progress)
 
 
-def run_plant(plant: Plant, *, cal=None, db=None, channel="vcan0", fault_edges=(), log=None, progress=None) -> HilResult:
+def run_plant(
+    plant: Plant, *, cal=None, db=None, channel="vcan0", fault_edges=(), log=None, progress=None
+) -> HilResult:
     """Any :class:`~plant_sim.bench.plant.Plant`, the ECU and the bench in one process on the
     virtual bus, in the plant's time. ``fault_edges``: (t, component index, change, active)
     commands the bench sends as ``HIL_FaultInject`` frames when the plant reaches t."""

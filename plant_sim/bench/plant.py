@@ -106,9 +106,12 @@ def load_truth(path: str | Path) -> Truth:
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     for i, f in enumerate(truth.faults):
-        for g in truth.faults[i + 1:]:
-            require(f.component != g.component or f.end_s <= g.start_s or g.end_s <= f.start_s,
-                    f"{path}: faults", f"expected windows of one component not to overlap, got two of {f.component}")
+        for g in truth.faults[i + 1 :]:
+            require(
+                f.component != g.component or f.end_s <= g.start_s or g.end_s <= f.start_s,
+                f"{path}: faults",
+                f"expected windows of one component not to overlap, got two of {f.component}",
+            )
     return truth
 
 

@@ -45,7 +45,9 @@ class Recorder:
         self._bus = self._notifier = self._writer = None
         if self.tool:
             self._fh = open(path, "w", encoding="ascii")
-            self._proc = subprocess.Popen([self.tool, "-L", channel], stdout=self._fh, stderr=subprocess.PIPE, text=True)
+            self._proc = subprocess.Popen(
+                [self.tool, "-L", channel], stdout=self._fh, stderr=subprocess.PIPE, text=True
+            )
         else:
             import can
 
@@ -108,8 +110,20 @@ def judge_record(path: Path, db, scale: float, duration_s: float | None):
 
 
 def ecu_command(args, report: Path, start_on_traffic: bool = True) -> list[str]:
-    cmd = [sys.executable, "-m", "ecu_fdi.shell.cli", "run", "--interface", args.interface, "--channel", args.channel,
-           "--time-scale", str(args.time_scale), "--report", str(report)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "ecu_fdi.shell.cli",
+        "run",
+        "--interface",
+        args.interface,
+        "--channel",
+        args.channel,
+        "--time-scale",
+        str(args.time_scale),
+        "--report",
+        str(report),
+    ]
     if start_on_traffic:
         cmd.append("--start-on-traffic")
     if getattr(args, "calibration", None):
@@ -118,8 +132,19 @@ def ecu_command(args, report: Path, start_on_traffic: bool = True) -> list[str]:
 
 
 def plant_command(args, scenario_path: Path) -> list[str]:
-    cmd = [sys.executable, "-m", "plant_sim.cli", "run", str(scenario_path), "--interface", args.interface,
-           "--channel", args.channel, "--time-scale", str(args.time_scale)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "plant_sim.cli",
+        "run",
+        str(scenario_path),
+        "--interface",
+        args.interface,
+        "--channel",
+        args.channel,
+        "--time-scale",
+        str(args.time_scale),
+    ]
     if getattr(args, "noise", None):
         cmd += ["--noise", args.noise]
     if getattr(args, "seed", None) is not None:
@@ -129,8 +154,13 @@ def plant_command(args, scenario_path: Path) -> list[str]:
 
 def start_ecu(args, report: Path, env: dict | None = None, start_on_traffic: bool = True) -> subprocess.Popen:
     """``ecu-fdi run [--start-on-traffic]`` as a process; returns once it says it is running."""
-    proc = subprocess.Popen(ecu_command(args, report, start_on_traffic), env=env or dict(os.environ, PYTHONUNBUFFERED="1"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        ecu_command(args, report, start_on_traffic),
+        env=env or dict(os.environ, PYTHONUNBUFFERED="1"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = proc.stderr.readline()
     if "running" not in line:
         try:
@@ -171,8 +201,9 @@ def run_processes(scenario_path: Path, scenario, args, progress=None) -> HilResu
     try:
         # The ECU first: it starts its schedule with the plant's first frame.
         ecu_proc = start_ecu(args, ecu_report, env)
-        plant_proc = subprocess.Popen(plant_command(args, scenario_path), env=env,
-                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        plant_proc = subprocess.Popen(
+            plant_command(args, scenario_path), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
         if args.extra_traffic:
             # Other traffic shares the bus once the plant is on it (the record's first frame
             # stays the plant's, the time base of judge_record).
@@ -180,13 +211,17 @@ def run_processes(scenario_path: Path, scenario, args, progress=None) -> HilResu
                 time.sleep(0.05)
             time.sleep(0.05 * scale)
             try:
-                extra_proc = subprocess.Popen(shlex.split(args.extra_traffic), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                extra_proc = subprocess.Popen(
+                    shlex.split(args.extra_traffic), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+                )
             except OSError as exc:
                 raise FdiError(f"--extra-traffic: cannot start {args.extra_traffic!r}: {exc.strerror}") from None
         plant_t0, shown = None, 0.0
         while plant_proc.poll() is None:
             if ecu_proc.poll() is not None:
-                raise BusError(f"the ECU process ended during the run ({ecu_proc.returncode}): {stop_process(ecu_proc)}")
+                raise BusError(
+                    f"the ECU process ended during the run ({ecu_proc.returncode}): {stop_process(ecu_proc)}"
+                )
             time.sleep(0.1)
             if progress is not None:
                 # simulated time from the wall clock since the plant's first frame (display only)
@@ -211,12 +246,22 @@ def run_processes(scenario_path: Path, scenario, args, progress=None) -> HilResu
         recorder.stop()
     dtcs, resmon, frames = judge_record(record, db, scale, scenario.duration_s)
     ecu_json = json.loads(ecu_report.read_text()) if ecu_report.exists() else {}
-    res = HilResult(dtcs, resmon, ecu_json.get("frames", {}), int(ecu_json.get("ticks", 0)), time.perf_counter() - started, len(frames))
+    res = HilResult(
+        dtcs,
+        resmon,
+        ecu_json.get("frames", {}),
+        int(ecu_json.get("ticks", 0)),
+        time.perf_counter() - started,
+        len(frames),
+    )
     res.processes = {
         "recorder": recorder.tool or "python-can (in the bench process)",
         "record": str(record),
         "plant": plant_err.splitlines()[-4:] if plant_err else [],
-        "ecu": {k: ecu_json.get(k) for k in ("ticks", "overruns", "late_ticks", "max_late_s", "sent", "send_errors", "timestamps")},
+        "ecu": {
+            k: ecu_json.get(k)
+            for k in ("ticks", "overruns", "late_ticks", "max_late_s", "sent", "send_errors", "timestamps")
+        },
         # the ECU's own view: DTC changes at the ECU time of the tick that made them (the
         # record shows them later by the transmit latency, half a step plus computing)
         "ecu_detections": ecu_json.get("detections"),

@@ -89,16 +89,55 @@ def _workers(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fdi-campaign", description=DESCRIPTION, epilog=EPILOG,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="fdi-campaign",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("spec", metavar="SPEC.toml", help="campaign spec (see campaigns/)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created; must not hold another campaign unless --force)")
-    p.add_argument("--workers", type=_workers, metavar="N", help="local worker processes (default: the CPU count; 1 runs in this process)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster, e.g. tcp://host:8786 (pip install '.[cluster]')")
-    p.add_argument("--sweep", nargs="?", type=_factors, const=DEFAULT_SWEEP, metavar="F,F,...",
-                   help=f"also replay every run with these evaluator threshold factors and plot ROC curves (default grid: {','.join(f'{f:g}' for f in DEFAULT_SWEEP)})")
-    p.add_argument("--only", type=_indices, metavar="I[,J-K]", help="run only these run indices (e.g. to rerun one from runs.jsonl)")
-    p.add_argument("--plot-runs", action="store_true", help="with --only: also plot each run's residuals, thresholds, fault window and detections to DIR/run-I.png (as fdi-hil --plot)")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="output folder (created; must not hold another campaign unless --force)",
+    )
+    p.add_argument(
+        "--workers",
+        type=_workers,
+        metavar="N",
+        help="local worker processes (default: the CPU count; 1 runs in this process)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on a Dask distributed cluster, e.g. tcp://host:8786 (pip install '.[cluster]')",
+    )
+    p.add_argument(
+        "--sweep",
+        nargs="?",
+        type=_factors,
+        const=DEFAULT_SWEEP,
+        metavar="F,F,...",
+        help=(
+            "also replay every run with these evaluator threshold factors and plot ROC curves (default grid: "
+            f"{','.join(f'{f:g}' for f in DEFAULT_SWEEP)})"
+        ),
+    )
+    p.add_argument(
+        "--only",
+        type=_indices,
+        metavar="I[,J-K]",
+        help="run only these run indices (e.g. to rerun one from runs.jsonl)",
+    )
+    p.add_argument(
+        "--plot-runs",
+        action="store_true",
+        help=(
+            "with --only: also plot each run's residuals, thresholds, fault window and detections to DIR/run-I.png "
+            "(as fdi-hil --plot)"
+        ),
+    )
     p.add_argument("--force", action="store_true", help="overwrite a previous campaign's report in DIR")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -146,10 +185,16 @@ def _main(args: argparse.Namespace) -> int:
         raise FdiError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
 
     workers = 1 if args.scheduler is None and len(indices) <= 1 else (args.workers or default_workers())
-    where = f"Dask scheduler {args.scheduler}" if args.scheduler else (
-        "this process" if workers == 1 else f"{workers} local worker processes")
-    print(f"fdi-campaign: {spec.name}: {len(indices)} runs of {spec.duration_s:g} s"
-          f"{f', threshold factors {list(factors)}' if len(factors) > 1 else ''} on {where}", file=sys.stderr)
+    where = (
+        f"Dask scheduler {args.scheduler}"
+        if args.scheduler
+        else ("this process" if workers == 1 else f"{workers} local worker processes")
+    )
+    print(
+        f"fdi-campaign: {spec.name}: {len(indices)} runs of {spec.duration_s:g} s"
+        f"{f', threshold factors {list(factors)}' if len(factors) > 1 else ''} on {where}",
+        file=sys.stderr,
+    )
     spec_arg = str(args.spec)
     bar = None
     if not args.quiet:
@@ -188,12 +233,20 @@ def _main(args: argparse.Namespace) -> int:
     records = sorted(done, key=lambda r: r["index"])
     # runs.jsonl sorted by index: the same spec gives the same file wherever it ran
     runs_path.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records), encoding="utf-8")
-    timing = {"workers": None if args.scheduler else workers, "scheduler": args.scheduler, "wall_s": wall,
-              "runs_per_min": 60.0 * len(records) / wall if wall > 0 else None, "runs": len(records),
-              "interrupted": interrupted}
+    timing = {
+        "workers": None if args.scheduler else workers,
+        "scheduler": args.scheduler,
+        "wall_s": wall,
+        "runs_per_min": 60.0 * len(records) / wall if wall > 0 else None,
+        "runs": len(records),
+        "interrupted": interrupted,
+    }
     result = write_report(out, spec, records, factors=factors if len(factors) > 1 else None, timing=timing)
-    print(f"fdi-campaign: {len(records)} runs in {wall:.1f} s ({timing['runs_per_min']:.1f} runs/min), "
-          f"{failures} failed; report: {out / 'summary.md'}", file=sys.stderr)
+    print(
+        f"fdi-campaign: {len(records)} runs in {wall:.1f} s ({timing['runs_per_min']:.1f} runs/min), "
+        f"{failures} failed; report: {out / 'summary.md'}",
+        file=sys.stderr,
+    )
     for name in result.get("files", []):
         print(f"  {name}", file=sys.stderr)
     if args.plot_runs and not interrupted:
@@ -204,8 +257,10 @@ def _main(args: argparse.Namespace) -> int:
             plot_run(spec, i, path)
             print(f"  {path}", file=sys.stderr)
     if interrupted:
-        print(f"fdi-campaign: interrupted after {len(records)} of {len(indices)} runs; the report covers those",
-              file=sys.stderr)
+        print(
+            f"fdi-campaign: interrupted after {len(records)} of {len(indices)} runs; the report covers those",
+            file=sys.stderr,
+        )
         return 130
     return 1 if failures else 0
 

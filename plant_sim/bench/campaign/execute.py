@@ -47,9 +47,17 @@ def warm_up() -> None:
         return
     from plant_sim.bench.campaign.spec import spec_from_table
 
-    spec = spec_from_table({"name": "warm-up", "duration_s": 1.0, "runs_per_component": 0, "healthy_runs": 1,
-                            "fault": {"onset_s": [0.0, 0.0], "duration_s": [0.5, 0.5]},
-                            "manoeuvre": {"steering": ["straight"]}}, "warm-up")
+    spec = spec_from_table(
+        {
+            "name": "warm-up",
+            "duration_s": 1.0,
+            "runs_per_component": 0,
+            "healthy_runs": 1,
+            "fault": {"onset_s": [0.0, 0.0], "duration_s": [0.5, 0.5]},
+            "manoeuvre": {"steering": ["straight"]},
+        },
+        "warm-up",
+    )
     record = execute(spec, 0)
     if record["status"] != "ok":
         raise RuntimeError(f"campaign warm-up run failed: {record['error']}\n{record['traceback']}")
@@ -69,8 +77,15 @@ def default_workers() -> int:
 
 
 def _error_record(index: int, reason: str) -> dict:
-    return {"index": index, "seed": None, "kind": None, "params": None, "status": "error", "error": reason,
-            "traceback": ""}
+    return {
+        "index": index,
+        "seed": None,
+        "kind": None,
+        "params": None,
+        "status": "error",
+        "error": reason,
+        "traceback": "",
+    }
 
 
 def run_campaign(
@@ -106,8 +121,9 @@ def run_campaign(
     return sorted(records, key=lambda r: r["index"])
 
 
-def _run_pool(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...], workers: int,
-              deliver: Callable[[dict], None]) -> None:
+def _run_pool(
+    spec: CampaignSpec, indices: list[int], factors: tuple[float, ...], workers: int, deliver: Callable[[dict], None]
+) -> None:
     """``workers`` long-lived processes forked from this warm one, each given one run at a time.
 
     Not a ``ProcessPoolExecutor``: when one of its workers dies, the whole pool breaks and
@@ -151,7 +167,7 @@ def _run_pool(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...]
                 idle.append((proc, conn))
                 deliver(record)
     finally:
-        for proc, conn in idle:
+        for _proc, conn in idle:
             try:
                 conn.send(None)  # done: the worker exits
             except OSError:
@@ -183,8 +199,9 @@ def _exit_text(code: int | None) -> str:
     return f"exit status {code}"
 
 
-def _run_dask(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...], address: str,
-              deliver: Callable[[dict], None]) -> None:
+def _run_dask(
+    spec: CampaignSpec, indices: list[int], factors: tuple[float, ...], address: str, deliver: Callable[[dict], None]
+) -> None:
     try:
         from distributed import Client, as_completed
     except ImportError:
@@ -196,8 +213,14 @@ def _run_dask(spec: CampaignSpec, indices: list[int], factors: tuple[float, ...]
     try:
         campaign_id = uuid.uuid4().hex[:12]  # task keys unique on a cluster that others share
         spec_future = client.scatter(spec, broadcast=True, hash=False)
-        futures = client.map(execute, [spec_future] * len(indices), indices, [factors] * len(indices),
-                             key=[f"fdi-run-{spec.name}-{i}-{campaign_id}" for i in indices], pure=False)
+        futures = client.map(
+            execute,
+            [spec_future] * len(indices),
+            indices,
+            [factors] * len(indices),
+            key=[f"fdi-run-{spec.name}-{i}-{campaign_id}" for i in indices],
+            pure=False,
+        )
         index_of = {fut.key: i for fut, i in zip(futures, indices, strict=True)}
         try:
             for fut in as_completed(futures):

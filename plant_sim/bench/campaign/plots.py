@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plant_sim.bench.campaign.summary import ReportError, RATE_TARGET
+from plant_sim.bench.campaign.summary import RATE_TARGET, ReportError
 
 
 def pyplot():
@@ -77,7 +77,7 @@ def plot_detection_vs_size(plt, s: dict, faulty: list[dict], path: Path) -> None
         ax.set_ylim(-0.1, 1.1)
         ax.set_title(c, fontsize=10)
         ax.grid(True, lw=0.3)
-    for ax in axes[len(comps):]:
+    for ax in axes[len(comps) :]:
         ax.set_visible(False)
     if comps and axes[0].get_legend_handles_labels()[0]:
         axes[0].legend(fontsize=6, loc="center right")
@@ -89,15 +89,18 @@ def plot_detection_vs_size(plt, s: dict, faulty: list[dict], path: Path) -> None
 
 def plot_delays(plt, s: dict, faulty: list[dict], path: Path) -> None:
     comps = list(s["components"])
-    delays = [[r["outcome"]["delay_s"] for r in faulty
-               if r["params"]["component"] == c and r["outcome"]["detected"]] for c in comps]
+    delays = [
+        [r["outcome"]["delay_s"] for r in faulty if r["params"]["component"] == c and r["outcome"]["detected"]]
+        for c in comps
+    ]
     fig, ax = plt.subplots(figsize=(1.5 + 0.9 * max(1, len(comps)), 4))
     pos = [i + 1 for i, d in enumerate(delays) if d]
     if pos:
         ax.boxplot([d for d in delays if d], positions=pos, widths=0.5, showfliers=False)
         for p, d in zip(pos, [d for d in delays if d]):
-            ax.scatter([p + 0.15 * (((k * 0.618034) % 1.0) - 0.5) for k in range(len(d))], d, s=10, alpha=0.6,
-                       color="tab:blue")
+            ax.scatter(
+                [p + 0.15 * (((k * 0.618034) % 1.0) - 0.5) for k in range(len(d))], d, s=10, alpha=0.6, color="tab:blue"
+            )
     else:
         ax.text(0.5, 0.5, "no detections", transform=ax.transAxes, ha="center", va="center")
     ax.set_xticks(range(1, len(comps) + 1), comps)
@@ -112,8 +115,11 @@ def plot_delays(plt, s: dict, faulty: list[dict], path: Path) -> None:
 def plot_roc(plt, s: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for fam, color, style in (("spring", "tab:blue", "-o"), ("damper", "tab:orange", "--s")):
-        pts = [(p[fam]["per_hour"], p[fam]["detection"]["rate"], p["factor"]) for p in s["roc"]
-               if p[fam]["per_hour"] is not None and p[fam]["detection"]["rate"] is not None]
+        pts = [
+            (p[fam]["per_hour"], p[fam]["detection"]["rate"], p["factor"])
+            for p in s["roc"]
+            if p[fam]["per_hour"] is not None and p[fam]["detection"]["rate"] is not None
+        ]
         if not pts:
             continue
         pts.sort(key=lambda t: t[2])

@@ -27,8 +27,13 @@ def _write_text(path: Path, text: str) -> None:
         raise ReportError(f"{path}: cannot write: {exc.strerror or exc}") from None
 
 
-def write_report(out_dir: Path, spec: CampaignSpec, records: Sequence[dict], factors: Sequence[float] | None = None,
-                 timing: dict | None = None) -> dict:
+def write_report(
+    out_dir: Path,
+    spec: CampaignSpec,
+    records: Sequence[dict],
+    factors: Sequence[float] | None = None,
+    timing: dict | None = None,
+) -> dict:
     """Write ``summary.md``, ``summary.json`` and the plots into ``out_dir``.
 
     Returns the :func:`summarise` dict with ``files`` (the paths written) and

@@ -36,11 +36,11 @@ from collections.abc import Sequence
 
 from threadpoolctl import threadpool_limits
 
-from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.contract.names import COMPONENTS
+from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.shell.replay import replay
-from ecu_fdi.contract.names import COMPONENTS
 from plant_sim.bench.campaign.spec import CampaignSpec, RunDraw, draw_run
 from plant_sim.bench.plant import Plant
 from plant_sim.runner import PlantSession
@@ -55,13 +55,25 @@ def calibration_with_factor(cal: Calibration, factor: float) -> Calibration:
     return dataclasses.replace(cal, evaluation=evaluation)
 
 
-def score(detections: list[dict], other_dtcs: list[dict], params: dict, duration_s: float,
-          theta_min: Sequence[float] | None = None) -> dict:
+def score(
+    detections: list[dict],
+    other_dtcs: list[dict],
+    params: dict,
+    duration_s: float,
+    theta_min: Sequence[float] | None = None,
+) -> dict:
     """The outcome of one ECU pass over a run (see the module docstring). ``theta_min``: the
     ECU's tolerance per component (Ks1..Bs4), for the false alarms' ``beyond_tolerance``."""
     component = params["component"]
-    out: dict = {"detected": False, "delay_s": None, "isolated": False, "isolation_delay_s": None,
-                 "reported": None, "estimated_change": None, "est_error": None}
+    out: dict = {
+        "detected": False,
+        "delay_s": None,
+        "isolated": False,
+        "isolation_delay_s": None,
+        "reported": None,
+        "estimated_change": None,
+        "est_error": None,
+    }
     if component is None:
         exposure_end = duration_s
         window: list[dict] = []
@@ -96,13 +108,27 @@ def score(detections: list[dict], other_dtcs: list[dict], params: dict, duration
             continue
         devs = [deviation[c] for c in d["candidates"] if c in deviation]
         beyond = any(abs(deviation[c]) > tolerance[c] for c in d["candidates"] if c in deviation and c in tolerance)
-        out["false_alarms"].append({"t": d["detected_s"], "dtc": d["dtc"], "component": d["component"],
-                                    "candidates": d["candidates"],
-                                    "deviation": max(devs, key=abs) if devs else None,
-                                    "beyond_tolerance": beyond})
-    out["detections"] = [{"t": d["detected_s"], "dtc": d["dtc"], "component": d["component"],
-                          "candidates": d["candidates"], "cleared_s": d["cleared_s"],
-                          "estimated_change": d["estimated_change"]} for d in detections]
+        out["false_alarms"].append(
+            {
+                "t": d["detected_s"],
+                "dtc": d["dtc"],
+                "component": d["component"],
+                "candidates": d["candidates"],
+                "deviation": max(devs, key=abs) if devs else None,
+                "beyond_tolerance": beyond,
+            }
+        )
+    out["detections"] = [
+        {
+            "t": d["detected_s"],
+            "dtc": d["dtc"],
+            "component": d["component"],
+            "candidates": d["candidates"],
+            "cleared_s": d["cleared_s"],
+            "estimated_change": d["estimated_change"],
+        }
+        for d in detections
+    ]
     out["other_dtcs"] = other_dtcs
     return out
 
@@ -127,8 +153,9 @@ def execute(spec: CampaignSpec, index: int, factors: Sequence[float] = (1.0,)) -
 def _execute(spec: CampaignSpec, index: int, factors: tuple[float, ...], record: dict) -> None:
     try:
         draw: RunDraw = draw_run(spec, index)
-        record.update(seed=draw.seed, kind="healthy" if draw.params["component"] is None else "fault",
-                      params=draw.params)
+        record.update(
+            seed=draw.seed, kind="healthy" if draw.params["component"] is None else "fault", params=draw.params
+        )
         db = default_database()
         plant = make_plant(draw, db)
         frames = _frames(plant) if len(factors) == 1 else list(_frames(plant))
@@ -152,8 +179,9 @@ def _ecu_pass(spec: CampaignSpec, draw: RunDraw, frames, factor: float, db, moni
     """One ECU, at threshold factor ``factor``, over the run's frames: (replay result, outcome)."""
     ecu = Ecu(calibration_with_factor(spec.cal, factor), db)
     res = replay(frames, ecu, keep_frames=False, monitor_residuals=monitor_residuals)
-    outcome = score(res.dtcs.detections(), res.dtcs.other_dtcs(), draw.params, spec.duration_s,
-                    ecu.cal.evaluation.theta_min)
+    outcome = score(
+        res.dtcs.detections(), res.dtcs.other_dtcs(), draw.params, spec.duration_s, ecu.cal.evaluation.theta_min
+    )
     return res, outcome
 
 
@@ -181,10 +209,15 @@ def plot_run(spec: CampaignSpec, index: int, path, factor: float = 1.0) -> dict:
         plant = make_plant(draw, db)
         res, outcome = _ecu_pass(spec, draw, _frames(plant), factor, db, monitor_residuals=True)
     p = draw.params
-    injected = [] if p["component"] is None else [
-        {"component": p["component"], "change": p["change"], "start_s": p["onset_s"], "end_s": p["end_s"]}]
+    injected = (
+        []
+        if p["component"] is None
+        else [{"component": p["component"], "change": p["change"], "start_s": p["onset_s"], "end_s": p["end_s"]}]
+    )
     road = p["road"].get("class", "sine")
-    title = (f"{spec.name} run {index}: road {road}, {p['speed_mps']:.1f} m/s, {p['steering']['kind']}, "
-             f"noise seed {p['noise_seed']}" + (f", threshold factor {factor:g}" if factor != 1.0 else ""))
+    title = (
+        f"{spec.name} run {index}: road {road}, {p['speed_mps']:.1f} m/s, {p['steering']['kind']}, "
+        f"noise seed {p['noise_seed']}" + (f", threshold factor {factor:g}" if factor != 1.0 else "")
+    )
     plot_residuals(path, res.residuals, res.dtcs, injected, title=title)
     return outcome

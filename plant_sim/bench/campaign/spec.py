@@ -74,10 +74,10 @@ from typing import Literal
 
 import numpy as np
 
-from ecu_fdi.core.calibration import Calibration, load_calibration
 from ecu_fdi.contract.config import from_table, read_toml, require
 from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.contract.names import COMPONENTS
+from ecu_fdi.core.calibration import Calibration, load_calibration
 from plant_sim.params import VehicleParams, load_vehicle
 from plant_sim.scenario import (
     ISO8608_GD0,
@@ -128,11 +128,18 @@ class RoadDraw:
     n_waves: int = 200
 
     def validate(self, where: str) -> None:
-        require(len(self.classes) >= 1 or self.sine_fraction == 1.0, _key(where, "classes"),
-                "expected at least one class (or sine_fraction = 1)")
+        require(
+            len(self.classes) >= 1 or self.sine_fraction == 1.0,
+            _key(where, "classes"),
+            "expected at least one class (or sine_fraction = 1)",
+        )
         for c in self.classes:
-            require(c in ISO8608_GD0, _key(where, "classes"), f"expected classes among {', '.join(ISO8608_GD0)}, got {c!r}")
-        require(0.0 <= self.sine_fraction <= 1.0, _key(where, "sine_fraction"), f"expected 0..1, got {self.sine_fraction}")
+            require(
+                c in ISO8608_GD0, _key(where, "classes"), f"expected classes among {', '.join(ISO8608_GD0)}, got {c!r}"
+            )
+        require(
+            0.0 <= self.sine_fraction <= 1.0, _key(where, "sine_fraction"), f"expected 0..1, got {self.sine_fraction}"
+        )
         require(1 <= self.n_waves <= 5000, _key(where, "n_waves"), f"expected 1..5000, got {self.n_waves}")
 
 
@@ -146,7 +153,11 @@ class ManoeuvreDraw:
         _range(self.speed_mps, _key(where, "speed_mps"), 1.0, 60.0)
         require(len(self.steering) >= 1, _key(where, "steering"), "expected at least one steering kind")
         for s in self.steering:
-            require(s in STEERING_KINDS, _key(where, "steering"), f"expected kinds among {', '.join(STEERING_KINDS)}, got {s!r}")
+            require(
+                s in STEERING_KINDS,
+                _key(where, "steering"),
+                f"expected kinds among {', '.join(STEERING_KINDS)}, got {s!r}",
+            )
         _range(self.lateral_accel_mps2, _key(where, "lateral_accel_mps2"), 0.0, 8.0)
 
 
@@ -194,23 +205,45 @@ class CampaignSpec:
 
     def validate(self, where: str) -> None:
         require(self.seed >= 0, _key(where, "seed"), f"expected an integer >= 0, got {self.seed}")
-        require(1.0 <= self.duration_s <= 3600.0, _key(where, "duration_s"), f"expected 1..3600 s, got {self.duration_s}")
-        require(len(self.components) >= 1 or self.runs_per_component == 0, _key(where, "components"),
-                "expected at least one component")
+        require(
+            1.0 <= self.duration_s <= 3600.0, _key(where, "duration_s"), f"expected 1..3600 s, got {self.duration_s}"
+        )
+        require(
+            len(self.components) >= 1 or self.runs_per_component == 0,
+            _key(where, "components"),
+            "expected at least one component",
+        )
         for c in self.components:
-            require(c in COMPONENTS, _key(where, "components"), f"expected components among {', '.join(COMPONENTS)}, got {c!r}")
-        require(len(set(self.components)) == len(self.components), _key(where, "components"),
-                f"expected each component once, got {list(self.components)}")
-        require(self.runs_per_component >= 0, _key(where, "runs_per_component"), f"expected >= 0, got {self.runs_per_component}")
+            require(
+                c in COMPONENTS,
+                _key(where, "components"),
+                f"expected components among {', '.join(COMPONENTS)}, got {c!r}",
+            )
+        require(
+            len(set(self.components)) == len(self.components),
+            _key(where, "components"),
+            f"expected each component once, got {list(self.components)}",
+        )
+        require(
+            self.runs_per_component >= 0,
+            _key(where, "runs_per_component"),
+            f"expected >= 0, got {self.runs_per_component}",
+        )
         require(self.healthy_runs >= 0, _key(where, "healthy_runs"), f"expected >= 0, got {self.healthy_runs}")
         require(self.n_runs >= 1, _key(where, "runs_per_component"), "expected at least one run (faulty or healthy)")
         end_max = self.fault.onset_s[1] + self.fault.duration_s[1]
-        require(end_max <= self.duration_s, _key(where, "fault.duration_s"),
-                f"expected every fault to end inside the run: onset max + duration max = {end_max:g} s "
-                f"> duration_s = {self.duration_s:g} s")
+        require(
+            end_max <= self.duration_s,
+            _key(where, "fault.duration_s"),
+            f"expected every fault to end inside the run: onset max + duration max = {end_max:g} s "
+            f"> duration_s = {self.duration_s:g} s",
+        )
         if "lane_change" in self.manoeuvre.steering:
-            require(self.duration_s >= 4.5, _key(where, "manoeuvre.steering"),
-                    f"lane_change needs duration_s >= 4.5 s, got {self.duration_s}")
+            require(
+                self.duration_s >= 4.5,
+                _key(where, "manoeuvre.steering"),
+                f"lane_change needs duration_s >= 4.5 s, got {self.duration_s}",
+            )
 
     @property
     def n_runs(self) -> int:
@@ -270,6 +303,7 @@ def load_spec(path: str | Path) -> CampaignSpec:
 
 # ---- one run's draw ------------------------------------------------------------------------
 
+
 @dataclass(frozen=True, slots=True)
 class RunDraw:
     """Everything one run is made of: its scenario, the plant's (dispersed) vehicle and a
@@ -284,7 +318,9 @@ class RunDraw:
 
 def run_seed(spec_seed: int, index: int) -> int:
     """The run's seed: a 63-bit integer drawn from ``SeedSequence([spec_seed, index])``."""
-    return int(np.random.SeedSequence([spec_seed, index]).generate_state(2, np.uint32).view(np.uint64)[0] >> np.uint64(1))
+    return int(
+        np.random.SeedSequence([spec_seed, index]).generate_state(2, np.uint32).view(np.uint64)[0] >> np.uint64(1)
+    )
 
 
 def _uniform(rng: np.random.Generator, r: tuple[float, float]) -> float:
@@ -336,15 +372,21 @@ def draw_run(spec: CampaignSpec, index: int) -> RunDraw:
         faults = (FaultSpec(component, change, onset, onset + length),)
 
     if use_sine:
-        roads = tuple(RoadSpec("zero") if s is None else RoadSpec("sine", amplitude_mps=s[0], omega_radps=s[1])
-                      for s in PAPER_SINES)
+        roads = tuple(
+            RoadSpec("zero") if s is None else RoadSpec("sine", amplitude_mps=s[0], omega_radps=s[1])
+            for s in PAPER_SINES
+        )
         road_desc = {"kind": "sine", "inputs": "paper"}
     else:
         delay = wheelbase / speed
         left, right = track_seeds
         kw = {"road_class": road_class, "speed_mps": speed, "n_waves": spec.road.n_waves}
-        roads = (RoadSpec("iso8608", seed=left, **kw), RoadSpec("iso8608", seed=right, **kw),
-                 RoadSpec("iso8608", seed=left, delay_s=delay, **kw), RoadSpec("iso8608", seed=right, delay_s=delay, **kw))
+        roads = (
+            RoadSpec("iso8608", seed=left, **kw),
+            RoadSpec("iso8608", seed=right, **kw),
+            RoadSpec("iso8608", seed=left, delay_s=delay, **kw),
+            RoadSpec("iso8608", seed=right, delay_s=delay, **kw),
+        )
         road_desc = {"kind": "iso8608", "class": road_class, "seeds": track_seeds}
 
     delta_max = steer_side * wheelbase * a_y / speed**2
@@ -354,15 +396,18 @@ def draw_run(spec: CampaignSpec, index: int) -> RunDraw:
     elif steering == "sine_steer":
         start = 1.0
         t = np.arange(start, t_end + 1e-9, 1.0 / STEER_SAMPLES_HZ)
-        profile = SteeringProfile((0.0, *t.tolist()), (0.0, *(delta_max * np.sin(2 * math.pi * SINE_STEER_HZ * (t - start))).tolist()))
+        profile = SteeringProfile(
+            (0.0, *t.tolist()), (0.0, *(delta_max * np.sin(2 * math.pi * SINE_STEER_HZ * (t - start))).tolist())
+        )
     elif steering == "steady_turn":
         start = 1.0 + 2.0 * steer_start
         profile = SteeringProfile((0.0, start, start + 1.0), (0.0, 0.0, delta_max))
     else:  # lane_change
         start = 1.0 + (t_end - 4.5) * steer_start
         t = np.arange(0.0, LANE_CHANGE_S + 1e-9, 1.0 / STEER_SAMPLES_HZ)
-        profile = SteeringProfile((0.0, *(start + t).tolist()),
-                                  (0.0, *(delta_max * np.sin(2 * math.pi * t / LANE_CHANGE_S)).tolist()))
+        profile = SteeringProfile(
+            (0.0, *(start + t).tolist()), (0.0, *(delta_max * np.sin(2 * math.pi * t / LANE_CHANGE_S)).tolist())
+        )
     # constant front-wheel torque that balances the drag at the drawn speed
     drag = 0.5 * nominal.rho * nominal.Cx * nominal.A * speed**2
     torque = drag * nominal.R / 2.0
@@ -370,7 +415,9 @@ def draw_run(spec: CampaignSpec, index: int) -> RunDraw:
     vehicle = dataclasses.replace(
         nominal,
         m=nominal.m * f_m,
-        Ixx=nominal.Ixx * f_inertia[0], Iyy=nominal.Iyy * f_inertia[1], Izz=nominal.Izz * f_inertia[2],
+        Ixx=nominal.Ixx * f_inertia[0],
+        Iyy=nominal.Iyy * f_inertia[1],
+        Izz=nominal.Izz * f_inertia[2],
         Ks=tuple(float(k * f) for k, f in zip(nominal.Ks, f_ks, strict=True)),
         Bs=tuple(float(b * f) for b, f in zip(nominal.Bs, f_bs, strict=True)),
         name=f"{nominal.name or spec.vehicle}-run{index}",
@@ -390,8 +437,14 @@ def draw_run(spec: CampaignSpec, index: int) -> RunDraw:
     )
     scenario.validate(f"run {index}")
 
-    factors = {"m": float(f_m), "Ixx": float(f_inertia[0]), "Iyy": float(f_inertia[1]), "Izz": float(f_inertia[2]),
-               **{f"Ks{i + 1}": float(f) for i, f in enumerate(f_ks)}, **{f"Bs{i + 1}": float(f) for i, f in enumerate(f_bs)}}
+    factors = {
+        "m": float(f_m),
+        "Ixx": float(f_inertia[0]),
+        "Iyy": float(f_inertia[1]),
+        "Izz": float(f_inertia[2]),
+        **{f"Ks{i + 1}": float(f) for i, f in enumerate(f_ks)},
+        **{f"Bs{i + 1}": float(f) for i, f in enumerate(f_bs)},
+    }
     params: dict = {
         "component": component,
         "change": change if component else None,
@@ -401,8 +454,12 @@ def draw_run(spec: CampaignSpec, index: int) -> RunDraw:
         "change_vs_calibration": _vs_calibration(spec, vehicle, component, change) if component else None,
         "road": road_desc,
         "speed_mps": speed,
-        "steering": {"kind": steering, "delta_max_rad": 0.0 if steering == "straight" else delta_max,
-                     "lateral_accel_mps2": 0.0 if steering == "straight" else a_y, "start_s": start},
+        "steering": {
+            "kind": steering,
+            "delta_max_rad": 0.0 if steering == "straight" else delta_max,
+            "lateral_accel_mps2": 0.0 if steering == "straight" else a_y,
+            "start_s": start,
+        },
         "noise": spec.sensors.noise,
         "noise_seed": noise_seed,
         "dispersion": factors,

@@ -73,6 +73,7 @@ class ReportError(FdiError):
 
 # ---- statistics -------------------------------------------------------------------------------
 
+
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float] | None:
     """The Wilson score interval of k successes in n trials (``None`` for n = 0)."""
     if n == 0:
@@ -109,6 +110,7 @@ def _fa_rate(k: int, hours: float) -> dict:
 
 # ---- from records to numbers ------------------------------------------------------------------
 
+
 def _in_family(alarm: dict, prefix: str) -> bool:
     names = list(alarm.get("candidates") or [])
     if alarm.get("component"):
@@ -127,8 +129,10 @@ def _outcome_at(record: dict, factor: float) -> dict:
         if o["factor"] == factor:
             return o
     have = [o["factor"] for o in record.get("sweep") or [record["outcome"]]]
-    raise ReportError(f"run {record['index']}: no outcome at threshold factor {factor:g} "
-                      f"(expected one per factor of the sweep, got factors {have})")
+    raise ReportError(
+        f"run {record['index']}: no outcome at threshold factor {factor:g} "
+        f"(expected one per factor of the sweep, got factors {have})"
+    )
 
 
 def _size_bins(spec: CampaignSpec) -> np.ndarray:
@@ -159,8 +163,9 @@ def _group_key_road(params: dict) -> str:
 def _groups(ok: list[dict], key) -> list[dict]:
     rows: dict[str, dict] = {}
     for r in ok:
-        g = rows.setdefault(key(r["params"]), {"faulty": 0, "detected": 0, "isolated": 0, "false_alarms": 0,
-                                               "exposure_s": 0.0})
+        g = rows.setdefault(
+            key(r["params"]), {"faulty": 0, "detected": 0, "isolated": 0, "false_alarms": 0, "exposure_s": 0.0}
+        )
         o = r["outcome"]
         if r["params"]["component"] is not None:
             g["faulty"] += 1
@@ -171,9 +176,15 @@ def _groups(ok: list[dict], key) -> list[dict]:
     out = []
     for name in sorted(rows):
         g = rows[name]
-        out.append({"group": name, "detection": _rate(g["detected"], g["faulty"]),
-                    "isolation": _rate(g["isolated"], g["faulty"]), "false_alarms": g["false_alarms"],
-                    "exposure_h": g["exposure_s"] / 3600.0})
+        out.append(
+            {
+                "group": name,
+                "detection": _rate(g["detected"], g["faulty"]),
+                "isolation": _rate(g["isolated"], g["faulty"]),
+                "false_alarms": g["false_alarms"],
+                "exposure_h": g["exposure_s"] / 3600.0,
+            }
+        )
     return out
 
 
@@ -183,8 +194,9 @@ def summarise(spec: CampaignSpec, records: Sequence[dict], factors: Sequence[flo
     failed = [r for r in records if r.get("status") != "ok"]
     for r in ok:
         if "outcome" not in r or not r.get("params"):
-            raise ReportError(f"run {r.get('index')}: status ok but no outcome or params "
-                              "(expected a record of run.execute)")
+            raise ReportError(
+                f"run {r.get('index')}: status ok but no outcome or params (expected a record of run.execute)"
+            )
     faulty = [r for r in ok if r["params"]["component"] is not None]
     healthy = [r for r in ok if r["params"]["component"] is None]
     seen = {r["params"]["component"] for r in faulty}
@@ -204,8 +216,11 @@ def summarise(spec: CampaignSpec, records: Sequence[dict], factors: Sequence[flo
             "isolation": _rate(len(iso), len(runs)),
             "delay_s": _quantiles([o["delay_s"] for o in det]),
             "isolation_delay_s": _quantiles([o["isolation_delay_s"] for o in iso]),
-            "est_error_pp": {"n": len(errs), "bias": float(np.median(errs)) if errs else None,
-                             "median_abs": float(np.median(np.abs(errs))) if errs else None},
+            "est_error_pp": {
+                "n": len(errs),
+                "bias": float(np.median(errs)) if errs else None,
+                "median_abs": float(np.median(np.abs(errs))) if errs else None,
+            },
         }
 
     # false alarms over all healthy driving
@@ -214,7 +229,9 @@ def summarise(spec: CampaignSpec, records: Sequence[dict], factors: Sequence[flo
     hours = exposure_s / 3600.0
     named = Counter(_alarm_label(a) for a in alarms)
     false_alarms = {
-        "exposure_s": exposure_s, "hours": hours, "all": _fa_rate(len(alarms), hours),
+        "exposure_s": exposure_s,
+        "hours": hours,
+        "all": _fa_rate(len(alarms), hours),
         **{fam: _fa_rate(sum(_in_family(a, p) for a in alarms), hours) for fam, p in FAMILIES.items()},
         "beyond_tolerance": _fa_rate(sum(bool(a.get("beyond_tolerance")) for a in alarms), hours),
         "named": [{"label": k, "count": n} for k, n in sorted(named.items(), key=lambda kv: (-kv[1], kv[0]))],
@@ -234,12 +251,26 @@ def summarise(spec: CampaignSpec, records: Sequence[dict], factors: Sequence[flo
             n = len(members)
             nd = sum(bool(o["detected"]) for o in members)
             ni = sum(bool(o["isolated"]) for o in members)
-            bins.append({"lo": float(edges[b]), "hi": float(edges[b + 1]), "n": n, "detected": nd, "isolated": ni,
-                         "detection_rate": nd / n if n else None, "isolation_rate": ni / n if n else None})
+            bins.append(
+                {
+                    "lo": float(edges[b]),
+                    "hi": float(edges[b + 1]),
+                    "n": n,
+                    "detected": nd,
+                    "isolated": ni,
+                    "detection_rate": nd / n if n else None,
+                    "isolation_rate": ni / n if n else None,
+                }
+            )
         det95, det_ind = _smallest(bins, "detection_rate")
         iso95, iso_ind = _smallest(bins, "isolation_rate")
-        smallest[c] = {"bins": bins, "detected_95": det95, "detected_95_indicative": det_ind,
-                       "isolated_95": iso95, "isolated_95_indicative": iso_ind}
+        smallest[c] = {
+            "bins": bins,
+            "detected_95": det95,
+            "detected_95_indicative": det_ind,
+            "isolated_95": iso95,
+            "isolated_95_indicative": iso_ind,
+        }
 
     # confusion matrix: injected (rows) x reported (columns)
     rows = [*components, "healthy"]
@@ -248,8 +279,9 @@ def summarise(spec: CampaignSpec, records: Sequence[dict], factors: Sequence[flo
         rep = r["outcome"]["reported"]
         col = "none" if rep is None else rep
         if col not in counts[r["params"]["component"]]:
-            raise ReportError(f"run {r['index']}: expected reported among {', '.join(CONFUSION_COLUMNS[:-1])} "
-                              f"or None, got {rep!r}")
+            raise ReportError(
+                f"run {r['index']}: expected reported among {', '.join(CONFUSION_COLUMNS[:-1])} or None, got {rep!r}"
+            )
         counts[r["params"]["component"]][col] += 1
     for r in healthy:
         fas = r["outcome"]["false_alarms"]
@@ -257,8 +289,11 @@ def summarise(spec: CampaignSpec, records: Sequence[dict], factors: Sequence[flo
             counts["healthy"]["none"] += 1
         for a in fas:
             counts["healthy"][a.get("component") or "ambiguous"] += 1
-    confusion = {"rows": rows, "columns": list(CONFUSION_COLUMNS),
-                 "counts": [[counts[row][col] for col in CONFUSION_COLUMNS] for row in rows]}
+    confusion = {
+        "rows": rows,
+        "columns": list(CONFUSION_COLUMNS),
+        "counts": [[counts[row][col] for col in CONFUSION_COLUMNS] for row in rows],
+    }
 
     roc = None
     if factors is not None:
@@ -271,16 +306,28 @@ def summarise(spec: CampaignSpec, records: Sequence[dict], factors: Sequence[flo
             for fam, p in FAMILIES.items():
                 fam_runs = [o for r, o in at if (r["params"]["component"] or "").startswith(p)]
                 k = sum(_in_family(a, p) for _, o in at for a in o["false_alarms"])
-                point[fam] = {"detection": _rate(sum(bool(o["detected"]) for o in fam_runs), len(fam_runs)),
-                              **_fa_rate(k, exp_h)}
+                point[fam] = {
+                    "detection": _rate(sum(bool(o["detected"]) for o in fam_runs), len(fam_runs)),
+                    **_fa_rate(k, exp_h),
+                }
             roc.append(point)
 
     return {
-        "campaign": {"name": spec.name, "description": spec.description, "seed": spec.seed,
-                     "spec": None if spec.source is None else str(spec.source), "duration_s": spec.duration_s,
-                     "planned_runs": spec.n_runs},
-        "runs": {"total": len(records), "ok": len(ok), "failed": len(failed), "faulty": len(faulty),
-                 "healthy": len(healthy)},
+        "campaign": {
+            "name": spec.name,
+            "description": spec.description,
+            "seed": spec.seed,
+            "spec": None if spec.source is None else str(spec.source),
+            "duration_s": spec.duration_s,
+            "planned_runs": spec.n_runs,
+        },
+        "runs": {
+            "total": len(records),
+            "ok": len(ok),
+            "failed": len(failed),
+            "faulty": len(faulty),
+            "healthy": len(healthy),
+        },
         "components": per_comp,
         "false_alarms": false_alarms,
         "smallest_change": smallest,
@@ -288,8 +335,18 @@ def summarise(spec: CampaignSpec, records: Sequence[dict], factors: Sequence[flo
         "by_road": _groups(ok, _group_key_road),
         "by_steering": _groups(ok, lambda p: str((p.get("steering") or {}).get("kind", "?"))),
         "roc": roc,
-        "other_dtcs": [{"index": r["index"], "dtcs": sorted({d["dtc"] for d in r["outcome"]["other_dtcs"]})}
-                       for r in ok if r["outcome"].get("other_dtcs")],
-        "failed": [{"index": r.get("index"), "seed": r.get("seed"), "error": r.get("error", "unknown error"),
-                    "rerun": r.get("rerun")} for r in failed],
+        "other_dtcs": [
+            {"index": r["index"], "dtcs": sorted({d["dtc"] for d in r["outcome"]["other_dtcs"]})}
+            for r in ok
+            if r["outcome"].get("other_dtcs")
+        ],
+        "failed": [
+            {
+                "index": r.get("index"),
+                "seed": r.get("seed"),
+                "error": r.get("error", "unknown error"),
+                "rerun": r.get("rerun"),
+            }
+            for r in failed
+        ],
     }

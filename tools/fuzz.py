@@ -69,7 +69,7 @@ PROGRESS_MIN_FRAMES = 100_000
 PROGRESS_EVERY_S = 2.0
 
 ACCEPTED = "received"
-REJECTED = ("crc", "counter", "range", "dlc")
+REJECTED = ("crc", "counter", "range", "gradient", "dlc")  # gradient: corrupted past the CRC, implausible
 NOT_FRAMES = ("timeout",)  # counted at ticks, not per frame
 NOT_ACCEPTED = "not accepted"  # an expectation: any count but received
 #: Kinds whose counts are read around every single frame (the others per run of one kind).

@@ -13,13 +13,14 @@ the VM where the VM is available.
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import importlib.machinery
 import importlib.util
 import math
-import re
 import os
 import random
+import re
 import shutil
 import signal
 import subprocess
@@ -30,13 +31,12 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+import vcan_gate
 
 from ecu_fdi.contract.dbc import cycle_time_s, default_database
 from ecu_fdi.contract.e2e import E2EStatus, Protector, check, counter_of, e2e_spec
 from ecu_fdi.contract.logio import read_candump
 from ecu_fdi.contract.names import SENSOR_NODES
-
-import vcan_gate
 
 CHANNEL = vcan_gate.CHANNEL
 FILES = Path(__file__).resolve().parent / "files"
@@ -65,6 +65,21 @@ def open_socketcan() -> can.BusABC:
     return can.Bus(interface="socketcan", channel=CHANNEL, ignore_config=True)
 
 
+@contextlib.contextmanager
+def on_one_cpu():
+    """This process on one CPU while it sends: the kernel queues a sent frame on the CPU
+    that sent it and delivers it from that CPU's queue, so the frames of a sender that
+    moves between CPUs can reach the other sockets out of order (their stamps, taken when
+    queued, stay in the order sent). Seen in the emulated kernel's two CPUs, more often on
+    a busy host."""
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(before)})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
+
+
 # =========================================================================================
 # on vcan0
 # =========================================================================================
@@ -74,7 +89,8 @@ def test_protected_burst_crosses_vcan0_bit_exact_and_in_order():
 
     SocketCAN delivers a frame to every other CAN_RAW socket on the interface (local
     loopback) but not back to its sender (CAN_RAW_RECV_OWN_MSGS is off by default). Each
-    burst is read before the next is sent, well within the socket receive buffer.
+    burst is read before the next is sent, well within the socket receive buffer. The
+    sender stays on one CPU (:func:`on_one_cpu`).
     """
     db = default_database()
     protector = Protector(db, "CORNER_FL")
@@ -88,26 +104,27 @@ def test_protected_burst_crosses_vcan0_bit_exact_and_in_order():
         last_counter = None
         last_ts = 0.0
         received = 0
-        for _burst in range(8):
-            sent = []
-            for _ in range(32):
-                values = {s.name: float(rng.uniform(s.minimum, s.maximum)) for s in signals}
-                data = protector.encode(values)
-                tx.send(can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False))
-                sent.append((values, data))
-            for values, data in sent:
-                msg = rx.recv(timeout=5.0)
-                assert msg is not None, f"frame {received} of the burst did not arrive on {CHANNEL}"
-                assert (msg.arbitration_id, msg.is_extended_id, bytes(msg.data)) == (message.frame_id, False, data)
-                status = check(spec, msg.data, last_counter)
-                assert status is E2EStatus.OK, f"frame {received}: E2E {status}"
-                last_counter = counter_of(msg.data)
-                decoded = message.decode(bytes(msg.data), decode_choices=False)
-                for s in signals:  # the DBC scaling loses at most one LSB
-                    assert abs(decoded[s.name] - values[s.name]) <= s.scale, s.name
-                assert msg.timestamp >= last_ts and msg.timestamp > 1e9  # kernel epoch timestamps
-                last_ts = msg.timestamp
-                received += 1
+        with on_one_cpu():
+            for _burst in range(8):
+                sent = []
+                for _ in range(32):
+                    values = {s.name: float(rng.uniform(s.minimum, s.maximum)) for s in signals}
+                    data = protector.encode(values)
+                    tx.send(can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False))
+                    sent.append((values, data))
+                for values, data in sent:
+                    msg = rx.recv(timeout=5.0)
+                    assert msg is not None, f"frame {received} of the burst did not arrive on {CHANNEL}"
+                    assert (msg.arbitration_id, msg.is_extended_id, bytes(msg.data)) == (message.frame_id, False, data)
+                    status = check(spec, msg.data, last_counter)
+                    assert status is E2EStatus.OK, f"frame {received}: E2E {status}"
+                    last_counter = counter_of(msg.data)
+                    decoded = message.decode(bytes(msg.data), decode_choices=False)
+                    for s in signals:  # the DBC scaling loses at most one LSB
+                        assert abs(decoded[s.name] - values[s.name]) <= s.scale, s.name
+                    assert msg.timestamp >= last_ts and msg.timestamp > 1e9  # kernel epoch timestamps
+                    last_ts = msg.timestamp
+                    received += 1
         assert rx.recv(timeout=0.2) is None, "more frames than were sent"
         assert tx.recv(timeout=0.0) is None, "the sender received its own frames"
         assert received == 256
@@ -116,7 +133,7 @@ def test_protected_burst_crosses_vcan0_bit_exact_and_in_order():
         tx.shutdown()
 
 
-def _wait_for_probe(path: Path, payload: bytes, proc: subprocess.Popen, timeout: float = 30.0) -> None:
+def _wait_for_probe(path: Path, payload: bytes, proc: subprocess.Popen, timeout: float = 120.0) -> None:
     """Send probe frames until candump has written one with ``payload`` (it is recording)."""
     needle = f"{PROBE_ID:03X}#{payload.hex().upper()}"
     bus = open_socketcan()
@@ -128,7 +145,7 @@ def _wait_for_probe(path: Path, payload: bytes, proc: subprocess.Popen, timeout:
             time.sleep(0.1)
             if needle in path.read_text(encoding="ascii", errors="replace"):
                 return
-        pytest.fail(f"candump -L {CHANNEL} wrote no probe frame within {timeout:g} s")
+        pytest.fail(f"candump -L {CHANNEL} wrote no probe frame within {timeout:g} s (hang guard)")
     finally:
         bus.shutdown()
 
@@ -155,7 +172,8 @@ def test_plant_sim_on_vcan0_recorded_by_candump(tmp_path, capsys):
         # imports again, and they take seconds in the emulated kernel
         argv = ["run", str(SCENARIO), "--interface", "socketcan", "--channel", CHANNEL, "--log", str(plant_log),
                 "--no-realtime"]
-        code = plant_sim_main(argv)
+        with on_one_cpu():  # the plant sends from this process: its frames in the order sent
+            code = plant_sim_main(argv)
         out, err = capsys.readouterr()
         assert code == 0, f"plant-sim {' '.join(argv)} exited {code}\n{out}\n{err}"
         assert f"on socketcan:{CHANNEL}" in out

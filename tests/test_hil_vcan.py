@@ -75,8 +75,11 @@ PROBE_ID = 0x7F0  # not in the DBC: marks the start and end of a recording
 ECU_IDS = frozenset(m.frame_id for m in DB.messages if "FDI_ECU" in m.senders)
 DBC_IDS = frozenset(m.frame_id for m in DB.messages)
 PLANT_IDS = frozenset(m.frame_id for m in DB.messages if set(m.senders) & set(SENSOR_NODES))
-CONSUMED = {m.frame_id: m for m in DB.messages
-            if any("FDI_ECU" in s.receivers for s in m.signals) and "FDI_ECU" not in m.senders}
+CONSUMED = {
+    m.frame_id: m
+    for m in DB.messages
+    if any("FDI_ECU" in s.receivers for s in m.signals) and "FDI_ECU" not in m.senders
+}
 STATUS = DB.get_message_by_name("FDI_Status")
 STATS = DB.get_message_by_name("FDI_BusStats")
 DTC_MSG = DB.get_message_by_name("FDI_DTC")
@@ -157,8 +160,9 @@ def timing_against_plan(arrived: list[Frame], planned: list[Frame]) -> Timing:
     """``arrived``: the record on ECU time, in arrival order; ``planned``: the plant's
     frames stamped with their sample times (a ``--no-realtime`` log, any origin). The
     kernel stamps a frame on the sending CPU, so stamp order is the order sent."""
-    plant = sorted((f for f in arrived if f.arbitration_id in PLANT_IDS and not f.is_extended_id),
-                   key=lambda f: f.timestamp)
+    plant = sorted(
+        (f for f in arrived if f.arbitration_id in PLANT_IDS and not f.is_extended_id), key=lambda f: f.timestamp
+    )
     p0 = planned[0].timestamp
     same = [(f.arbitration_id, f.data) for f in plant] == [(f.arbitration_id, f.data) for f in planned]
     moved, worst = 0, -math.inf
@@ -181,8 +185,19 @@ def plant_offline_log(path: Path, scenario: Path = SCENARIO) -> list[Frame]:
     from plant_sim.cli import main as plant_sim_main
 
     with redirect_stdout(io.StringIO()) as out:
-        code = plant_sim_main(["run", str(scenario), "--interface", "virtual", "--channel", f"plan-{os.getpid()}",
-                               "--no-realtime", "--log", str(path)])
+        code = plant_sim_main(
+            [
+                "run",
+                str(scenario),
+                "--interface",
+                "virtual",
+                "--channel",
+                f"plan-{os.getpid()}",
+                "--no-realtime",
+                "--log",
+                str(path),
+            ]
+        )
     assert code == 0, out.getvalue()
     return list(read_trace(path))
 
@@ -198,8 +213,24 @@ def replay_record(record: Path, out_dir: Path, time_scale: float) -> tuple[list[
             for f in frames:
                 w.write(f)
     out, report = out_dir / "replay.log", out_dir / "replay.json"
-    proc = subprocess.run([sys.executable, "-m", "ecu_fdi.shell.cli", "replay", str(trace), "--time-scale", str(time_scale),
-                           "--out", str(out), "--report", str(report), "-q"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ecu_fdi.shell.cli",
+            "replay",
+            str(trace),
+            "--time-scale",
+            str(time_scale),
+            "--out",
+            str(out),
+            "--report",
+            str(report),
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     return list(read_trace(out)), json.loads(report.read_text()), moved
 
@@ -224,8 +255,14 @@ def pair_with_replay(arrived: list[Frame], replayed: list[Frame]) -> Paired:
     live = [f for f in arrived if f.arbitration_id in ECU_IDS]
     n = len(live)
     cut_s = None
-    overrun_at = next((i for i, f in enumerate(live) if f.arbitration_id == STATUS.frame_id
-                       and STATUS.decode(f.data)["OverrunCount"] > 0), None)
+    overrun_at = next(
+        (
+            i
+            for i, f in enumerate(live)
+            if f.arbitration_id == STATUS.frame_id and STATUS.decode(f.data)["OverrunCount"] > 0
+        ),
+        None,
+    )
     if overrun_at is not None:
         # the frames before the last FDI_Status without an overrun are those of clean ticks
         clean = max((i for i, f in enumerate(live[:overrun_at]) if f.arbitration_id == STATUS.frame_id), default=0)
@@ -246,10 +283,29 @@ def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("hil")
     report, log = tmp / "report.json", tmp / "bus.log"
     rc = hil.main(
-        [str(SCENARIO), "--interface", "socketcan", "--channel", vcan_gate.CHANNEL,
-         "--time-scale", str(SCALE), "--report", str(report), "--log", str(log), "-q",
-         "--reference", "--ref-tolerance", "1.0", "--extra-traffic", f"cangen {vcan_gate.CHANNEL} -e -g 20",
-         "--max-latency", "1.0", "--max-est-error", "0.05"]
+        [
+            str(SCENARIO),
+            "--interface",
+            "socketcan",
+            "--channel",
+            vcan_gate.CHANNEL,
+            "--time-scale",
+            str(SCALE),
+            "--report",
+            str(report),
+            "--log",
+            str(log),
+            "-q",
+            "--reference",
+            "--ref-tolerance",
+            "1.0",
+            "--extra-traffic",
+            f"cangen {vcan_gate.CHANNEL} -e -g 20",
+            "--max-latency",
+            "1.0",
+            "--max-est-error",
+            "0.05",
+        ]
     )
     return rc, json.loads(report.read_text()), log
 
@@ -291,18 +347,23 @@ def test_plant_and_ecu_as_separate_processes_on_vcan0_match_the_virtual_bus(run,
     own = [d for d in rep["processes"]["ecu_detections"] if d["detected_s"] <= duration]
     timing = timing_against_plan(arrived, list(read_trace(planned)))
     silent = silent_nodes(arrived, 0.0, duration, tail=False)
-    print(f"plant frames off their sample's tick: {timing.moved} (worst {timing.worst_lag_s * 1e3:.2f} ms of ECU time); "
-          f"nodes silent beyond the timeout: {sorted(silent) or 'none'}; ECU {ecu}")
-    print(f"detections: the ECU's own {_own(own, None)}, the bus's {_own(rep['detections'], None)}, "
-          f"the virtual bus's {[(p['dtc'], p['virtual_s']) for p in ref['pairs']]}; other DTCs {rep['other_dtcs']}")
+    print(
+        f"plant frames off their sample's tick: {timing.moved} (worst {timing.worst_lag_s * 1e3:.2f} ms of ECU time); "
+        f"nodes silent beyond the timeout: {sorted(silent) or 'none'}; ECU {ecu}"
+    )
+    print(
+        f"detections: the ECU's own {_own(own, None)}, the bus's {_own(rep['detections'], None)}, "
+        f"the virtual bus's {[(p['dtc'], p['virtual_s']) for p in ref['pairs']]}; other DTCs {rep['other_dtcs']}"
+    )
     # the plant sent the frames of its offline log, bit for bit, in order
     assert timing.same_frames
     # the ECU process got every frame of the plant over the kernel bus and accepted it or
     # counted why not; nothing on vcan0 corrupts a frame or reorders a message's frames
     rejected = rep["frames"]["rejected"]
     assert rejected["crc"] == rejected["counter"] == 0, rejected
-    assert rep["frames"]["received"] + sum(v for k, v in rejected.items() if k != "timeout") == \
-        sum(1 for f in arrived if f.arbitration_id in CONSUMED and not f.is_extended_id)
+    assert rep["frames"]["received"] + sum(v for k, v in rejected.items() if k != "timeout") == sum(
+        1 for f in arrived if f.arbitration_id in CONSUMED and not f.is_extended_id
+    )
     # the bus shows what the ECU decided, after it decided it
     assert [(d["dtc"], d["component"]) for d in rep["detections"]] == [(d["dtc"], d["component"]) for d in own]
     assert all(b["detected_s"] >= a["detected_s"] for a, b in zip(own, rep["detections"]))
@@ -323,7 +384,10 @@ def test_plant_and_ecu_as_separate_processes_on_vcan0_match_the_virtual_bus(run,
     assert rc == 0
     if timing.on_plan and not any(v for k, v in rejected.items() if k != "timeout"):
         # the ECU had the virtual bus's inputs, on the same ticks: it confirms on the same tick
-        assert [(d["dtc"], d["detected_s"]) for d in own] == [(p["dtc"], p["virtual_s"]) for p in ref["pairs"]], (own, ref)
+        assert [(d["dtc"], d["detected_s"]) for d in own] == [(p["dtc"], p["virtual_s"]) for p in ref["pairs"]], (
+            own,
+            ref,
+        )
     else:
         print("the plant missed deadlines: some frames reached a later tick than on the virtual bus")
 
@@ -337,9 +401,11 @@ def test_replaying_the_candump_record_gives_the_live_ecu_frames_bit_for_bit(run,
     _, rep, _ = run
     paired, rp, reordered = replayed
     ecu = rep["processes"]["ecu"]
-    print(f"ECU {ecu}; {reordered} record frames came behind a later-stamped one; "
-          f"compared {len(paired.live)} of the live ECU's {paired.n_live} frames"
-          + ("" if paired.cut_s is None else f" (up to its first overrun, ECU time {paired.cut_s:.4f} s)"))
+    print(
+        f"ECU {ecu}; {reordered} record frames came behind a later-stamped one; "
+        f"compared {len(paired.live)} of the live ECU's {paired.n_live} frames"
+        + ("" if paired.cut_s is None else f" (up to its first overrun, ECU time {paired.cut_s:.4f} s)")
+    )
     if ecu["overruns"] == 0:
         assert paired.cut_s is None and len(paired.live) == paired.n_live
     live, replayed_frames = paired.live, paired.replayed
@@ -350,10 +416,13 @@ def test_replaying_the_candump_record_gives_the_live_ecu_frames_bit_for_bit(run,
     # boundary can fall on the other side, which moves FDI_BusStats' RxUnknown by one.
     differ = paired.same_bits()
     for a, b in differ:
-        assert a.arbitration_id == STATS.frame_id, f"0x{a.arbitration_id:X} at {b.timestamp:.4f} s differs: live {a.data.hex()} replay {b.data.hex()}"
+        assert a.arbitration_id == STATS.frame_id, (
+            f"0x{a.arbitration_id:X} at {b.timestamp:.4f} s differs: live {a.data.hex()} replay {b.data.hex()}"
+        )
         da, db_ = STATS.decode(a.data), STATS.decode(b.data)
-        assert abs(da["RxUnknown"] - db_["RxUnknown"]) <= 1 and {k: v for k, v in da.items() if k not in ("RxUnknown", "E2E_CRC")} == \
-            {k: v for k, v in db_.items() if k not in ("RxUnknown", "E2E_CRC")}
+        assert abs(da["RxUnknown"] - db_["RxUnknown"]) <= 1 and {
+            k: v for k, v in da.items() if k not in ("RxUnknown", "E2E_CRC")
+        } == {k: v for k, v in db_.items() if k not in ("RxUnknown", "E2E_CRC")}
     assert len(differ) <= 2
     # no frame goes out before its tick's deadline, half a step after the tick's ECU time
     # (how much later is the machine's: tools/bench_vcan.py measures it)
@@ -383,8 +452,11 @@ def test_unknown_traffic_beside_the_run_changes_nothing_and_is_counted_on_the_bu
     foreign = [f.timestamp for f in arrived if f.is_extended_id]
     assert len(foreign) > 500, "cangen sent nothing?"
     assert rep["frames"]["unknown"] == len(foreign)
-    counts = [(b.timestamp, STATS.decode(a.data)["RxUnknown"])
-              for a, b in zip(paired.live, paired.replayed) if a.arbitration_id == STATS.frame_id]
+    counts = [
+        (b.timestamp, STATS.decode(a.data)["RxUnknown"])
+        for a, b in zip(paired.live, paired.replayed)
+        if a.arbitration_id == STATS.frame_id
+    ]
     assert len(counts) > 10 and counts[-1][1] > 0
     assert all(m <= n for (_, m), (_, n) in zip(counts, counts[1:]))
     for t, n in counts:
@@ -400,11 +472,14 @@ def test_the_record_parses_with_python_can_and_cantools_decode(run):
     ours = list(read_trace(log))
     theirs = list(can.LogReader(str(log)))
     assert len(theirs) == len(ours)
-    assert [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in theirs] == \
-        [(f.arbitration_id, f.data, f.is_extended_id) for f in ours]
+    assert [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in theirs] == [
+        (f.arbitration_id, f.data, f.is_extended_id) for f in ours
+    ]
     cantools = shutil.which("cantools", path=str(Path(sys.executable).parent)) or "cantools"
     head = "".join(log.read_text().splitlines(keepends=True)[:400])
-    proc = subprocess.run([cantools, "decode", str(ROOT / "dbc" / "fdi_vehicle.dbc")], input=head, capture_output=True, text=True)
+    proc = subprocess.run(
+        [cantools, "decode", str(ROOT / "dbc" / "fdi_vehicle.dbc")], input=head, capture_output=True, text=True
+    )
     assert proc.returncode == 0, proc.stderr
     assert "CORNER_FL(" in proc.stdout and "SpringForce_FL:" in proc.stdout
 
@@ -426,8 +501,13 @@ def test_canplayer_playing_the_plants_offline_log_drives_the_live_ecu_to_the_sam
     slow, record = tmp_path / "plant-slow.log", tmp_path / "bus.log"
     with CandumpWriter(slow, vcan_gate.CHANNEL) as w:
         for f in frames:
-            w.write(dataclasses.replace(f, timestamp=frames[0].timestamp + (f.timestamp - frames[0].timestamp) * SCALE,
-                                        channel=vcan_gate.CHANNEL))  # canplayer -I plays onto the log's interface
+            w.write(
+                dataclasses.replace(
+                    f,
+                    timestamp=frames[0].timestamp + (f.timestamp - frames[0].timestamp) * SCALE,
+                    channel=vcan_gate.CHANNEL,
+                )
+            )  # canplayer -I plays onto the log's interface
     offline_ecu = Ecu()
     offline = replay(frames, offline_ecu)
 
@@ -437,8 +517,13 @@ def test_canplayer_playing_the_plants_offline_log_drives_the_live_ecu_to_the_sam
     ecu = None
     try:
         ecu = processes.start_ecu(args, ecu_report)  # candump is up by then (the ECU's imports take seconds)
-        player = subprocess.run(["canplayer", "-I", str(slow)], capture_output=True, text=True, timeout=4.0 * SCALE * 3,
-                                preexec_fn=pin_to_one_cpu)
+        player = subprocess.run(
+            ["canplayer", "-I", str(slow)],
+            capture_output=True,
+            text=True,
+            timeout=4.0 * SCALE * 3,
+            preexec_fn=pin_to_one_cpu,
+        )
         assert player.returncode == 0, player.stderr
         time.sleep(0.1 * SCALE)  # the ECU's ticks after the last frame
     finally:
@@ -451,9 +536,18 @@ def test_canplayer_playing_the_plants_offline_log_drives_the_live_ecu_to_the_sam
     paired = pair_with_replay(arrived, res.out_frames)
     timing = timing_against_plan(arrived, frames)
     silent = silent_nodes(arrived, 0.0, frames[-1].timestamp - frames[0].timestamp, tail=False)
-    print("live ECU:", {k: live[k] for k in ("ticks", "overruns", "late_ticks", "max_late_s", "send_errors", "other_dtcs", "detections")})
-    print(f"canplayer's frames off their sample's tick: {timing.moved} (worst {timing.worst_lag_s * 1e3:.2f} ms of ECU time); "
-          f"silent nodes {sorted(silent) or 'none'}")
+    print(
+        "live ECU:",
+        {
+            k: live[k]
+            for k in ("ticks", "overruns", "late_ticks", "max_late_s", "send_errors", "other_dtcs", "detections")
+        },
+    )
+    print(
+        f"canplayer's frames off their sample's tick: {timing.moved} (worst {timing.worst_lag_s * 1e3:.2f} ms of ECU "
+        "time); "
+        f"silent nodes {sorted(silent) or 'none'}"
+    )
     assert timing.same_frames  # canplayer played the log, frame for frame
     want = offline.dtcs.detections()
     got = live["detections"]
@@ -486,9 +580,25 @@ def test_python_can_player_plays_our_log_onto_vcan0_frame_for_frame(planned, tmp
     recorder = processes.Recorder("socketcan", vcan_gate.CHANNEL, rec)
     try:
         _probe(rec, b"start")  # candump is recording
-        proc = subprocess.run([sys.executable, "-m", "can.player", "-i", "socketcan", "-c", vcan_gate.CHANNEL,
-                               "--ignore-timestamps", "-g", "0.0005", str(log)], capture_output=True, text=True, timeout=600,
-                              preexec_fn=pin_to_one_cpu)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "can.player",
+                "-i",
+                "socketcan",
+                "-c",
+                vcan_gate.CHANNEL,
+                "--ignore-timestamps",
+                "-g",
+                "0.0005",
+                str(log),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            preexec_fn=pin_to_one_cpu,
+        )
         assert proc.returncode == 0, proc.stderr
         _probe(rec, b"end")  # candump has written every frame before this one
     finally:

@@ -170,8 +170,17 @@ def test_plant_sim_on_vcan0_recorded_by_candump(tmp_path, capsys):
         _wait_for_probe(recorded, b"start", dump)
         # the console script's entry point, in this process: a second Python would pay its
         # imports again, and they take seconds in the emulated kernel
-        argv = ["run", str(SCENARIO), "--interface", "socketcan", "--channel", CHANNEL, "--log", str(plant_log),
-                "--no-realtime"]
+        argv = [
+            "run",
+            str(SCENARIO),
+            "--interface",
+            "socketcan",
+            "--channel",
+            CHANNEL,
+            "--log",
+            str(plant_log),
+            "--no-realtime",
+        ]
         with on_one_cpu():  # the plant sends from this process: its frames in the order sent
             code = plant_sim_main(argv)
         out, err = capsys.readouterr()
@@ -233,10 +242,21 @@ def test_gate_decision_follows_what_the_machine_has():
 def test_load_order_puts_every_dependency_first():
     # the depends= of the Debian 6.1 modules (read with modinfo from linux-image-6.1.0-58-amd64)
     deps = {
-        "virtio_ring": [], "virtio": ["virtio_ring"], "virtio_pci_legacy_dev": [], "virtio_pci_modern_dev": [],
+        "virtio_ring": [],
+        "virtio": ["virtio_ring"],
+        "virtio_pci_legacy_dev": [],
+        "virtio_pci_modern_dev": [],
         "virtio_pci": ["virtio_ring", "virtio_pci_modern_dev", "virtio_pci_legacy_dev", "virtio"],
-        "netfs": [], "fscache": ["netfs"], "9pnet": [], "9pnet_virtio": ["virtio", "9pnet", "virtio_ring"],
-        "9p": ["9pnet", "fscache", "netfs"], "can": [], "can-raw": ["can"], "can-dev": [], "vcan": ["can-dev"], "sch_tbf": [],
+        "netfs": [],
+        "fscache": ["netfs"],
+        "9pnet": [],
+        "9pnet_virtio": ["virtio", "9pnet", "virtio_ring"],
+        "9p": ["9pnet", "fscache", "netfs"],
+        "can": [],
+        "can-raw": ["can"],
+        "can-dev": [],
+        "vcan": ["can-dev"],
+        "sch_tbf": [],
     }
     assert vm.resolve_load_order(vm.INSMOD_ORDER, deps.__getitem__) == list(vm.INSMOD_ORDER)
     shuffled = list(deps)
@@ -262,8 +282,12 @@ def test_initramfs_is_a_newc_archive_that_cpio_reads(tmp_path):
     assert by_name["lib/modules"].startswith("d")
     dest = tmp_path / "root"
     dest.mkdir()
-    subprocess.run(["cpio", "-id", "--quiet", "--no-absolute-filenames", "--nonmatching", "dev/console"],
-                   input=gzip.decompress(image), cwd=dest, check=True)
+    subprocess.run(
+        ["cpio", "-id", "--quiet", "--no-absolute-filenames", "--nonmatching", "dev/console"],
+        input=gzip.decompress(image),
+        cwd=dest,
+        check=True,
+    )
     assert (dest / "lib/modules/can-raw.ko").read_bytes() == b"\x7fELF raw" * 3
     assert (dest / "lib/modules/order").read_text() == "virtio_ring\ncan-raw\n"
     assert (dest / "init").read_text() == "#!/bin/busybox sh\necho hi\n"
@@ -282,15 +306,16 @@ def test_console_splitter_keeps_the_command_bytes_whatever_the_chunking():
         i = 0
         while i < len(console):
             n = rng.randint(1, 40)
-            splitter.feed(console[i:i + n])
+            splitter.feed(console[i : i + n])
             i += n
         assert bytes(out) == body
         assert splitter.end_code == 42 and splitter.state == "done"
 
 
 def _tool(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(vcan_gate.VM_TOOL), *args], capture_output=True, text=True,
-                          env=env, timeout=120)
+    return subprocess.run(
+        [sys.executable, str(vcan_gate.VM_TOOL), *args], capture_output=True, text=True, env=env, timeout=120
+    )
 
 
 def test_cli_help_and_errors_say_how_to_fix(tmp_path):
@@ -313,34 +338,43 @@ def _never(*_args):
 
 def test_with_vcan_chooses_native_then_vm_then_none():
     hint = "HINT"
-    native = with_vcan.choose(native=lambda: (True, "native SocketCAN vcan0"), vm_unavailable=_never, in_vm=False,
-                              hint=hint)
+    native = with_vcan.choose(
+        native=lambda: (True, "native SocketCAN vcan0"), vm_unavailable=_never, in_vm=False, hint=hint
+    )
     assert (native.mode, native.reason, native.hint) == ("native", "native SocketCAN vcan0", "")
-    created = with_vcan.choose(native=lambda: (True, "native SocketCAN vcan0, set up here as root (...)"),
-                               vm_unavailable=_never, in_vm=False, hint=hint)
+    created = with_vcan.choose(
+        native=lambda: (True, "native SocketCAN vcan0, set up here as root (...)"),
+        vm_unavailable=_never,
+        in_vm=False,
+        hint=hint,
+    )
     assert created.mode == "native" and "set up here as root" in created.reason
     in_vm = with_vcan.choose(native=lambda: (False, "errno 97"), vm_unavailable=lambda: None, in_vm=False, hint=hint)
     assert in_vm.mode == "vm" and "errno 97" in in_vm.reason and in_vm.hint == ""
-    none = with_vcan.choose(native=lambda: (False, "errno 97"), vm_unavailable=lambda: "qemu is not installed",
-                            in_vm=False, hint=hint)
+    none = with_vcan.choose(
+        native=lambda: (False, "errno 97"), vm_unavailable=lambda: "qemu is not installed", in_vm=False, hint=hint
+    )
     assert none.mode == "none" and "errno 97" in none.reason and "qemu is not installed" in none.reason
     assert none.message.endswith(hint)
     # the options: --vm skips the native probe; --native-only never asks about the VM
     forced = with_vcan.choose(native=_never, vm_unavailable=lambda: None, in_vm=False, force_vm=True, hint=hint)
     assert forced.mode == "vm" and "--vm" in forced.reason
-    forced_none = with_vcan.choose(native=_never, vm_unavailable=lambda: "not prepared", in_vm=False, force_vm=True,
-                                   hint=hint)
+    forced_none = with_vcan.choose(
+        native=_never, vm_unavailable=lambda: "not prepared", in_vm=False, force_vm=True, hint=hint
+    )
     assert forced_none.mode == "none" and forced_none.hint == hint
-    only = with_vcan.choose(native=lambda: (False, "no vcan0"), vm_unavailable=_never, in_vm=False, native_only=True,
-                            hint=hint)
+    only = with_vcan.choose(
+        native=lambda: (False, "no vcan0"), vm_unavailable=_never, in_vm=False, native_only=True, hint=hint
+    )
     assert only.mode == "none" and "--native-only" in only.reason and only.hint == hint
     with pytest.raises(ValueError):
         with_vcan.choose(native=_never, vm_unavailable=_never, in_vm=False, force_vm=True, native_only=True)
     # inside the VM: native if its vcan0 works, else none (a broken guest), never a nested VM
     guest = with_vcan.choose(native=lambda: (True, "native SocketCAN vcan0"), vm_unavailable=_never, in_vm=True)
     assert guest.mode == "native"
-    broken = with_vcan.choose(native=lambda: (False, "no interface vcan0"), vm_unavailable=_never, in_vm=True,
-                              hint=hint)
+    broken = with_vcan.choose(
+        native=lambda: (False, "no interface vcan0"), vm_unavailable=_never, in_vm=True, hint=hint
+    )
     assert broken.mode == "none" and "no nested VM" in broken.reason and broken.hint == ""  # prepare would not help
     nested = with_vcan.choose(native=_never, vm_unavailable=_never, in_vm=True, force_vm=True, hint=hint)
     assert nested.mode == "none" and "no nested VM" in nested.reason
@@ -367,7 +401,9 @@ class _FakeHost:
         if self.fail is not None and line.startswith(self.fail):
             return 2, "RTNETLINK answers: Operation not permitted"
         if argv[:2] == ["modprobe", "--dry-run"]:
-            return (0, "") if self.loadable else (1, "modprobe: FATAL: Module vcan not found in directory /lib/modules/x")
+            return (
+                (0, "") if self.loadable else (1, "modprobe: FATAL: Module vcan not found in directory /lib/modules/x")
+            )
         if argv[:3] == ["ip", "link", "add"]:
             (self.sysfs / "class" / "net" / argv[4]).mkdir(parents=True)
         if argv[:4] == ["ip", "link", "set", "up"]:
@@ -395,8 +431,13 @@ def test_ensure_native_vcan_creates_vcan0_only_as_root_and_only_if_the_kernel_ha
     fresh = _FakeHost(tmp_path / "d")
     ok, why = ensure(fresh)
     # the steps of the kernel's vcan documentation, in order; can-raw for the AF_CAN sockets
-    assert fresh.commands == ["modprobe --dry-run vcan", "modprobe vcan", "modprobe can-raw",
-                              "ip link add dev vcan0 type vcan", "ip link set up vcan0"]
+    assert fresh.commands == [
+        "modprobe --dry-run vcan",
+        "modprobe vcan",
+        "modprobe can-raw",
+        "ip link add dev vcan0 type vcan",
+        "ip link set up vcan0",
+    ]
     assert ok and "set up here as root" in why and "ip link add dev vcan0 type vcan" in why
 
     loaded_down = _FakeHost(tmp_path / "e")
@@ -407,7 +448,10 @@ def test_ensure_native_vcan_creates_vcan0_only_as_root_and_only_if_the_kernel_ha
 
     denied = _FakeHost(tmp_path / "f", fail="ip link add")
     ok, why = ensure(denied)
-    assert not ok and "`ip link add dev vcan0 type vcan` failed (exit 2: RTNETLINK answers: Operation not permitted)" in why
+    assert (
+        not ok
+        and "`ip link add dev vcan0 type vcan` failed (exit 2: RTNETLINK answers: Operation not permitted)" in why
+    )
     assert denied.commands[-1] == "ip link add dev vcan0 type vcan"  # stopped there
 
 
@@ -422,8 +466,16 @@ def test_with_vcan_writable_shares_add_the_current_folder_unless_shared_or_above
 
 
 def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
-    host = {"PATH": "/usr/bin:/bin", "HOME": "/home/u", "MY_SETTING": "x y", "DISPLAY": ":0", "TMPDIR": "/tmp/u",
-            "SSH_AUTH_SOCK": "/run/agent", "MAKEFLAGS": "-j2 --jobserver-auth=3,4", "BASH_FUNC_f%%": "() { :; }"}
+    host = {
+        "PATH": "/usr/bin:/bin",
+        "HOME": "/home/u",
+        "MY_SETTING": "x y",
+        "DISPLAY": ":0",
+        "TMPDIR": "/tmp/u",
+        "SSH_AUTH_SOCK": "/run/agent",
+        "MAKEFLAGS": "-j2 --jobserver-auth=3,4",
+        "BASH_FUNC_f%%": "() { :; }",
+    }
     env = with_vcan.guest_env(host, vm.PROJECT_ROOT)
     assert env["MY_SETTING"] == "x y" and env["HOME"] == "/home/u"
     assert not {"DISPLAY", "TMPDIR", "SSH_AUTH_SOCK", "MAKEFLAGS", "BASH_FUNC_f%%"} & env.keys()
@@ -433,8 +485,9 @@ def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
     assert "NO_COLOR" not in with_vcan.guest_env({**host, "FORCE_COLOR": "1"}, vm.PROJECT_ROOT, host_tty=False)
 
 
-def _with_vcan(*args: str, env: dict[str, str] | None = None, cwd: Path = vm.PROJECT_ROOT,
-               timeout: float = 120) -> subprocess.CompletedProcess:
+def _with_vcan(
+    *args: str, env: dict[str, str] | None = None, cwd: Path = vm.PROJECT_ROOT, timeout: float = 120
+) -> subprocess.CompletedProcess:
     return subprocess.run([str(WITH_VCAN), *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=timeout)
 
 
@@ -442,8 +495,21 @@ def test_with_vcan_help_names_the_modes_the_options_and_the_exit_codes():
     assert os.access(WITH_VCAN, os.X_OK) and WITH_VCAN.read_text().startswith("#!/usr/bin/env python3\n")
     helped = _with_vcan("--help")
     assert helped.returncode == 0 and helped.stderr == ""
-    for word in ("native", "vm\n", "none\n", "modprobe vcan", "ip link add dev vcan0 type vcan", "emulated kernel",
-                 "--timeout", "--vm", "--native-only", "--share-rw", "--prepare", vm.VM_DIR_ENV, vm.MARKER_ENV):
+    for word in (
+        "native",
+        "vm\n",
+        "none\n",
+        "modprobe vcan",
+        "ip link add dev vcan0 type vcan",
+        "emulated kernel",
+        "--timeout",
+        "--vm",
+        "--native-only",
+        "--share-rw",
+        "--prepare",
+        vm.VM_DIR_ENV,
+        vm.MARKER_ENV,
+    ):
         assert word in helped.stdout, word
     for code in (with_vcan.EXIT_NO_VCAN, with_vcan.EXIT_TIMEOUT, with_vcan.EXIT_VM_FAILED):
         assert re.search(rf"^  {code} ", helped.stdout, re.M), code
@@ -470,8 +536,10 @@ def test_with_vcan_without_vcan0_or_vm_exits_69_and_says_how_to_enable_it(tmp_pa
     assert f"the VM is not prepared in {empty}" in forced.stderr
 
 
-@pytest.mark.skipif(vm.native_vcan()[0] or (os.geteuid() == 0 and vm.vcan_module()[0]),
-                    reason="vcan0 exists or could be created natively here, so with-vcan would not refuse")
+@pytest.mark.skipif(
+    vm.native_vcan()[0] or (os.geteuid() == 0 and vm.vcan_module()[0]),
+    reason="vcan0 exists or could be created natively here, so with-vcan would not refuse",
+)
 def test_with_vcan_on_a_kernel_without_can_refuses_natively_and_without_a_vm(tmp_path):
     empty = tmp_path / "no-vm"
     empty.mkdir()
@@ -486,8 +554,10 @@ def test_with_vcan_on_a_kernel_without_can_refuses_natively_and_without_a_vm(tmp
     assert "--native-only" in native_only.stderr
 
 
-@pytest.mark.skipif(vm.vm_unavailable() is not None or os.environ.get(vm.MARKER_ENV) == "1",
-                    reason="the vcan VM is not prepared here (python3 tools/vcan_vm.py prepare), or this is the VM")
+@pytest.mark.skipif(
+    vm.vm_unavailable() is not None or os.environ.get(vm.MARKER_ENV) == "1",
+    reason="the vcan VM is not prepared here (python3 tools/vcan_vm.py prepare), or this is the VM",
+)
 def test_with_vcan_runs_a_command_in_the_vm_and_returns_its_exit_code(tmp_path):
     """One VM run end to end, through tools/with-vcan (so through vcan_vm.run too).
 
@@ -496,12 +566,28 @@ def test_with_vcan_runs_a_command_in_the_vm_and_returns_its_exit_code(tmp_path):
     environment are there; vcan0 is a CAN interface (ARPHRD_CAN = 280); and a nested
     with-vcan in the guest takes the native path (exec) and passes the exit code 3 through.
     """
-    script = ('cat /sys/class/net/vcan0/type > "$1/type"; echo "$FDI_VCAN_VM" > "$1/marker"; pwd > "$1/cwd"; '
-              'echo "$WITH_VCAN_TEST_VALUE" > "$1/env"; printf "to stdout\\n"; echo "to stderr" >&2; '
-              "exec tools/with-vcan sh -c 'ip -details link show vcan0 && exit 3'")
+    script = (
+        'cat /sys/class/net/vcan0/type > "$1/type"; echo "$FDI_VCAN_VM" > "$1/marker"; pwd > "$1/cwd"; '
+        'echo "$WITH_VCAN_TEST_VALUE" > "$1/env"; printf "to stdout\\n"; echo "to stderr" >&2; '
+        "exec tools/with-vcan sh -c 'ip -details link show vcan0 && exit 3'"
+    )
     env = {**os.environ, "WITH_VCAN_TEST_VALUE": "passed through"}
-    result = _with_vcan("--vm", "-v", "--timeout", "240", "--share-rw", str(tmp_path), "--",
-                        "sh", "-c", script, "sh", str(tmp_path), env=env, timeout=300)
+    result = _with_vcan(
+        "--vm",
+        "-v",
+        "--timeout",
+        "240",
+        "--share-rw",
+        str(tmp_path),
+        "--",
+        "sh",
+        "-c",
+        script,
+        "sh",
+        str(tmp_path),
+        env=env,
+        timeout=300,
+    )
     assert result.returncode == 3, f"{result.stdout}\n{result.stderr}"
     host_says = [line for line in result.stderr.splitlines() if line.startswith("with-vcan: emulated kernel")]
     assert len(host_says) == 1 and "--vm given" in host_says[0]

@@ -64,8 +64,11 @@ ECU_IDS = frozenset(m.frame_id for m in DB.messages if "FDI_ECU" in m.senders)
 STATUS = DB.get_message_by_name("FDI_Status")
 STATS = DB.get_message_by_name("FDI_BusStats")
 RESIDUAL = DB.get_message_by_name("FDI_Residual")
-CONSUMED = {m.frame_id: m for m in DB.messages
-            if any("FDI_ECU" in s.receivers for s in m.signals) and "FDI_ECU" not in m.senders}
+CONSUMED = {
+    m.frame_id: m
+    for m in DB.messages
+    if any("FDI_ECU" in s.receivers for s in m.signals) and "FDI_ECU" not in m.senders
+}
 MISSING = {node_dtc(n, "missing").code: n for n in SENSOR_NODES}
 RESUMED_STATUS = 15  # FDI_Status frames (4 ticks each: 0.3 s of ECU time) after the ECU resumed
 
@@ -81,8 +84,13 @@ class Session:
     rcvbuf: int
 
     def ecu_frames(self, t0: float, t1: float, frame_id: int | None = None) -> list:
-        return [f for f in self.frames if f.arbitration_id in ECU_IDS and t0 <= f.timestamp < t1
-                and (frame_id is None or f.arbitration_id == frame_id)]
+        return [
+            f
+            for f in self.frames
+            if f.arbitration_id in ECU_IDS
+            and t0 <= f.timestamp < t1
+            and (frame_id is None or f.arbitration_id == frame_id)
+        ]
 
     def decoded(self, msg, t0: float, t1: float) -> list[tuple[float, dict]]:
         return [(f.timestamp, msg.decode(f.data)) for f in self.ecu_frames(t0, t1, msg.frame_id)]
@@ -115,14 +123,22 @@ class WarmEcu:
     def __init__(self, args, report: Path) -> None:
         cmd = processes.ecu_command(args, report)
         assert cmd[1:3] == ["-m", "ecu_fdi.shell.cli"], cmd
-        self.proc = subprocess.Popen([cmd[0], "-c", WARM_ECU, *cmd[3:]], env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                     stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [cmd[0], "-c", WARM_ECU, *cmd[3:]],
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
 
     def _line(self, word: str) -> None:
         line = self.proc.stderr.readline()
         if word not in line:
             self.proc.kill()
-            raise AssertionError(f"the standby ECU did not say {word!r}: {line.strip()} {self.proc.stderr.read().strip()}")
+            raise AssertionError(
+                f"the standby ECU did not say {word!r}: {line.strip()} {self.proc.stderr.read().strip()}"
+            )
 
     def wait_ready(self) -> None:
         self._line("ready")
@@ -145,7 +161,9 @@ class WarmEcu:
 def session(tmp_path_factory) -> Session:
     tmp = tmp_path_factory.mktemp("behaviour")
     record = tmp / "bus.log"
-    args = SimpleNamespace(interface="socketcan", channel=vcan_gate.CHANNEL, time_scale=SCALE, calibration=None, noise=None, seed=None)
+    args = SimpleNamespace(
+        interface="socketcan", channel=vcan_gate.CHANNEL, time_scale=SCALE, calibration=None, noise=None, seed=None
+    )
     recorder = processes.Recorder("socketcan", vcan_gate.CHANNEL, record)
     watch = can.Bus(interface="socketcan", channel=vcan_gate.CHANNEL, ignore_config=True)
     ecu = plant = None
@@ -157,7 +175,9 @@ def session(tmp_path_factory) -> Session:
         with small_receive_buffer(RCVBUF):
             ecu = processes.start_ecu(args, tmp / "ecu1.json")
         standby.wait_ready()
-        plant = subprocess.Popen(processes.plant_command(args, SCENARIO), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        plant = subprocess.Popen(
+            processes.plant_command(args, SCENARIO), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
         first = watch.recv(timeout=300)
         assert first is not None, "the plant sent nothing"
         stamp_first = first.timestamp  # the kernel's stamp: ECU time 0 of the record
@@ -200,8 +220,12 @@ def session(tmp_path_factory) -> Session:
     rec_first = next(iter(read_trace(record))).timestamp
     on_record = {k: (v - rec_first) / SCALE for k, v in epoch.items()}
     ecu2 = json.loads((tmp / "ecu2.json").read_text())
-    print("steps at ECU time:", {k: round(v, 4) for k, v in on_record.items()},
-          "restarted ECU:", {k: ecu2.get(k) for k in ("ticks", "overruns", "late_ticks", "max_late_s", "send_errors")})
+    print(
+        "steps at ECU time:",
+        {k: round(v, 4) for k, v in on_record.items()},
+        "restarted ECU:",
+        {k: ecu2.get(k) for k in ("ticks", "overruns", "late_ticks", "max_late_s", "send_errors")},
+    )
     return Session(dtcs, frames, on_record, ecu2, (stamp0 - rec_first) / SCALE, plant_out, RCVBUF)
 
 
@@ -216,8 +240,10 @@ def small_receive_buffer(size: int):
     try:
         RMEM_DEFAULT.write_text(str(size))
     except OSError as exc:
-        pytest.skip(f"the receive-buffer overflow needs root to lower {RMEM_DEFAULT} ({exc.strerror}); "
-                    "run as root, or let the vcan gate use the VM (tools/with-vcan --vm)")
+        pytest.skip(
+            f"the receive-buffer overflow needs root to lower {RMEM_DEFAULT} ({exc.strerror}); "
+            "run as root, or let the vcan gate use the VM (tools/with-vcan --vm)"
+        )
     try:
         yield
     finally:
@@ -286,8 +312,10 @@ def test_a_receive_burst_overflows_the_socket_buffer_the_ecu_flags_the_gap_and_r
     assert OVERRUN.code in {e["dtc"] for e in episodes}, s.dtcs.other_dtcs()
     lost_flag = [t for t, sig in resumed if any(sig[f"CommLost_{n}"] for n in SENSOR_NODES)]
     not_tested = [t for t, sig in resumed if all(sig[f"ResNotCompleted_{j}"] for j in range(1, 8))]
-    info = (f"rejected {rejected_before} -> {rejected_after}; comm lost at {lost_flag}; all tests suspended at "
-            f"{not_tested}; episodes {episodes}")
+    info = (
+        f"rejected {rejected_before} -> {rejected_after}; comm lost at {lost_flag}; all tests suspended at "
+        f"{not_tested}; episodes {episodes}"
+    )
     print(info)
     assert rejected_after > rejected_before or lost_flag, info
     assert not_tested, info  # the filters restarted: no verdict from the gap's data
@@ -297,12 +325,17 @@ def test_a_receive_burst_overflows_the_socket_buffer_the_ecu_flags_the_gap_and_r
     assert any(not any(sig[f"CommLost_{n}"] for n in SENSOR_NODES) for _, sig in later), "communication never came back"
     # every residual test completes again (the filters settle 0.5 s after the restart; a
     # later restart, an overrun or a silence of the plant on a busy machine, starts that over)
-    again = [t for t, sig in later if t > at["cont"] + CAL.kalman.settle_s
-             and not any(sig[f"ResNotCompleted_{j}"] for j in range(1, 8))]
+    again = [
+        t
+        for t, sig in later
+        if t > at["cont"] + CAL.kalman.settle_s and not any(sig[f"ResNotCompleted_{j}"] for j in range(1, 8))
+    ]
     if not again:
         overruns = [sig["OverrunCount"] for _, sig in later]
         restarted = (overruns and overruns[-1] > overruns[0]) or silent_nodes(s.frames, at["cont"], at["kill_ecu"])
-        assert restarted, "no FDI_Status frame after the burst had every residual test completed, and nothing restarted them"
+        assert restarted, (
+            "no FDI_Status frame after the burst had every residual test completed, and nothing restarted them"
+        )
         print("the residual tests were restarted again before the kill (overrun or silence):", restarted)
 
 
@@ -311,7 +344,9 @@ def test_a_killed_and_restarted_ecu_resynchronises_and_its_dtcs_follow_the_fault
     s, at = session, session.at
     restart = at["restart"]
     assert at["kill_ecu"] < s.ecu2_origin < FAULT[0] and restart < FAULT[0], (at, s.ecu2_origin)
-    assert residuals_in(s.ecu_frames(at["kill_ecu"], s.ecu2_origin)) <= 1  # nobody home (the killed one's last tick at most)
+    assert (
+        residuals_in(s.ecu_frames(at["kill_ecu"], s.ecu2_origin)) <= 1
+    )  # nobody home (the killed one's last tick at most)
     # cyclic again, on its own schedule: FDI_Status every 4th tick, FDI_Residual every tick
     ecu2 = sorted(s.ecu_frames(s.ecu2_origin, at["kill_plant"]), key=lambda f: f.timestamp)  # stamps: the order sent
     between = ticks_between_status(ecu2)
@@ -331,8 +366,9 @@ def test_a_killed_and_restarted_ecu_resynchronises_and_its_dtcs_follow_the_fault
     # no lost communication either, unless the plant really went silent (an overrun,
     # U3000-48, says the machine stalled the ECU, not what the bus did)
     lost = [e for e in s.dtcs.other_dtcs() if restart < e["detected_s"] < at["kill_plant"] and e["dtc"] != OVERRUN.code]
-    unexplained = [e for e in lost
-                   if MISSING.get(e["dtc"]) not in silent_nodes(s.frames, e["detected_s"] - 1.0, e["detected_s"])]
+    unexplained = [
+        e for e in lost if MISSING.get(e["dtc"]) not in silent_nodes(s.frames, e["detected_s"] - 1.0, e["detected_s"])
+    ]
     assert unexplained == [], lost
 
 
@@ -352,12 +388,19 @@ def test_a_killed_plant_gives_lost_communication_for_every_node_and_no_suspensio
     for f in s.frames:
         if f.arbitration_id in CONSUMED and not f.is_extended_id:
             last[f.arbitration_id] = f.timestamp
-    own = [e for e in s.ecu2["other_dtcs"] if e["dtc"] in MISSING and s.ecu2_origin + e["detected_s"] > at["kill_plant"] - 0.1]
+    own = [
+        e
+        for e in s.ecu2["other_dtcs"]
+        if e["dtc"] in MISSING and s.ecu2_origin + e["detected_s"] > at["kill_plant"] - 0.1
+    ]
     assert {e["dtc"] for e in own} == want, s.ecu2["other_dtcs"]
     for e in own:
         node = MISSING[e["dtc"]]
-        expiry = min(last[fid] + CAL.rx.timeout_cycles * cycle_time_s(m) for fid, m in CONSUMED.items()
-                     if m.senders[0] == node and fid in last)
+        expiry = min(
+            last[fid] + CAL.rx.timeout_cycles * cycle_time_s(m)
+            for fid, m in CONSUMED.items()
+            if m.senders[0] == node and fid in last
+        )
         t = s.ecu2_origin + e["detected_s"]
         assert expiry + CAL.dem.comm_fail_s - DT - 1e-6 <= t, (node, t, expiry)
         if s.ecu2["overruns"] == 0:  # an overrun skips ticks: the next one may come later
@@ -379,8 +422,12 @@ def test_a_full_tx_queue_enobufs_keeps_the_ecu_running_counting_and_sending_afre
     args = SimpleNamespace(interface="socketcan", channel=dev, time_scale=SCALE, calibration=None)
     record, report = tmp_path / "bus.log", tmp_path / "ecu.json"
     # ~8 frames/s of 16-byte CAN skbs get through, 2 can wait; the ECU sends ~13 a second here
-    subprocess.run([tc, "qdisc", "add", "dev", dev, "root", "tbf", "rate", "1kbit", "burst", "32", "limit", "32"],
-                   check=True, capture_output=True, text=True)
+    subprocess.run(
+        [tc, "qdisc", "add", "dev", dev, "root", "tbf", "rate", "1kbit", "burst", "32", "limit", "32"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     shaped = True
     recorder = processes.Recorder("socketcan", dev, record)
     ecu = None
@@ -403,17 +450,25 @@ def test_a_full_tx_queue_enobufs_keeps_the_ecu_running_counting_and_sending_afre
     # and a refused frame is counted, not retried
     assert rep["ticks"] > 0 and rep["sent"] + rep["send_errors"] >= rep["ticks"]
     assert rep["send_errors"] > 50, rep
-    raw = sorted((f for f in read_trace(record) if f.arbitration_id in ECU_IDS), key=lambda f: f.timestamp)  # the order sent
+    raw = sorted(
+        (f for f in read_trace(record) if f.arbitration_id in ECU_IDS), key=lambda f: f.timestamp
+    )  # the order sent
     shaped = [f for f in raw if f.timestamp < t_unshape]
     free = [f for f in raw if f.timestamp > t_free]
     # while shaped, part of every cycle's frames got out (each cycle sends afresh): FDI_Status
     # frames went out, and ticks' FDI_Residual frames were lost (the round robin has gaps)
     assert any(f.arbitration_id == STATUS.frame_id for f in shaped)
-    idx = [RESIDUAL.decode(f.data, decode_choices=False)["ResIndex"] for f in shaped if f.arbitration_id == RESIDUAL.frame_id]
+    idx = [
+        RESIDUAL.decode(f.data, decode_choices=False)["ResIndex"]
+        for f in shaped
+        if f.arbitration_id == RESIDUAL.frame_id
+    ]
     assert idx and any((b - a) % 7 != 1 for a, b in zip(idx, idx[1:])), idx
     # ... and once the qdisc is gone every frame goes out again: every tick's FDI_Residual,
     # FDI_Status every 4th tick, and the failure count on the bus stops growing
-    idx = [RESIDUAL.decode(f.data, decode_choices=False)["ResIndex"] for f in free if f.arbitration_id == RESIDUAL.frame_id]
+    idx = [
+        RESIDUAL.decode(f.data, decode_choices=False)["ResIndex"] for f in free if f.arbitration_id == RESIDUAL.frame_id
+    ]
     assert len(idx) > 100 and all((b - a) % 7 == 1 for a, b in zip(idx, idx[1:])), idx
     between = ticks_between_status(free)
     assert len(between) > 20 and set(between) == {4}, collections.Counter(between)

@@ -99,7 +99,9 @@ def decide(native: tuple[bool, str], in_vm: bool, vm_unavailable: str | None, hi
     if ok:
         return Decision("native", why)
     if in_vm:
-        return Decision("broken", f"inside the vcan VM there is no usable {CHANNEL} ({why}): its init failed to set it up")
+        return Decision(
+            "broken", f"inside the vcan VM there is no usable {CHANNEL} ({why}): its init failed to set it up"
+        )
     if vm_unavailable is None:
         return Decision("vm", f"{why}; running them in the emulated kernel of tools/vcan_vm.py")
     return Decision("skip", f"{hint} ({why}; {vm_unavailable})")
@@ -123,12 +125,24 @@ class Batch:
 
 def add_options(parser: pytest.Parser) -> None:
     group = parser.getgroup("vcan", "SocketCAN vcan0 tests (see tests/vcan_gate.py)")
-    group.addoption("--vcan-timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
-                    help=f"kill the vcan VM after S seconds (default {DEFAULT_TIMEOUT_S:g})")
-    group.addoption("--vcan-required", action="store_true",
-                    help="fail the vcan tests instead of skipping them where vcan0 cannot be had (CI)")
-    group.addoption("--vcan-report", metavar="PATH", default=None,
-                    help="(used by the gate in the VM) write each test report as a JSON line to PATH")
+    group.addoption(
+        "--vcan-timeout",
+        type=float,
+        default=DEFAULT_TIMEOUT_S,
+        metavar="S",
+        help=f"kill the vcan VM after S seconds (default {DEFAULT_TIMEOUT_S:g})",
+    )
+    group.addoption(
+        "--vcan-required",
+        action="store_true",
+        help="fail the vcan tests instead of skipping them where vcan0 cannot be had (CI)",
+    )
+    group.addoption(
+        "--vcan-report",
+        metavar="PATH",
+        default=None,
+        help="(used by the gate in the VM) write each test report as a JSON line to PATH",
+    )
 
 
 class ReportWriter:
@@ -234,16 +248,34 @@ class VcanGate:
             report_path = Path(out_name) / "reports.jsonl"
             # no cache (the host keeps its own); no plugin autoload (env below): scanning every
             # installed distribution over 9p and importing hypothesis took ~15 s in the guest
-            argv = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-q", "--color=no", "-m", MARK,
-                    f"--rootdir={rootdir}", f"--vcan-report={report_path}"]
+            argv = [
+                sys.executable,
+                "-m",
+                "pytest",
+                "-p",
+                "no:cacheprovider",
+                "-q",
+                "--color=no",
+                "-m",
+                MARK,
+                f"--rootdir={rootdir}",
+                f"--vcan-report={report_path}",
+            ]
             if config.inipath is not None:
                 argv += ["-c", str(config.inipath)]
             argv += [item.nodeid for item in self.vm_items]
             try:
                 batch.kernel = self.vm.load_prepared(self.vm_dir).kernel_version
                 env = self.vm.guest_environment(workdir=rootdir, extra={"PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1"})
-                result = self.vm.run(argv, vm_dir=self.vm_dir, workdir=rootdir, cwd=rootdir, env=env,
-                                     writable=[Path(out_name)], timeout=config.getoption("vcan_timeout"))
+                result = self.vm.run(
+                    argv,
+                    vm_dir=self.vm_dir,
+                    workdir=rootdir,
+                    cwd=rootdir,
+                    env=env,
+                    writable=[Path(out_name)],
+                    timeout=config.getoption("vcan_timeout"),
+                )
             except self.vm.VmError as exc:
                 batch.failure = f"the vcan VM could not start: {exc}"
                 return batch
@@ -252,7 +284,11 @@ class VcanGate:
             except OSError:
                 lines = []
         batch.returncode, batch.boot_s, batch.command_s, batch.total_s = (
-            result.returncode, result.boot_s, result.command_s, result.total_s)
+            result.returncode,
+            result.boot_s,
+            result.command_s,
+            result.total_s,
+        )
         batch.console_tail = result.console_tail(CONSOLE_LINES)
         batch.output_tail = "\n".join(result.output.decode(errors="replace").splitlines()[-CONSOLE_LINES:])
         batch.failure = result.failure

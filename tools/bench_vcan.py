@@ -97,7 +97,9 @@ def _candump_count(start_sender, n_sent: int) -> tuple[float, int]:
 def throughput(bus: can.BusABC, n: int) -> None:
     def cangen() -> None:
         # -g 0: no gap; -L 8 -D i: 8 data bytes; -I 123: one id; -n: this many; -p 1: poll on ENOBUFS
-        subprocess.run(["cangen", CHANNEL, "-g", "0", "-L", "8", "-D", "i", "-I", "123", "-n", str(n), "-p", "1"], check=True)
+        subprocess.run(
+            ["cangen", CHANNEL, "-g", "0", "-L", "8", "-D", "i", "-I", "123", "-n", str(n), "-p", "1"], check=True
+        )
 
     peer, peer_seen = _candump_count(cangen, n)
 
@@ -128,8 +130,14 @@ def throughput(bus: can.BusABC, n: int) -> None:
 
     print(f"throughput, {n} frames of 8 bytes")
     print(f"  cangen sends (peer)            {peer:10,.0f} frames/s  (candump recorded {peer_seen} of {n})")
-    print(f"  python-can bus.send            {ours_tx:10,.0f} frames/s  ({ours_tx / peer:.2f}x the peer; candump recorded {tx_seen} of {n})")
-    print(f"  python-can bus.recv of cangen  {ours_rx:10,.0f} frames/s  ({ours_rx / peer:.2f}x the peer; {got} of {n} received)")
+    print(
+        f"  python-can bus.send            {ours_tx:10,.0f} frames/s  ({ours_tx / peer:.2f}x the peer; candump "
+        f"recorded {tx_seen} of {n})"
+    )
+    print(
+        f"  python-can bus.recv of cangen  {ours_rx:10,.0f} frames/s  ({ours_rx / peer:.2f}x the peer; {got} of {n} "
+        "received)"
+    )
     for name, rate in (("python-can send", ours_tx), ("python-can recv", ours_rx)):
         print(f"  {name}: {rate / BUS_500K:.2f}x a full 500 kbit/s bus, {rate / BUS_1M:.2f}x a full 1 Mbit/s bus")
 
@@ -142,9 +150,18 @@ def distribution(lags_s, scale: float) -> dict:
     a = np.asarray(lags_s, dtype=float)
     if a.size == 0:
         return {"n": 0}
-    q = {"min": a.min(), "median": np.median(a), "p95": np.percentile(a, 95), "p99": np.percentile(a, 99), "max": a.max()}
-    return {"n": int(a.size), "ms": {k: round(float(v) * 1e3, 3) for k, v in q.items()},
-            "ticks": {k: round(float(v) / (DT * scale), 3) for k, v in q.items()}}
+    q = {
+        "min": a.min(),
+        "median": np.median(a),
+        "p95": np.percentile(a, 95),
+        "p99": np.percentile(a, 99),
+        "max": a.max(),
+    }
+    return {
+        "n": int(a.size),
+        "ms": {k: round(float(v) * 1e3, 3) for k, v in q.items()},
+        "ticks": {k: round(float(v) / (DT * scale), 3) for k, v in q.items()},
+    }
 
 
 def show(label: str, d: dict) -> None:
@@ -206,15 +223,42 @@ def hil_lag(scale: float, tmp: Path) -> dict:
     report, record, offline = tmp / "report.json", tmp / "bus.log", tmp / "plant.log"
     sink = io.StringIO()
     with contextlib.redirect_stdout(sink):
-        rc = plant_cli.main(["run", str(HIL_SCENARIO), "--interface", "virtual", "--channel", f"bench-vcan-{os.getpid()}",
-                             "--no-realtime", "--log", str(offline)])
+        rc = plant_cli.main(
+            [
+                "run",
+                str(HIL_SCENARIO),
+                "--interface",
+                "virtual",
+                "--channel",
+                f"bench-vcan-{os.getpid()}",
+                "--no-realtime",
+                "--log",
+                str(offline),
+            ]
+        )
     if rc != 0:
         sys.exit(f"bench_vcan: error: plant-sim --no-realtime failed ({rc}): {sink.getvalue()}")
     t_wall = time.perf_counter()
     with contextlib.redirect_stdout(sink):
-        hil_rc = hil.main([str(HIL_SCENARIO), "--interface", "socketcan", "--channel", CHANNEL, "--time-scale", str(scale),
-                           "--report", str(report), "--log", str(record), "-q", "--reference",
-                           "--extra-traffic", f"cangen {CHANNEL} -e -g 20"])
+        hil_rc = hil.main(
+            [
+                str(HIL_SCENARIO),
+                "--interface",
+                "socketcan",
+                "--channel",
+                CHANNEL,
+                "--time-scale",
+                str(scale),
+                "--report",
+                str(report),
+                "--log",
+                str(record),
+                "-q",
+                "--reference",
+                "--extra-traffic",
+                f"cangen {CHANNEL} -e -g 20",
+            ]
+        )
     t_wall = time.perf_counter() - t_wall
     return analyse_hil(tmp, scale, hil_rc, t_wall)
 
@@ -247,12 +291,15 @@ def analyse_hil(tmp: Path, scale: float, hil_rc: int | None = None, t_wall: floa
     # the plant's frames against their sample times (the --no-realtime log: the same frames, in the order sent)
     plan = list(read_trace(offline))
     p0 = plan[0].timestamp
-    live_plant = sorted((x for x in arrival if not x[2].is_extended_id and x[2].arbitration_id not in ecu_ids),
-                        key=lambda x: x[0])
+    live_plant = sorted(
+        (x for x in arrival if not x[2].is_extended_id and x[2].arbitration_id not in ecu_ids), key=lambda x: x[0]
+    )
     same = [(f.arbitration_id, f.data) for _, _, f in live_plant] == [(b.arbitration_id, b.data) for b in plan]
     plant_lags = [(t - (b.timestamp - p0)) * scale for (t, _, _), b in zip(live_plant, plan)]
     # the tick that sees a frame: the first (j + 1/2) dt after its ECU time; on the virtual bus, its sample's
-    moved = sum(1 for (_, ta, _), b in zip(live_plant, plan) if math.floor(ta / DT + 0.5) != round((b.timestamp - p0) / DT))
+    moved = sum(
+        1 for (_, ta, _), b in zip(live_plant, plan) if math.floor(ta / DT + 0.5) != round((b.timestamp - p0) / DT)
+    )
 
     # the ECU's frames against the ticks that made them (the replay of the record)
     arrived = [dataclasses.replace(f, timestamp=m) for f, m in zip(frames, _running_max(f.timestamp for f in frames))]
@@ -267,17 +314,27 @@ def analyse_hil(tmp: Path, scale: float, hil_rc: int | None = None, t_wall: floa
     ecu = rep.get("processes", {}).get("ecu", {})
     plant_lines = rep.get("processes", {}).get("plant", [])
     return {
-        "time_scale": scale, "hil_exit": hil_rc, "wall_s": None if t_wall is None else round(t_wall, 1),
-        "plant": distribution(plant_lags, scale), "plant_frames_as_planned": same,
+        "time_scale": scale,
+        "hil_exit": hil_rc,
+        "wall_s": None if t_wall is None else round(t_wall, 1),
+        "plant": distribution(plant_lags, scale),
+        "plant_frames_as_planned": same,
         "plant_frames_on_another_tick": moved,
         "plant_deadline_overruns": next((ln for ln in plant_lines if ln.startswith("deadline overruns")), "?"),
-        "ecu": distribution(ecu_lags, scale), "ecu_dtc": distribution(dtc_lags, scale),
-        "record_frames": len(frames), "record_stamped_before_predecessor": backwards,
-        "ecu_frames_paired": len(pairs), "ecu_ids_as_replayed": ecu_ids_same, "ecu_frames_bytes_differ": bytes_differ,
+        "ecu": distribution(ecu_lags, scale),
+        "ecu_dtc": distribution(dtc_lags, scale),
+        "record_frames": len(frames),
+        "record_stamped_before_predecessor": backwards,
+        "ecu_frames_paired": len(pairs),
+        "ecu_ids_as_replayed": ecu_ids_same,
+        "ecu_frames_bytes_differ": bytes_differ,
         "ecu_counts": {k: ecu.get(k) for k in ("ticks", "overruns", "late_ticks", "max_late_s", "send_errors")},
         "detections": {
-            "ecu": [(d["dtc"], d["detected_s"]) for d in (rep.get("processes", {}).get("ecu_detections") or [])
-                    if d["detected_s"] <= rep["duration_s"]],
+            "ecu": [
+                (d["dtc"], d["detected_s"])
+                for d in (rep.get("processes", {}).get("ecu_detections") or [])
+                if d["detected_s"] <= rep["duration_s"]
+            ],
             "bus": [(d["dtc"], d["detected_s"]) for d in rep["detections"]],
             "virtual": [(p["dtc"], p["virtual_s"]) for p in rep.get("reference", {}).get("pairs", [])],
         },
@@ -287,7 +344,10 @@ def analyse_hil(tmp: Path, scale: float, hil_rc: int | None = None, t_wall: floa
 
 def lag(bus: can.BusABC, paced: int, scale: float, hil_run: bool, keep: Path | None = None) -> dict:
     out: dict = {"paced": distribution(paced_lag(bus, paced, scale), scale), "time_scale": scale}
-    print(f"lag on {CHANNEL} (one tick = {DT * 1e3:g} ms of ECU time = {DT * scale * 1e3:g} ms wall at --time-scale {scale:g})")
+    print(
+        f"lag on {CHANNEL} (one tick = {DT * 1e3:g} ms of ECU time = {DT * scale * 1e3:g} ms wall at --time-scale "
+        f"{scale:g})"
+    )
     show(f"paced python-can sender, {DT * scale * 1e3:g} ms grid: kernel stamp - intended send time", out["paced"])
     if not hil_run:
         return out
@@ -303,25 +363,38 @@ def lag(bus: can.BusABC, paced: int, scale: float, hil_run: bool, keep: Path | N
 
 
 def show_hil(h: dict) -> None:
-    print(f"  HIL run ({HIL_SCENARIO.name}, fdi-hil --time-scale {h['time_scale']:g}, cangen beside; {h['wall_s']} s wall, "
-          f"fdi-hil exit {h['hil_exit']})")
+    print(
+        f"  HIL run ({HIL_SCENARIO.name}, fdi-hil --time-scale {h['time_scale']:g}, cangen beside; {h['wall_s']} s "
+        "wall, "
+        f"fdi-hil exit {h['hil_exit']})"
+    )
     show("plant frames: record stamp - sample time", h["plant"])
-    print(f"      frames as planned (ids, bytes, order): {h['plant_frames_as_planned']}; "
-          f"{h['plant_frames_on_another_tick']} reached another tick than their sample's (than on the virtual bus)")
+    print(
+        f"      frames as planned (ids, bytes, order): {h['plant_frames_as_planned']}; "
+        f"{h['plant_frames_on_another_tick']} reached another tick than their sample's (than on the virtual bus)"
+    )
     print(f"      plant: {h['plant_deadline_overruns']}")
     show("ECU frames: record stamp - ECU time of their tick (half a step by design, plus computing)", h["ecu"])
     show("ECU FDI_DTC frames alone", h["ecu_dtc"])
-    print(f"      record: {h['record_frames']} frames, {h['record_stamped_before_predecessor']} stamped before the frame "
-          "candump wrote before them (sent from another CPU at nearly the same time)")
-    print(f"      {h['ecu_frames_paired']} ECU frames paired with the replay's (same ids: {h['ecu_ids_as_replayed']}; "
-          f"bytes differ in {h['ecu_frames_bytes_differ']}: FDI_BusStats RxUnknown at a tick edge, see the test)")
+    print(
+        f"      record: {h['record_frames']} frames, {h['record_stamped_before_predecessor']} stamped before the frame "
+        "candump wrote before them (sent from another CPU at nearly the same time)"
+    )
+    print(
+        f"      {h['ecu_frames_paired']} ECU frames paired with the replay's (same ids: {h['ecu_ids_as_replayed']}; "
+        f"bytes differ in {h['ecu_frames_bytes_differ']}: FDI_BusStats RxUnknown at a tick edge, see the test)"
+    )
     c = h["ecu_counts"]
-    print(f"      ECU: {c['ticks']} ticks, {c['overruns']} overruns, {c['late_ticks']} late ticks caught up "
-          f"(worst {None if c['max_late_s'] is None else round(c['max_late_s'] * 1e3, 2)} ms of ECU time), "
-          f"{c['send_errors']} send errors")
+    print(
+        f"      ECU: {c['ticks']} ticks, {c['overruns']} overruns, {c['late_ticks']} late ticks caught up "
+        f"(worst {None if c['max_late_s'] is None else round(c['max_late_s'] * 1e3, 2)} ms of ECU time), "
+        f"{c['send_errors']} send errors"
+    )
     d = h["detections"]
-    print(f"      detections (ECU s): the ECU's own {d['ecu']}, the bus's {d['bus']}, the virtual bus's {d['virtual']}; "
-          f"other DTCs {h['other_dtcs']}")
+    print(
+        f"      detections (ECU s): the ECU's own {d['ecu']}, the bus's {d['bus']}, the virtual bus's {d['virtual']}; "
+        f"other DTCs {h['other_dtcs']}"
+    )
     for (code, own), (_, virt) in zip(d["ecu"], d["virtual"]):
         print(f"      {code}: the ECU confirmed it {(own - virt) / DT:+.1f} ticks from the virtual bus's tick")
 
@@ -329,16 +402,27 @@ def show_hil(h: dict) -> None:
 # =========================================================================================
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_vcan", description=__doc__.split("\n\n")[0])
-    p.add_argument("--frames", type=int, default=10000, metavar="N", help="frames per throughput measurement (default 10000)")
+    p.add_argument(
+        "--frames", type=int, default=10000, metavar="N", help="frames per throughput measurement (default 10000)"
+    )
     p.add_argument("--paced", type=int, default=400, metavar="N", help="frames of the paced sender (default 400)")
-    p.add_argument("--time-scale", type=float, default=None, metavar="X",
-                   help="slow-down of the lag runs (default: 20 in the emulated kernel, as the tests; 1 natively)")
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=None,
+        metavar="X",
+        help="slow-down of the lag runs (default: 20 in the emulated kernel, as the tests; 1 natively)",
+    )
     p.add_argument("--no-throughput", action="store_true", help="only the lag figures")
     p.add_argument("--no-hil", action="store_true", help="no HIL run (only the paced sender's lag)")
     p.add_argument("--json", metavar="OUT.json", help="also write the figures as JSON")
     p.add_argument("--keep", metavar="DIR", help="keep the HIL run's record, report and plant log in DIR")
-    p.add_argument("--from", dest="from_dir", metavar="DIR",
-                   help="only analyse the HIL run kept in DIR by --keep (no vcan0 needed; give its --time-scale)")
+    p.add_argument(
+        "--from",
+        dest="from_dir",
+        metavar="DIR",
+        help="only analyse the HIL run kept in DIR by --keep (no vcan0 needed; give its --time-scale)",
+    )
     args = p.parse_args(argv)
     if args.frames <= 0 or args.paced <= 0:
         p.error("--frames and --paced: expected positive numbers")
@@ -346,8 +430,10 @@ def main(argv: list[str] | None = None) -> int:
     if not scale > 0:
         p.error(f"--time-scale: expected a positive number, got {scale}")
     if args.from_dir:
-        print(f"lag on {CHANNEL}, the HIL run kept in {args.from_dir} (one tick = {DT * 1e3:g} ms of ECU time = "
-              f"{DT * scale * 1e3:g} ms wall at --time-scale {scale:g})")
+        print(
+            f"lag on {CHANNEL}, the HIL run kept in {args.from_dir} (one tick = {DT * 1e3:g} ms of ECU time = "
+            f"{DT * scale * 1e3:g} ms wall at --time-scale {scale:g})"
+        )
         show_hil(analyse_hil(Path(args.from_dir), scale))
         return 0
     for tool in ("cangen", "candump"):

@@ -18,8 +18,11 @@ Time that jumps (``docs/architecture.md``, "Time"): a frame more than ``max_gap_
 after the next tick is not ticked towards. The ECU treats the gap as power off and on:
 its operation cycle ends, its receive path restarts (communication lost, then regained
 frame by frame), its filters restart, and ticks resume half a step after that frame.
-Replay time is so bounded by the trace's content, not by its stamps. A frame stamped
-before the previous one is a :class:`TimeError`.
+Replay time is so bounded by the trace's content, not by its stamps. A frame stamped more
+than ``MAX_BACKSTEP_S`` before the latest one is a :class:`TimeError`; a smaller step back
+is the reordering of a capture taken on several CPUs (candump on vcan0 in the emulated
+kernel: up to 4 ms of bus time) and the frame is delivered in file order with its own
+stamp, as the live ECU takes a frame that arrives behind a later-stamped one.
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ from ecu_fdi.core.tick import TickOutput
 #: A silence longer than this (ECU seconds) is a power cycle, not ticked through. Longer than
 #: any stall a bus or a logger shows (the live ECU catches up 50 ms), shorter than a restart.
 MAX_GAP_S = 5.0
+#: A frame may be stamped this much (ECU seconds) before the latest one: capture reordering.
+MAX_BACKSTEP_S = 0.02
 
 
 class TimeError(TraceError):
@@ -131,6 +136,10 @@ class FrameTicker:
         t = clock.ecu_time(frame.timestamp)
         last = self.t_last_frame
         if last is not None and t < last:
+            if last - t <= MAX_BACKSTEP_S:  # reordered in the capture: deliver it now, no tick
+                self.frames_in += 1
+                self.ecu.on_frame(frame if frame.timestamp == t else replace(frame, timestamp=t))
+                return []
             raise TimeError(
                 f"time runs backwards: a frame stamped {frame.timestamp:.6f} after one at "
                 f"{last * clock.scale + clock.origin:.6f}"

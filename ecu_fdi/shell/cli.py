@@ -308,6 +308,7 @@ def _run_live(args: argparse.Namespace, cal, db, ecu, bus, stamps: str) -> int:
                 "sent": live.sent,
                 "send_errors": live.send_errors,
                 "timestamps": stamps,
+                "stamp0": live.stamp0,  # the stamp of ECU time 0 (bus or arrival clock)
             },
         )
     return 0

@@ -42,7 +42,9 @@ def test_a_frame_a_few_ms_out_of_order_is_taken_as_the_live_ecu_takes_it(tmp_pat
     reordered.write_text("".join(_swap_stamps(lines, 1000, 0.004)))
     rc, rep, err = _replay(reordered)
     assert rc == 0, err
-    rc0, original, _ = _replay(LOG)
+    unchanged = tmp_path / "original.log"
+    unchanged.write_text("".join(lines))  # (reports go beside the trace: not into the source tree)
+    rc0, original, _ = _replay(unchanged)
     assert rep["detections"] == original["detections"] and rep["ticks"] == original["ticks"]
     assert rep["frames"]["received"] == original["frames"]["received"]
 

@@ -44,7 +44,7 @@ from pathlib import Path
 import pytest
 from cantools.database.can import Database
 
-from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.contract.dbc import cycle_time_s, default_database
 from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, e2e_spec
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import SENSOR_NODES
@@ -346,3 +346,31 @@ def kalman_design_cached():
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(kalman, "q_over_r_for_bandwidth", functools.lru_cache(maxsize=8)(kalman.q_over_r_for_bandwidth))
         yield
+
+
+def consumed_messages(db: Database) -> dict:
+    """The messages the ECU consumes, by frame id (what its receive path monitors)."""
+    return {
+        m.frame_id: m
+        for m in db.messages
+        if any("FDI_ECU" in s.receivers for s in m.signals) and "FDI_ECU" not in m.senders
+    }
+
+
+def silent_nodes(frames, t0: float, t1: float, tail: bool = True, *, db: Database, timeout_cycles: float) -> set[str]:
+    """Sensor nodes of which a consumed message was silent on the bus for longer than the
+    ECU's receive timeout (``timeout_cycles`` of its cycle time), in a silence overlapping
+    [t0, t1] (the frames' time base). The silence after a message's last frame lasts for
+    ever; ``tail=False`` leaves it out."""
+    consumed = consumed_messages(db)
+    times: dict[int, list[float]] = {}
+    for f in frames:
+        if f.arbitration_id in consumed and not f.is_extended_id:
+            times.setdefault(f.arbitration_id, []).append(f.timestamp)
+    out = set()
+    for fid, msg in consumed.items():
+        ts = sorted(times.get(fid, [])) + ([math.inf] if tail else [])
+        limit = timeout_cycles * cycle_time_s(msg)
+        if any(b - a > limit and a < t1 and b > t0 for a, b in zip(ts, ts[1:])):
+            out.add(msg.senders[0])
+    return out

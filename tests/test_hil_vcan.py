@@ -37,8 +37,8 @@ their frames arrive in the order sent.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -51,11 +51,12 @@ import types
 from contextlib import redirect_stdout
 from pathlib import Path
 
+import bus_faults as bf
 import can
 import pytest
 import vcan_gate
 
-from ecu_fdi.contract.dbc import cycle_time_s, default_database
+from ecu_fdi.contract.dbc import default_database
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.logio import CandumpWriter, read_trace
 from ecu_fdi.contract.names import SENSOR_NODES
@@ -75,11 +76,7 @@ PROBE_ID = 0x7F0  # not in the DBC: marks the start and end of a recording
 ECU_IDS = frozenset(m.frame_id for m in DB.messages if "FDI_ECU" in m.senders)
 DBC_IDS = frozenset(m.frame_id for m in DB.messages)
 PLANT_IDS = frozenset(m.frame_id for m in DB.messages if set(m.senders) & set(SENSOR_NODES))
-CONSUMED = {
-    m.frame_id: m
-    for m in DB.messages
-    if any("FDI_ECU" in s.receivers for s in m.signals) and "FDI_ECU" not in m.senders
-}
+CONSUMED = bf.consumed_messages(DB)
 STATUS = DB.get_message_by_name("FDI_Status")
 STATS = DB.get_message_by_name("FDI_BusStats")
 DTC_MSG = DB.get_message_by_name("FDI_DTC")
@@ -110,21 +107,8 @@ def on_ecu_time(frames, scale: float = SCALE) -> list[Frame]:
     return [dataclasses.replace(f, timestamp=(f.timestamp - t0) / scale) for f in frames]
 
 
-def silent_nodes(frames, t0: float, t1: float, tail: bool = True) -> set[str]:
-    """Sensor nodes of which a consumed message was silent on the bus for longer than the
-    ECU's receive timeout, in a silence overlapping [t0, t1] (ECU time). The silence after
-    a message's last frame lasts for ever; ``tail=False`` leaves it out."""
-    times = collections.defaultdict(list)
-    for f in frames:
-        if f.arbitration_id in CONSUMED and not f.is_extended_id:
-            times[f.arbitration_id].append(f.timestamp)
-    out = set()
-    for fid, msg in CONSUMED.items():
-        ts = sorted(times.get(fid, [])) + ([math.inf] if tail else [])
-        limit = CAL.rx.timeout_cycles * cycle_time_s(msg)
-        if any(b - a > limit and a < t1 and b > t0 for a, b in zip(ts, ts[1:])):
-            out.add(msg.senders[0])
-    return out
+#: nodes silent beyond the receive timeout in a window of the record (tests/bus_faults.py)
+silent_nodes = functools.partial(bf.silent_nodes, db=DB, timeout_cycles=CAL.rx.timeout_cycles)
 
 
 def unjustified(other_dtcs: list[dict], frames, overruns: int) -> list[dict]:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import json
 import math
 import os
@@ -41,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 
+import bus_faults as bf
 import can
 import pytest
 import vcan_gate
@@ -64,11 +66,7 @@ ECU_IDS = frozenset(m.frame_id for m in DB.messages if "FDI_ECU" in m.senders)
 STATUS = DB.get_message_by_name("FDI_Status")
 STATS = DB.get_message_by_name("FDI_BusStats")
 RESIDUAL = DB.get_message_by_name("FDI_Residual")
-CONSUMED = {
-    m.frame_id: m
-    for m in DB.messages
-    if any("FDI_ECU" in s.receivers for s in m.signals) and "FDI_ECU" not in m.senders
-}
+CONSUMED = bf.consumed_messages(DB)
 MISSING = {node_dtc(n, "missing").code: n for n in SENSOR_NODES}
 RESUMED_STATUS = 15  # FDI_Status frames (4 ticks each: 0.3 s of ECU time) after the ECU resumed
 
@@ -254,21 +252,8 @@ def suspension_dtcs(s: Session, t0: float, t1: float) -> list[dict]:
     return [d for d in s.dtcs.detections() if t0 <= d["detected_s"] < t1]
 
 
-def silent_nodes(frames, t0: float, t1: float, tail: bool = True) -> set[str]:
-    """Sensor nodes of which a consumed message was silent on the bus for longer than the
-    ECU's receive timeout, in a silence overlapping [t0, t1] (ECU time). The silence after
-    a message's last frame lasts for ever; ``tail=False`` leaves it out."""
-    times = collections.defaultdict(list)
-    for f in frames:
-        if f.arbitration_id in CONSUMED and not f.is_extended_id:
-            times[f.arbitration_id].append(f.timestamp)
-    out = set()
-    for fid, msg in CONSUMED.items():
-        ts = sorted(times.get(fid, [])) + ([math.inf] if tail else [])
-        limit = CAL.rx.timeout_cycles * cycle_time_s(msg)
-        if any(b - a > limit and a < t1 and b > t0 for a, b in zip(ts, ts[1:])):
-            out.add(msg.senders[0])
-    return out
+#: nodes silent beyond the receive timeout in a window of the record (tests/bus_faults.py)
+silent_nodes = functools.partial(bf.silent_nodes, db=DB, timeout_cycles=CAL.rx.timeout_cycles)
 
 
 def residuals_in(frames) -> int:

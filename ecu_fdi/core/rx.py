@@ -141,9 +141,9 @@ class _Slot:
         self.err = 0
         self.n_received = self.n_crc = self.n_counter = self.n_range = self.n_dlc = self.n_timeout = 0
         self.n_gradient = 0
-        self.grad: tuple[tuple[str, float, float, float, float], ...] = ()
+        self.grad: tuple[tuple[str, float, float], ...] = ()  # (signal, max rate, noise band), raw units
         self.ref_t: float | None = None
-        self.ref: list[float] = []
+        self.ref: list[float] = []  # the reference frame's raw values of the gradient-checked signals
         self.ref_counter = 0
 
 
@@ -225,14 +225,15 @@ class Receiver:
         for slot, entries in chans.items():
             slot.chans = tuple(entries)
             slot.channel_idx = tuple(e[1] for e in entries)
-            # gradient limits of the consumed signals whose name starts with a max_rate key; the
-            # noise band is rate_band_sigmas sensor sigmas of two samples' difference
+            # gradient limits of the consumed signals whose name starts with a max_rate key, in raw
+            # units per second (the check compares raw integers, no scaling per frame); the noise
+            # band is rate_band_sigmas sensor sigmas of two samples' difference
             grad = []
-            for name, _, scale, offset in entries:
+            for name, _, scale, _ in entries:
                 rate = next((r for prefix, r in cal_rx.max_rate.items() if name.startswith(prefix) and r > 0), None)
                 if rate is not None:
                     band = cal_rx.rate_band_sigmas * math.sqrt(2.0) * (sensor_sigma or {}).get(name, 0.0)
-                    grad.append((name, float(rate), band, scale, offset))
+                    grad.append((name, rate / abs(scale), band / abs(scale)))
             slot.grad = tuple(grad)
         for ni, sensor in enumerate(SENSOR_NODES):
             if not any(s.node == ni for s in self._slot_list):
@@ -312,10 +313,10 @@ class Receiver:
         if grad:
             # Gradient plausibility: no signal moves faster than its calibrated rate since the
             # last accepted frame of the message (plus a noise band). A frame that does carries
-            # corrupt data the CRC missed (CRC-8 lets 1 in 256 multi-bit errors through).
+            # corrupt data the CRC missed (CRC-8 lets about 1 in 200 3-bit errors through).
             t = frame.timestamp
             ref, ref_t = s.ref, s.ref_t
-            values = [raw[name] * scale + offset for name, _, _, scale, offset in grad]
+            values = [raw[name] for name, _, _ in grad]
             counter = counter_of(data)
             if ref_t is not None:
                 # time since the reference: its stamps, but at least the cycles its alive
@@ -323,7 +324,7 @@ class Receiver:
                 dt = t - ref_t
                 if s.cycle_s is not None:
                     dt = max(dt, ((counter - s.ref_counter) % COUNTER_MODULO) * s.cycle_s)
-                for k, (_, rate, band, _, _) in enumerate(grad):
+                for k, (_, rate, band) in enumerate(grad):
                     if abs(values[k] - ref[k]) > rate * dt + band:
                         s.n_gradient += 1
                         self._n_rejected += 1

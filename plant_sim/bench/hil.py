@@ -197,9 +197,9 @@ def _main(args) -> int:
         if args.bench_faults or args.noise or args.seed is not None:
             raise FdiError("--trace: a recorded drive takes no --bench-faults, --noise or --seed")
         from plant_sim.bench.inprocess import run_plant
-        from plant_sim.bench.plant import TracePlayer, check_trace
+        from plant_sim.bench.plant import TracePlayer
 
-        plant = TracePlayer(check_trace(args.trace))
+        plant = TracePlayer(args.trace)  # the reader says what is wrong with the trace
         with sim_progress(duration, f"{name} (recorded)", True) as progress:
             res = run_plant(plant, cal=cal, channel=args.channel, log=args.log, progress=progress)
         duration = plant.t

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 from ecu_fdi.contract.config import from_table, read_toml, require
-from ecu_fdi.contract.errors import ConfigError, TraceError
+from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.logio import read_trace
 from plant_sim.scenario import FaultSpec
@@ -113,10 +113,3 @@ def load_truth(path: str | Path) -> Truth:
                 f"expected windows of one component not to overlap, got two of {f.component}",
             )
     return truth
-
-
-def check_trace(path: str | Path) -> Path:
-    path = Path(path)
-    if not path.is_file():
-        raise TraceError(f"{path}: no such trace file")
-    return path

@@ -12,7 +12,6 @@ import importlib.util
 import os
 import sys
 from collections.abc import Callable
-from importlib import metadata
 
 from ecu_fdi.contract.errors import FdiError
 
@@ -20,13 +19,10 @@ EXIT_OK, EXIT_FAILED, EXIT_ERROR, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def version() -> str:
-    """The installed distribution's version (the source tree's if it is not installed)."""
-    try:
-        return metadata.version("suspension-fdi")
-    except metadata.PackageNotFoundError:
-        import ecu_fdi
+    """The package version (``ecu_fdi.__version__``, which the wheel's metadata is built from)."""
+    import ecu_fdi
 
-        return ecu_fdi.__version__
+    return ecu_fdi.__version__
 
 
 def add_version(parser: argparse.ArgumentParser) -> None:

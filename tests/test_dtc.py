@@ -86,6 +86,8 @@ def test_overrun_has_its_own_network_code():
 
 
 def test_severity_and_lamp_follow_the_kind():
+    # only a suspension fault asks for a halt and the lamp; a refused or discarded baseline is
+    # maintenance (a worn part the learning refused still fails its own test against the old values)
     for d in dtc.DTC_TABLE:
         suspension = d.kind in (dtc.Kind.COMPONENT, dtc.Kind.NOT_ISOLABLE)
         assert d.warning_indicator is suspension

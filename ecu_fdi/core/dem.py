@@ -96,6 +96,7 @@ class Dem:
             Kind.NOT_ISOLABLE: Debounce(ticks(cfg.suspension_fail_s, dt), ticks(cfg.suspension_pass_s, dt)),
             Kind.COMM: Debounce(ticks(cfg.comm_fail_s, dt), ticks(cfg.comm_pass_s, dt)),
             Kind.ECU: Debounce(ticks(cfg.ecu_fail_s, dt), ticks(cfg.ecu_pass_s, dt)),
+            Kind.BASELINE: Debounce(ticks(cfg.ecu_fail_s, dt), ticks(cfg.ecu_pass_s, dt)),  # events: at once
         }
         n = self.n = len(table)
         self.fail_at = np.array([classes[d.kind].fail for d in table], dtype=np.int64)  # F

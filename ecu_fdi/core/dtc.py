@@ -31,6 +31,8 @@ FTB_PERFORMANCE = 0x92  # performance or incorrect operation
 FTB_MISSING_MESSAGE = 0x87  # missing message (timeout)
 FTB_INVALID_DATA = 0x81  # invalid serial data received
 FTB_SUPERVISION_SW = 0x48  # supervision software failure
+FTB_PLAUSIBILITY = 0x64  # signal plausibility failure
+FTB_INCOMPATIBLE_CONFIG = 0x56  # invalid / incompatible configuration
 
 
 class Severity(enum.IntEnum):
@@ -52,6 +54,7 @@ class Kind(enum.Enum):
     NOT_ISOLABLE = "not_isolable"  # a suspension fault with a candidate set
     COMM = "comm"  # a sensor node's messages missing or invalid
     ECU = "ecu"  # the diagnoser's own supervision
+    BASELINE = "baseline"  # the learned baseline of the car (refused, or discarded at start-up)
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,6 +204,32 @@ def _table() -> tuple[DtcDef, ...]:
             "that cycle's verdicts may be late",
         )
     )
+    rows.append(
+        DtcDef(
+            make_dtc("C", "1A40", FTB_PLAUSIBILITY),
+            Kind.BASELINE,
+            "BASELINE",
+            Severity.MAINTENANCE_ONLY,  # the worn part itself fails its own test against the old values
+            False,
+            "Suspension baseline implausible: learning refused",
+            "a baseline learning finished with a learned spring, damper or body value beyond the production "
+            "tolerance of the nominal one (docs/calibration.md#production-tolerance): the car is worn or "
+            "wrongly built, and is not adopted as its own reference; the previous values stay in use",
+        )
+    )
+    rows.append(
+        DtcDef(
+            make_dtc("C", "1A41", FTB_INCOMPATIBLE_CONFIG),
+            Kind.BASELINE,
+            "BASELINE",
+            Severity.MAINTENANCE_ONLY,
+            False,
+            "Stored suspension baseline discarded: learned with another calibration or software",
+            "the baseline in non-volatile memory carries a calibration id or software version other than "
+            "the running ones, or cannot be read: it was discarded and the calibration's values are used "
+            "until the car is learned again",
+        )
+    )
     return tuple(rows)
 
 
@@ -214,6 +243,9 @@ _BY_NODE = {(d.subject, d.dtc & 0xFF): d for d in DTC_TABLE if d.kind is Kind.CO
 #: The not-isolable suspension DTC and the ECU overrun DTC.
 NOT_ISOLABLE: DtcDef = next(d for d in DTC_TABLE if d.kind is Kind.NOT_ISOLABLE)
 OVERRUN: DtcDef = next(d for d in DTC_TABLE if d.kind is Kind.ECU)
+#: The baseline DTCs: learning refused (implausible values), stored baseline discarded.
+BASELINE_IMPLAUSIBLE: DtcDef = next(d for d in DTC_TABLE if d.code == "C1A40-64")
+BASELINE_DISCARDED: DtcDef = next(d for d in DTC_TABLE if d.code == "C1A41-56")
 
 
 def by_code(dtc: int | str) -> DtcDef:

@@ -110,6 +110,8 @@ class _Slot:
         "ref_t",
         "ref",
         "ref_counter",
+        # a command message: event-driven, no channels, no E2E state machine (see Receiver.on_frame)
+        "command",
     )
 
     def __init__(
@@ -145,6 +147,7 @@ class _Slot:
         self.ref_t: float | None = None
         self.ref: list[float] = []  # the reference frame's raw values of the gradient-checked signals
         self.ref_counter = 0
+        self.command = False
 
 
 def _receivers(message: Message) -> set[str]:
@@ -235,6 +238,9 @@ class Receiver:
                     band = cal_rx.rate_band_sigmas * math.sqrt(2.0) * (sensor_sigma or {}).get(name, 0.0)
                     grad.append((name, rate / abs(scale), band / abs(scale)))
             slot.grad = tuple(grad)
+        for slot in self._slot_list:
+            # a consumed message without channels and without a cycle time is a command
+            slot.command = not slot.chans and slot.cycle_s is None
         for ni, sensor in enumerate(SENSOR_NODES):
             if not any(s.node == ni for s in self._slot_list):
                 raise ContractError(
@@ -249,6 +255,7 @@ class Receiver:
         self._n_fd = 0  # CAN FD frames with an id of the DBC (whose messages are classic frames)
         self._n_rejected = 0  # all reasons but timeouts, for FDI_BusStats
         self._n_own = 0  # frames with the ids this node sends (in a bus record)
+        self._commands: list[tuple[str, dict[str, float]]] = []  # accepted commands, for the next tick
 
     # ------------------------------------------------------------------ per frame
     def on_frame(self, frame: Frame) -> None:
@@ -292,6 +299,25 @@ class Receiver:
             self._sm_check(s, _P_ERROR)
             return
         s.last_counter = counter_of(data)  # E2E_P05Check: any CRC-valid frame is the new counter reference
+        if s.command:
+            # A command is sporadic: no deadline, no state machine (its INIT phase would drop the
+            # first commands). A CRC-valid frame is taken unless its counter repeats the last
+            # one's (a replayed or duplicated frame); a jump in the counter is a sender that
+            # restarted or commands this node did not see, and the command still counts.
+            if status is _E2E_REPEATED:
+                s.n_counter += 1
+                self._n_rejected += 1
+                return
+            raw = s.decode(data, False, False)
+            for name, lo, hi in s.ranges:
+                if not lo <= raw[name] <= hi:
+                    s.n_range += 1
+                    self._n_rejected += 1
+                    return
+            s.n_received += 1
+            s.last_valid_t = frame.timestamp
+            self._commands.append((s.name, {name: raw[name] for name, _, _ in s.ranges}))
+            return
         if status is _E2E_REPEATED:
             s.n_counter += 1
             self._n_rejected += 1
@@ -442,7 +468,15 @@ class Receiver:
             overrun=overrun,
             rx_counts=(self._n_unknown, self._n_not_consumed, self._n_rejected),
             tx_failed=tx_failed,
+            commands=self._take_commands(),
         )
+
+    def _take_commands(self) -> tuple[tuple[str, dict[str, float]], ...]:
+        if not self._commands:
+            return ()
+        out = tuple(self._commands)
+        self._commands.clear()
+        return out
 
     def _timeout(self, s: _Slot) -> None:
         """One timeout event: count it, drop the counter reference, requalify a VALID machine."""
@@ -467,6 +501,7 @@ class Receiver:
             self._sm_clear(s)
         self._values = [math.nan] * len(CHANNELS)
         self._t0 = None
+        self._commands.clear()  # a command that arrived before the power cycle is not carried over
 
     # ------------------------------------------------------------------ reporting
     @property

@@ -39,6 +39,8 @@ class TickInput:
     overrun: bool = False  # the live shell missed the previous deadline
     rx_counts: tuple[int, int, int] = (0, 0, 0)  # frames so far: unknown id, not consumed, rejected
     tx_failed: int = 0  # frames the shell could not send so far (full TX queue)
+    # commands accepted since the last tick, in arrival order: (message name, raw signal values)
+    commands: tuple[tuple[str, dict[str, float]], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)

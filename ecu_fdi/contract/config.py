@@ -141,3 +141,61 @@ def load_file(cls: type[T], path: str | Path) -> T:
         return from_table(cls, table, "")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+
+
+# -- writing ------------------------------------------------------------------------------
+
+
+def to_table(obj: Any) -> dict[str, Any]:
+    """A dataclass as the table :func:`from_table` reads back (``None`` fields are left out)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if value is None or not f.init:
+            continue
+        if dataclasses.is_dataclass(value):
+            out[f.name] = to_table(value)
+        elif isinstance(value, tuple):
+            out[f.name] = list(value)
+        else:
+            out[f.name] = value
+    return out
+
+
+def _toml_value(value: Any, where: str) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if value != value or value in (float("inf"), float("-inf")):
+            raise ValueError(f"{where}: TOML has no {value!r} for a calibration value")
+        return repr(value)  # shortest repr: reads back as the same float
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v, where) for v in value) + "]"
+    raise TypeError(f"{where}: cannot write {type(value).__name__} as TOML")
+
+
+def dump_toml(table: dict[str, Any], header: str = "") -> str:
+    """TOML text of a nested table of scalars, arrays and tables (what the calibrations hold).
+
+    Floats are written with ``repr`` so that the file reads back to the same floats bit for
+    bit; ``header`` lines are written as comments first.
+    """
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+
+    def emit(t: dict[str, Any], path: str) -> None:
+        scalars = {k: v for k, v in t.items() if not isinstance(v, dict)}
+        tables = {k: v for k, v in t.items() if isinstance(v, dict)}
+        if path and (scalars or not tables):
+            lines.append("")
+            lines.append(f"[{path}]")
+        for k, v in scalars.items():
+            lines.append(f"{k} = {_toml_value(v, f'{path}.{k}' if path else k)}")
+        for k, v in tables.items():
+            emit(v, f"{path}.{k}" if path else k)
+
+    emit(table, "")
+    return "\n".join(lines).lstrip("\n") + "\n"

@@ -24,6 +24,7 @@ The EcuState values (INIT, RUN, DEGRADED, OVERRUN) are the DBC's value table of
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -38,6 +39,34 @@ from ecu_fdi.core.tick import DtcEvent, NodeStatus
 
 #: The value-table name of a signal's "not available" raw value.
 NOT_AVAILABLE = "n/a"
+
+
+class LearnView(NamedTuple):
+    """What FDI_LearnStatus says: raw LS_State and LS_Baseline, progress 0..1 per component and body."""
+
+    state: int
+    baseline: int
+    progress: tuple[float, ...]  # Ks1..Ks4, Bs1..Bs4
+    body_progress: float
+
+
+class LoadView(NamedTuple):
+    """What FDI_Load and FDI_LoadInertia say (raw LoadState; NaN values while estimating)."""
+
+    state: int
+    m: float
+    x_cg: float
+    y_cg: float
+    m_sigma: float
+    Ixx: float
+    Iyy: float
+    Izz: float
+
+
+def value_table(db: Database, message: str, signal: str) -> dict[str, int]:
+    """A signal's value table by choice name: ``{"IDLE": 0, ...}``."""
+    sig = db.get_message_by_name(message).get_signal_by_name(signal)
+    return {str(name): int(raw) for raw, name in (sig.choices or {}).items()}
 
 
 class EcuStates(NamedTuple):
@@ -141,7 +170,16 @@ class Transmitter:
         self._clip_status = _Saturator(self._status)
         self._clip_dtc = _Saturator(self._dtc)
         self._clip_res = _Saturator(self._res)
-        self._ids = {p: p.message.frame_id for p in (self._status, self._dtc, self._res, self._stats)}
+        self._learn = Protector(db, "FDI_LearnStatus")
+        self._load = Protector(db, "FDI_Load")
+        self._inertia = Protector(db, "FDI_LoadInertia")
+        self._clip_learn = _Saturator(self._learn)
+        self._clip_load = _Saturator(self._load)
+        self._clip_inertia = _Saturator(self._inertia)
+        self._ids = {
+            p: p.message.frame_id
+            for p in (self._status, self._dtc, self._res, self._stats, self._learn, self._load, self._inertia)
+        }
         self.est_not_available = est_not_available(db)
         #: EcuState values (the DBC's value table) for ``step(ecu_state=...)``
         self.states = ecu_states(db)
@@ -150,6 +188,13 @@ class Transmitter:
         self._dtc_every = self._ticks(db.get_message_by_name("FDI_DTC"))
         self._res_every = self._ticks(db.get_message_by_name("FDI_Residual"))
         self._stats_every = self._ticks(db.get_message_by_name("FDI_BusStats"))
+        self._learn_every = self._ticks(db.get_message_by_name("FDI_LearnStatus"))
+        self._load_every = self._ticks(db.get_message_by_name("FDI_Load"))
+        self._inertia_every = self._ticks(db.get_message_by_name("FDI_LoadInertia"))
+        #: LS_State, LS_Baseline and LoadState values by name (the DBC's value tables)
+        self.learn_states = value_table(db, "FDI_LearnStatus", "LS_State")
+        self.baseline_sources = value_table(db, "FDI_LearnStatus", "LS_Baseline")
+        self.load_states = value_table(db, "FDI_Load", "LoadState")
         self._rr_dtc = 0
         self._rr_res = 0
 
@@ -196,6 +241,8 @@ class Transmitter:
         active: list[tuple[int, int, float, tuple[str, ...]]],
         rx_counts: tuple[int, int, int] = (0, 0, 0),
         tx_failed: int = 0,
+        learn: LearnView | None = None,
+        load: LoadView | None = None,
     ) -> list[Frame]:
         """The frames of this tick. ``active`` lists (dtc, status, est_change, candidates) with testFailed set."""
         frames: list[Frame] = []
@@ -243,4 +290,29 @@ class Transmitter:
                 "TxFailed": float(tx_failed),
             }
             frames.append(self._frame(self._stats, t, self._clip_stats(sig)))
+        if learn is not None and tick % self._learn_every == 0:
+            sig = {"LS_State": float(learn.state), "LS_Baseline": float(learn.baseline)}
+            for name, p in zip(COMPONENTS, learn.progress, strict=True):
+                sig[f"LS_Progress_{name}"] = _percent(p)
+            sig["LS_Progress_Body"] = _percent(learn.body_progress)
+            frames.append(self._frame(self._learn, t, self._clip_learn(sig)))
+        if load is not None and tick % self._load_every == 0:
+            sig = {
+                "LoadState": float(load.state),
+                "LoadMass": load.m,
+                "LoadCogX": load.x_cg,
+                "LoadCogY": load.y_cg,
+                "LoadMassSigma": load.m_sigma,
+            }
+            frames.append(self._frame(self._load, t, self._clip_load(sig)))
+        if load is not None and tick % self._inertia_every == 0:
+            sig = {"LoadIxx": load.Ixx, "LoadIyy": load.Iyy, "LoadIzz": load.Izz}
+            frames.append(self._frame(self._inertia, t, self._clip_inertia(sig)))
         return frames
+
+
+def _percent(fraction: float) -> float:
+    """Progress 0..1 as the signal's percent, rounded down to its 4 % steps (never shows 100 % early)."""
+    if fraction != fraction:
+        return 0.0
+    return 4.0 * math.floor(min(max(fraction, 0.0), 1.0) * 25.0 + 1e-9)

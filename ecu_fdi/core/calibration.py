@@ -15,6 +15,10 @@ table            dataclass               used by
 ``[rx]``         :class:`RxConfig`       rx (timeouts, E2E state machine)
 ``[evaluation]`` :class:`EvalConfig`     evaluation (tests, thresholds, identification)
 ``[dem]``        :class:`DemConfig`      dem (debouncing, DTC status handling)
+``[uncertainty]`` :class:`UncertaintyConfig` evaluation (parameter uncertainty in the thresholds)
+``[load]``       :class:`LoadConfig`     load (each trip's payload), diagnoser
+``[learning]``   :class:`LearningConfig` learning (per-car baseline: targets, plausibility)
+``[baseline]``   :class:`BaselineInfo`   written by the learning; parsed and validated only
 ===============  ======================  ==========================================
 """
 
@@ -369,6 +373,142 @@ class DemConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class UncertaintyConfig:
+    """Relative 1-sigma uncertainty of the vehicle's parameters (owned by ecu_fdi.core.evaluation).
+
+    What a learned baseline still does not know (``BaselineLearner``'s ``uncertainty()``), 0 =
+    exactly known. The evaluation widens each test by the bias ``z`` sigma of every parameter
+    can cause (``docs/method.md#parameter-uncertainty-in-the-tests``). m, Ixx, Iyy are the
+    empty car's; a trip's load estimate adds its own uncertainty to them.
+    """
+
+    Ks: tuple[float, float, float, float] = (0.0,) * 4
+    Bs: tuple[float, float, float, float] = (0.0,) * 4
+    m: float = 0.0
+    Ixx: float = 0.0
+    Iyy: float = 0.0
+    z: float = 3.0  # the bound of a parameter is z times its 1-sigma
+
+    def validate(self, where: str) -> None:
+        for name in ("Ks", "Bs"):
+            v = getattr(self, name)
+            require(all(0.0 <= e < 0.5 for e in v), f"{where}.{name}", f"expected 4 values in 0..0.5, got {v}")
+        for name in ("m", "Ixx", "Iyy"):
+            v = getattr(self, name)
+            require(0.0 <= v < 0.5, f"{where}.{name}", f"expected 0..0.5, got {v}")
+        require(0.0 < self.z <= 10.0, f"{where}.z", f"expected 0 < z <= 10, got {self.z}")
+
+    @property
+    def components(self) -> tuple[float, ...]:
+        """Ks1..Ks4, Bs1..Bs4 relative 1-sigma, in COMPONENTS order."""
+        return (*self.Ks, *self.Bs)
+
+    @property
+    def body(self) -> tuple[float, float, float]:
+        """m, Ixx, Iyy relative 1-sigma."""
+        return (self.m, self.Ixx, self.Iyy)
+
+
+@dataclass(frozen=True, slots=True)
+class LoadConfig:
+    """The load of each trip (owned by ecu_fdi.core.load; ``docs/calibration.md#load-of-each-trip``).
+
+    Off by default: the residuals then use ``[vehicle]`` as it is (the paper's experiments).
+    """
+
+    enabled: bool = False  # estimate the load from each start; damper tests wait for it
+    window_s: float = 4.0  # data (standstill or driving) the estimate is made from
+    sub_window_s: float = 0.5  # the window is cut into these for the scatter-based 1-sigma
+    max_gap_s: float = 0.1  # a sub-window with more invalid data than this is dropped
+    payload_height_m: float = 0.6  # assumed height of the payload's CoM above the ground (seat, boot floor)
+    payload_height_sigma_m: float = 0.2  # its 1-sigma (a passenger's CoM, luggage stacked)
+    payload_radius_m: float = 0.4  # rms spread of a payload about its own CoM (inertia of its own)
+    min_payload_kg: float = 10.0  # below this the base vehicle is kept (only the sigmas change)
+
+    def validate(self, where: str) -> None:
+        require(0.5 <= self.window_s <= 120.0, f"{where}.window_s", f"expected 0.5..120 s, got {self.window_s}")
+        require(
+            0.05 <= self.sub_window_s <= self.window_s / 2.0,
+            f"{where}.sub_window_s",
+            f"expected 0.05 s .. window_s / 2 (at least two sub-windows), got {self.sub_window_s}",
+        )
+        require(
+            0.0 <= self.max_gap_s <= self.sub_window_s,
+            f"{where}.max_gap_s",
+            f"expected 0..sub_window_s, got {self.max_gap_s}",
+        )
+        require(
+            0.0 <= self.payload_height_m <= 3.0,
+            f"{where}.payload_height_m",
+            f"expected 0..3 m, got {self.payload_height_m}",
+        )
+        for name in ("payload_height_sigma_m", "payload_radius_m", "min_payload_kg"):
+            require(getattr(self, name) >= 0.0, f"{where}.{name}", f"expected >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, slots=True)
+class LearningConfig:
+    """The per-car baseline (owned by ecu_fdi.core.learning; ``docs/calibration.md#baseline-learning``).
+
+    Targets are relative 1-sigma; a parameter is identified once its information reaches
+    1 / target^2. Plausibility: a learned value further than ``plausible_*`` (relative)
+    from the nominal one is beyond the production tolerance (``learning.implausible``).
+    """
+
+    target_sigma_Ks: float = 0.0015  # 3 sigma = 0.45 % (the campaign's check: 0.5 %)
+    target_sigma_Bs: float = 0.006  # 3 sigma = 1.8 % (2 %)
+    target_sigma_body: float = 0.01  # m, Ixx, Iyy
+    noise_tau_s: float = 5.0  # memory of the online noise level that weights the samples
+    plausible_Ks: float = 0.08  # production tolerance of a spring around the nominal rate
+    plausible_Bs: float = 0.15  # of a damper
+    plausible_m: float = 0.10  # of the sprung mass (empty car, options)
+    plausible_Ixx: float = 0.20
+    plausible_Iyy: float = 0.20
+
+    def validate(self, where: str) -> None:
+        for name in ("target_sigma_Ks", "target_sigma_Bs", "target_sigma_body", "noise_tau_s"):
+            require(getattr(self, name) > 0.0, f"{where}.{name}", f"expected > 0, got {getattr(self, name)}")
+        for name in ("plausible_Ks", "plausible_Bs", "plausible_m", "plausible_Ixx", "plausible_Iyy"):
+            require(0.0 < getattr(self, name) < 1.0, f"{where}.{name}", f"expected 0..1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, slots=True)
+class BaselineNominal:
+    """The base vehicle's values before learning (what the learned ones were derived from)."""
+
+    Ks: tuple[float, float, float, float]
+    Bs: tuple[float, float, float, float]
+    m: float
+    Ixx: float
+    Iyy: float
+
+    def validate(self, where: str) -> None:
+        require(all(k > 0 for k in self.Ks), f"{where}.Ks", f"expected 4 values > 0, got {self.Ks}")
+        require(all(k > 0 for k in self.Bs), f"{where}.Bs", f"expected 4 values > 0, got {self.Bs}")
+        for name in ("m", "Ixx", "Iyy"):
+            require(getattr(self, name) > 0.0, f"{where}.{name}", f"expected > 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, slots=True)
+class BaselineInfo:
+    """``[baseline]``: where a learned calibration comes from (written by the learning, used by the shell)."""
+
+    calibration_id: str
+    software_version: str
+    nominal: BaselineNominal
+    learned_from: tuple[str, ...] = ()
+
+    def validate(self, where: str) -> None:
+        require(bool(self.calibration_id.strip()), f"{where}.calibration_id", "expected a non-empty string")
+        require(bool(self.software_version.strip()), f"{where}.software_version", "expected a non-empty string")
+        require(
+            all(bool(s.strip()) for s in self.learned_from),
+            f"{where}.learned_from",
+            f"expected non-empty strings, got {list(self.learned_from)}",
+        )
+
+
+@dataclass(frozen=True, slots=True)
 class Calibration:
     ecu: EcuConfig
     vehicle: VehicleNominal
@@ -377,6 +517,10 @@ class Calibration:
     rx: RxConfig = field(default_factory=RxConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     dem: DemConfig = field(default_factory=DemConfig)
+    uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
+    load: LoadConfig = field(default_factory=LoadConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    baseline: BaselineInfo | None = None
     name: str = "calibration"
 
 

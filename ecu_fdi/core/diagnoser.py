@@ -14,6 +14,18 @@ One tick, in order::
       -> Transmitter         FDI_Status / FDI_DTC / FDI_Residual / FDI_BusStats frames,
                              counter and CRC
       -> TickOutput
+
+Besides, per tick (``docs/method.md#load-of-each-trip``, ``#baseline-learning``):
+
+* with ``[load].enabled``, a :class:`~ecu_fdi.core.load.LoadEstimator` from each start
+  (power cycle). Until it is ready the residuals use the base vehicle and the damper
+  tests (Res5..Res7) are held not completed; once ready, the residuals switch to the
+  loaded body (``set_vehicle``) and the evaluation's parameter bounds to what is still
+  uncertain (``set_uncertainty``: ``[uncertainty]`` and the load estimate's 1-sigma);
+* while learning (:meth:`DiagnoserCore.start_learning`), a
+  :class:`~ecu_fdi.core.learning.BaselineLearner` fed with every residual sample. The
+  residuals keep the calibration's vehicle while it learns (a load estimate is applied
+  when learning stops).
 """
 
 from __future__ import annotations
@@ -23,6 +35,8 @@ from cantools.database.can import Database
 
 from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.diagnostics import Diagnostics
+from ecu_fdi.core.learning import BaselineLearner, LearnResult
+from ecu_fdi.core.load import LoadEstimate, LoadEstimator
 from ecu_fdi.core.residuals import ResidualGenerator
 from ecu_fdi.core.tick import TickInput, TickOutput
 from ecu_fdi.core.tx import Transmitter
@@ -41,12 +55,78 @@ class DiagnoserCore:
         self.overruns = 0
         self._overrun_unreported = False
         self._pending: tuple = ()  # DTC events of a power cycle, sent with the next tick
+        self.evaluator = self.diagnostics.evaluator
+        self.load = LoadEstimator(cal, cal.vehicle) if cal.load.enabled else None
+        self.learner: BaselineLearner | None = None
+        self._load_applied = False
+        self._hold = np.ones(7, dtype=bool)
+        self._hold[4:] = False  # while the load is not known: Res5..Res7 not completed
+        self._feed_z = False
+        self._base_uncertainty()
+
+    # -- parameter uncertainty and the load -------------------------------------------------
+
+    def _base_uncertainty(self) -> None:
+        """The calibration's bounds ([uncertainty], z sigma); nothing when all are 0 (the default)."""
+        u = self.cal.uncertainty
+        dc, db = u.z * np.array(u.components), u.z * np.array(u.body)
+        if dc.any() or db.any() or self.evaluator._unc_comp or self.evaluator._unc_body:
+            self.evaluator.set_uncertainty(dc, db)
+        self._feed_z = bool(db.any())
+
+    def _apply_load(self, est: LoadEstimate) -> None:
+        """The trip's body into the residuals, and what is still uncertain about it into the tests."""
+        self.residuals.set_vehicle(self.load.vehicle())
+        u, base = self.cal.uncertainty, self.cal.vehicle
+        # the mass is measured (its own sigma); the inertias: the base's sigma and the payload model's
+        rel = np.array(
+            [
+                est.m_sigma / est.m,
+                np.hypot(u.Ixx * base.Ixx, est.Ixx_sigma) / est.Ixx,
+                np.hypot(u.Iyy * base.Iyy, est.Iyy_sigma) / est.Iyy,
+            ]
+        )
+        self.evaluator.set_uncertainty(u.z * np.array(u.components), u.z * rel)
+        self._feed_z = True
+        self._load_applied = True
+
+    # -- baseline learning -------------------------------------------------------------------
+
+    def start_learning(self) -> None:
+        """Start learning this car's baseline from the next tick (healthy driving; forgets an
+        earlier learning). The residuals use the calibration's vehicle meanwhile."""
+        if self._load_applied:
+            self.residuals.set_vehicle(self.cal.vehicle)
+            self._load_applied = False
+            self._base_uncertainty()
+        self.learner = BaselineLearner(self.cal)
+
+    def stop_learning(self) -> LearnResult:
+        """Stop learning and return what was learned (``LearnResult``)."""
+        if self.learner is None:
+            raise RuntimeError("stop_learning: not learning (call start_learning first)")
+        result = self.learner.result()
+        self.learner = None
+        if self.load is not None and self.load.ready:
+            self._apply_load(self.load.estimate)
+        return result
+
+    def learning_progress(self) -> np.ndarray | None:
+        """(11,) progress per learned parameter (``ecu_fdi.core.learning.PARAMS``), None if not learning."""
+        return None if self.learner is None else self.learner.progress()
 
     def power_cycle(self) -> None:
         """Power off and on (a gap in the trace): the operation cycle ends and the next
-        starts, the filters and the evaluation restart; the Dem keeps its memory."""
+        starts, the filters and the evaluation restart; the Dem keeps its memory. A new
+        trip: the load is estimated afresh (a learning in progress goes on)."""
+        if self._load_applied:
+            self.residuals.set_vehicle(self.cal.vehicle)
+            self._load_applied = False
+            self._base_uncertainty()
         self.residuals.reset()
         self.diagnostics.reset()
+        if self.load is not None:
+            self.load.reset()
         self._pending = self.diagnostics.dem.restart_operation_cycle()
         self.tick = 0
 
@@ -57,7 +137,17 @@ class DiagnoserCore:
             # every residual is then unusable (its tests not completed) for [kalman].settle_s.
             self.residuals.reset()
         rs = self.residuals.step(inp.values, inp.fresh, inp.valid)
-        d = self.diagnostics.step(rs.r, rs.S, rs.usable, rs.scale, inp.node_status, inp.overrun)
+        usable = rs.usable
+        load = self.load
+        if load is not None and not load.ready and self.learner is None:
+            usable = usable & self._hold  # damper tests wait for the trip's body
+        if self._feed_z:
+            self.evaluator.feed_body(rs.Z)
+        d = self.diagnostics.step(rs.r, rs.S, usable, rs.scale, inp.node_status, inp.overrun)
+        learning = None
+        if self.learner is not None:
+            self.learner.step(rs)
+            learning = self.learner.progress()
         events = d.events
         if self._pending:
             events, self._pending = self._pending + events, ()
@@ -101,7 +191,13 @@ class DiagnoserCore:
             estimates=np.array(d.estimates),
             events=events,
             frames=tuple(frames),
+            load=load.estimate if load is not None else None,
+            learning=learning,
         )
+        if load is not None and not load.ready:
+            load.step(inp.values, inp.valid)
+            if load.ready and self.learner is None:
+                self._apply_load(load.estimate)
         if self.tx.status_due(self.tick):
             self._overrun_unreported = False
         self.tick += 1

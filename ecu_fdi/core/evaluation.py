@@ -25,6 +25,7 @@ from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.signature import FSM
 
 N_RES, N_COMP = len(RESIDUALS), len(COMPONENTS)
+N_BODY = 3  # m, Ixx, Iyy (ecu_fdi.core.residuals.BODY_PARAMS)
 _NAN7 = np.full(N_RES, np.nan)
 
 
@@ -65,6 +66,14 @@ class Evaluator:
     and the tests, the noise estimate and the identification are updated at once. Between
     two updates the verdicts are held, except that a residual that stops being usable is
     not completed (and not alarmed) from that very tick on.
+
+    Parameter uncertainty (``docs/method.md#parameter-uncertainty-in-the-tests``):
+    :meth:`set_uncertainty` gives the bound of each parameter's relative error (Ks1..Bs4,
+    and m, Ixx, Iyy); a window's relevance limit of each estimated change then grows by the
+    bias those errors can cause in that window. The body-parameter part needs the matched
+    sensitivities ``Z`` of the residuals, which :meth:`feed_body` hands over before
+    :meth:`step` at each tick. Zero by default: the verdicts are then bit for bit those
+    without it.
     """
 
     def __init__(self, cal: Calibration, fsm: np.ndarray = FSM) -> None:
@@ -143,7 +152,39 @@ class Evaluator:
         self.comp_rows = fsm.T.copy()  # (8, 7) residuals of each component
         self._vr, self._vs = np.nonzero(self.slot_valid)  # valid (row, slot) pairs and their component
         self._vc = self.comp_idx[self._vr, self._vs]
+        self.delta_comp = np.zeros(N_COMP)
+        self.delta_body = np.zeros(N_BODY)
+        self._unc_comp = self._unc_body = False
+        self.dslot = np.zeros((N_RES, 2))  # delta of each row's slot components
+        self.body_rows = np.zeros(N_RES, dtype=bool)
+        self.body_rows[self.damper_rows] = True  # the rows Z reaches
         self.reset()
+
+    def set_uncertainty(self, delta_components, delta_body) -> None:
+        """Bounds of the relative parameter errors: ``delta_components`` (8,) Ks1..Bs4,
+        ``delta_body`` (3,) m, Ixx, Iyy. Takes effect at the next block; all zero switches it off."""
+        dc = np.asarray(delta_components, dtype=float).reshape(N_COMP)
+        db = np.asarray(delta_body, dtype=float).reshape(N_BODY)
+        if not (np.isfinite(dc).all() and np.isfinite(db).all() and (dc >= 0).all() and (db >= 0).all()):
+            raise EvaluationError(f"uncertainty: expected finite bounds >= 0, got {dc.tolist()}, {db.tolist()}")
+        self.delta_comp, self.delta_body = dc, db
+        self._unc_comp = bool(dc.any())
+        self._unc_body = bool(db.any())
+        self.dslot = np.where(self.slot_valid, dc[self.comp_idx], 0.0)
+        self.thr_coef[self._vr, self._vc] = (self.tmin_slot + self.dslot + self.cfg.band_z * self._sd)[
+            self._vr, self._vs
+        ]
+
+    def feed_body(self, Z: np.ndarray) -> None:
+        """This tick's body-parameter sensitivities Z (7, 3), before :meth:`step` (needed while
+        a body bound is set)."""
+        try:
+            self.Zb[self.bi] = Z
+        except (ValueError, TypeError) as exc:
+            raise EvaluationError(
+                f"evaluator input: expected Z ({N_RES}, {N_BODY}), got {np.shape(Z)}: {exc}"
+            ) from None
+        self._zfed[self.bi] = True
 
     def reset(self) -> None:
         """Forget everything (windows, noise estimates, identifications, alarms)."""
@@ -152,6 +193,10 @@ class Evaluator:
         self.Sb = np.zeros((B, N_RES, N_COMP))
         self.Ub = np.zeros((B, N_RES), dtype=bool)
         self.Cb = np.zeros((B, N_RES))
+        self.Zb = np.zeros((B, N_RES, N_BODY))
+        self._zfed = np.zeros(B, dtype=bool)
+        self.bufz = np.zeros((self.NBmax, 2 * N_BODY + 1, N_RES))  # w x_s z_i sums and the count with Z
+        self.sumsz = np.zeros((2 * N_BODY + 1, self.n_win, N_RES))
         self.bi = 0
         self.version = 0
         self.buf = np.zeros((self.NBmax, 8, N_RES))  # block features (feature-major), ring
@@ -172,7 +217,7 @@ class Evaluator:
         self.stat = _NAN7.copy()
         self.comp_completed = np.zeros(N_COMP, dtype=bool)
         self.thr_coef = np.zeros((N_RES, N_COMP))  # tau = sum_k coef_jk |S_jk| + thr0_j
-        self.thr_coef[self._vr, self._vc] = self.tmin_slot[self._vr, self._vs]
+        self.thr_coef[self._vr, self._vc] = (self.tmin_slot + self.dslot)[self._vr, self._vs]
         self.thr0 = self.cfg.band_z * np.sqrt(self.sigma2)
         # identification
         self.id_active = np.zeros(self.n_groups, dtype=bool)
@@ -230,6 +275,8 @@ class Evaluator:
             ) from None
         # tau_j = sum_k (theta_min_k + z sigma_theta_k) |x_k(t)| + z sigma_j sqrt(nu_j): the adaptive threshold
         thresholds = np.einsum("jk,jk->j", self.thr_coef, np.abs(self.Sb[i])) + self.thr0
+        if self._unc_body:  # + sum_i delta_i |Z_ji(t)|: what the uncertain body can produce now
+            thresholds += np.abs(self.Zb[i]) @ self.delta_body
         self.bi = i + 1
         if self.bi == self.B:
             self.bi = 0
@@ -281,10 +328,26 @@ class Evaluator:
             self.since_exact = 0
             for k, n in enumerate(self.Nb):
                 self.sums[:, k] = self.buf[(self.pos - 1 - np.arange(n)) % self.NBmax].sum(axis=0)
+        if self._unc_body:  # sum w x_s z_i per slot and body parameter, and the samples they cover
+            fz = np.empty((2 * N_BODY + 1, N_RES))
+            Zb = np.where(u[..., None] & self._zfed[:, None, None], self.Zb, 0.0)
+            fz[: 2 * N_BODY] = np.einsum("bjs,bji->sij", wx, Zb).reshape(2 * N_BODY, N_RES)
+            fz[-1] = (u & self._zfed[:, None]).sum(axis=0)
+        else:
+            fz = np.zeros((2 * N_BODY + 1, N_RES))
+        self._zfed[:] = False
+        oldz = self.bufz[(self.pos - 1 - self.Nb) % self.NBmax]
+        self.sumsz += fz[:, None, :] - oldz.transpose(1, 0, 2)
+        self.bufz[(self.pos - 1) % self.NBmax] = fz
+        if self.since_exact == 0:
+            for k, n in enumerate(self.Nb):
+                self.sumsz[:, k] = self.bufz[(self.pos - 1 - np.arange(n)) % self.NBmax].sum(axis=0)
         lost = ~u[-1]
         if lost.any():  # a residual without valid inputs starts its windows afresh: the last samples
             self.buf[:, :, lost] = 0.0  # before the loss was noticed must never count
             self.sums[:, :, lost] = 0.0
+            self.bufz[:, :, lost] = 0.0
+            self.sumsz[:, :, lost] = 0.0
 
         # -- per window and residual: resolved regressors, 2x2 least squares, GLR
         a00, a01, a11, b0, b1, cnt, q0, q1 = self.sums
@@ -313,7 +376,23 @@ class Evaluator:
         crit = self.crit[self._win_rows, p]
         complete = (u[-1] & (self.n_sig >= self.n_warm)) & (cnt >= self.fill[:, None]) & (res0 | res1)
         # |theta_hat_k| / theta_min_k of the resolved regressors: the change is relevant above 1
-        mag = np.maximum(np.abs(th0) * self.inv_tmin_slot[:, 0] * res0, np.abs(th1) * self.inv_tmin_slot[:, 1] * res1)
+        if self._unc_comp or self._unc_body:
+            # the limit grows by the bias the uncertain parameters can cause in this window: delta_k on
+            # the row's own components, sum_i delta_i |(A^-1 sum w x z_i)_k| from the body parameters
+            lim0 = self.tmin_slot[:, 0] + self.dslot[:, 0]
+            lim1 = self.tmin_slot[:, 1] + self.dslot[:, 1]
+            if self._unc_body:
+                c = self.sumsz[: 2 * N_BODY].reshape(2, N_BODY, self.n_win, N_RES)
+                c0, c1 = c[0] * res0, c[1] * res1  # (3, n_win, 7)
+                db = self.delta_body[:, None, None]
+                lim0 = lim0 + (db * np.abs(i00 * c0 + i01 * c1)).sum(axis=0) * res0
+                lim1 = lim1 + (db * np.abs(i01 * c0 + i11 * c1)).sum(axis=0) * res1
+                complete &= ~self.body_rows | (self.sumsz[-1] >= cnt)  # the body sums must cover the window
+            mag = np.maximum(np.abs(th0) / np.maximum(lim0, 1e-12) * res0, np.abs(th1) / np.maximum(lim1, 1e-12) * res1)
+        else:
+            mag = np.maximum(
+                np.abs(th0) * self.inv_tmin_slot[:, 0] * res0, np.abs(th1) * self.inv_tmin_slot[:, 1] * res1
+            )
         # consistency of the latest data with the identified change: on the shortest window, the
         # distance of its estimate from the identified one, d2 = D^T (C_window + C_id)^-1 D (chi-square, p)
         d2 = llr = None
@@ -363,7 +442,7 @@ class Evaluator:
         sd[:, 0] *= r0
         sd[:, 1] *= r1
         z = cfg.band_z
-        self.thr_coef[self._vr, self._vc] = (self.tmin_slot + z * sd)[self._vr, self._vs]
+        self.thr_coef[self._vr, self._vc] = (self.tmin_slot + self.dslot + z * sd)[self._vr, self._vs]
 
         # -- online noise level: clipped mean of the normalised fit error while healthy
         if cfg.sigma_online:

@@ -26,6 +26,9 @@ from ecu_fdi.core.signature import BODY_DERIVATIVE_CHANNELS, BODY_VALUE_CHANNELS
 
 N_RES = len(RESIDUALS)
 N_COMP = len(COMPONENTS)
+#: Body parameters whose relative errors the damper residuals are sensitive to (columns of Z).
+BODY_PARAMS = ("m", "Ixx", "Iyy")
+N_BODY = len(BODY_PARAMS)
 
 #: Derivative keys accepted by :func:`residuals_exact` (d/dt of these channels).
 DERIVATIVE_KEYS = (*(f"SpringForce_{c}" for c in CORNERS), "BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY")
@@ -138,6 +141,49 @@ def sensitivities_exact(sig: dict, nominal: VehicleNominal) -> np.ndarray:
     return S
 
 
+def generalised_force_parts(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.ndarray:
+    """The m-, Ixx- and Iyy-proportional parts of [Fz', Tx', Ty'], shape (..., 3, 3) (force, parameter).
+
+    ``generalised_forces`` is linear in m, Ixx and Iyy; column p holds ``p dG/dp``, so that a
+    true body parameter p (1 + theta_p) adds theta_p times that column to the true generalised
+    forces (``docs/method.md#body-parameter-sensitivities``).
+    """
+    n = nominal
+    vx, vy, vz, wx, wy, wz, ph, th = (
+        _get(sig, k, "sig")
+        for k in ("BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY", "BodyRateZ", "BodyRoll", "BodyPitch")
+    )
+    dvx, dvy, dvz, dwx, dwy = (
+        _get(deriv, k, "deriv") for k in ("BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY")
+    )
+    zero = 0.0 * vx
+    # mass: m (a - g_b) at the CoM, and its lateral / longitudinal parts at the tyre force heights
+    fz = n.m * (dvz + wx * vy - wy * vx + n.g * np.cos(ph) * np.cos(th))
+    tx = -n.h * n.m * (dvy + wz * vx - wx * vz + n.g * np.sin(ph) * np.cos(th))
+    ty = (n.h - n.R) * n.m * (dvx + wy * vz - wz * vy - n.g * np.sin(th))
+    # roll inertia: Ixx wx' in Tx, Ixx wz wx in Ty; pitch inertia: -Iyy wy wz in Tx, Iyy wy' in Ty
+    cols = [
+        (fz, tx, ty),
+        (zero, n.Ixx * dwx, n.Ixx * wz * wx),
+        (zero, -n.Iyy * wy * wz, n.Iyy * dwy),
+    ]
+    return np.stack([np.stack(np.broadcast_arrays(*c), axis=-1) for c in cols], axis=-1)
+
+
+def body_sensitivities_exact(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.ndarray:
+    """Z (7x3) or (N, 7, 3): d Res / d theta for relative errors of m, Ixx, Iyy (rows Res1..4 zero).
+
+    The residual uses the nominal body; a true parameter p (1 + theta) needs the extra
+    generalised force theta p dG/dp, which the residual then lacks: Res5..7 = -c P (p dG/dp) theta.
+    """
+    parts = generalised_force_parts(sig, deriv, nominal)
+    _, P = corner_force_map(nominal)
+    CP = damper_combinations() @ P
+    Z = np.zeros(parts.shape[:-2] + (N_RES, N_BODY))
+    Z[..., 4:, :] = -np.einsum("jr,...rp->...jp", CP, parts)
+    return Z
+
+
 # -- the streaming generator -----------------------------------------------------------------
 
 
@@ -150,15 +196,18 @@ class ResidualSample:
     r ~ S theta for relative changes theta of (Ks1..4, Bs1..4). ``usable``: inputs valid
     and filters settled. ``scale``: magnitude of the residual's dominant nominal term
     (|v_i| for springs; sum over its corners of |c_k| (|Bs_k v_k| + |F'_k|) for dampers).
+    ``Z``: matched sensitivity to relative errors of the body parameters m, Ixx, Iyy
+    (:data:`BODY_PARAMS`): r ~ S theta + Z theta_body; rows Res1..4 are zero.
     """
 
     r: np.ndarray  # (7,)
     S: np.ndarray  # (7, 8)
     usable: np.ndarray  # (7,) bool
     scale: np.ndarray  # (7,)
+    Z: np.ndarray  # (7, 3)
 
     def copy(self) -> ResidualSample:
-        return ResidualSample(self.r.copy(), self.S.copy(), self.usable.copy(), self.scale.copy())
+        return ResidualSample(self.r.copy(), self.S.copy(), self.usable.copy(), self.scale.copy(), self.Z.copy())
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -195,7 +244,15 @@ class ResidualGenerator:
 
     Channel order in the bank: y of Res1..Res7 (0..6), spring regressors int v_i (7..10),
     damper regressors int v_k per damper residual and corner (11..16), the generalised
-    forces g + int b (17..19).
+    forces g + int b (17..19). A second bank of the same filter holds the m-, Ixx- and
+    Iyy-proportional parts of the generalised forces (7 channels: m on Fz', Tx', Ty'; Ixx on
+    Tx', Ty'; Iyy on Tx', Ty'), which give ``Z``. They depend on the body inputs only, exactly
+    like channels 17..19, and share their update mask and (re)initialisation, so ``Z`` is
+    matched to the damper residuals. Kept apart, they leave the first bank's arithmetic, and
+    so r, S, usable and scale, bit for bit as they were.
+
+    :meth:`set_vehicle` rebuilds the maps for another body (a trip's load) and restarts the
+    filters, as a signal loss does.
     """
 
     def __init__(self, cal: Calibration):
@@ -209,9 +266,11 @@ class ResidualGenerator:
                 f"filter at {cal.ecu.rate_hz} Hz to 1e-3), got {cal.kalman.settle_s}"
             )
         self.settle_ticks = int(math.ceil(cal.kalman.settle_s / self.dt - 1e-9))
+        self.vehicle = cal.vehicle
         self._build(cal.vehicle)
         nc = self.n_channels
         self.bank = KalmanBank(self.design, nc)
+        self.bank_b = KalmanBank(self.design, self._n_body_ch)
         # preallocated work buffers
         self._vals = np.zeros(len(CHANNELS))
         self._ok_in = np.zeros(len(CHANNELS), dtype=bool)
@@ -236,8 +295,16 @@ class ResidualGenerator:
         self._S_flat = self._S.reshape(-1)
         self._usable = np.zeros(N_RES, dtype=bool)
         self._scale = np.zeros(N_RES)
+        nb = self._n_body_ch
+        self._ub = np.zeros(2 * nb)  # [g parts, b parts] of the body-parameter channels
+        self._pb = self._ub[:nb]
+        self._qb = self._ub[nb:]
+        self._qhist_b = np.zeros((4, nb))
+        self._u_int_b = np.zeros(nb)
+        self._Z = np.zeros((N_RES, N_BODY))
+        self._Z_damp = self._Z[4:].reshape(-1)  # rows Res5..7 (a contiguous view)
         self._sample = ResidualSample(
-            _readonly(self._r), _readonly(self._S), _readonly(self._usable), _readonly(self._scale)
+            _readonly(self._r), _readonly(self._S), _readonly(self._usable), _readonly(self._scale), _readonly(self._Z)
         )
         self.reset()
 
@@ -306,15 +373,39 @@ class ResidualGenerator:
             G[row, ch] = abs(coef)
         G[4:, nc:] = np.abs(C)
         self._Gscale = G
+        # body-parameter channels (second bank): parts of [Fz', Tx', Ty'] proportional to m, Ixx, Iyy,
+        # as (force row, parameter column); Z[4 + j, p] = -sum_r (C P)[j, r] D[part(r, p)]
+        self._body_ch = ((0, 0), (1, 0), (2, 0), (1, 1), (2, 1), (1, 2), (2, 2))
+        self._n_body_ch = len(self._body_ch)
+        CP = C @ P
+        Zmap = np.zeros((3 * N_BODY, self._n_body_ch))
+        for ch, (r, par) in enumerate(self._body_ch):
+            Zmap[np.arange(3) * N_BODY + par, ch] = -CP[:, r]
+        self._Zmap = Zmap
         # Adams-Moulton weights per ring position, scaled by -dt: u = -(increment of int q)
         w = -self.dt * np.asarray(AM3_WEIGHTS)
         # row s: the weights when the newest q sits in ring slot s (q_k-i in slot s - i mod 4)
         self._w_ring = np.array([[w[(s - i) % 4] for i in range(4)] for s in range(4)])
 
+    def set_vehicle(self, v: VehicleNominal) -> None:
+        """Use the body ``v`` from now on (a trip's load: m, inertias, h, corners a, b, c, d).
+
+        Rebuilds every map and restarts every channel: the residuals are unusable for
+        ``[kalman].settle_s``, as after a signal loss (the filters' history was made with
+        the old maps).
+        """
+        v.validate("vehicle")
+        self.vehicle = v
+        self._build(v)
+        self.reset()
+
     # -- runtime --------------------------------------------------------------------------
 
     def reset(self) -> None:
         """Forget everything: every channel re-initialises at its next valid tick."""
+        self.bank_b.reset(0.0)
+        self._qhist_b[:] = 0.0
+        self._Z[:] = 0.0
         self.bank.reset(0.0)
         self._was_ok[:] = False
         self._age[:] = 0
@@ -351,6 +442,24 @@ class ResidualGenerator:
         b2 = (Izz - Iyy) * wy * wz - h * (m * (wz * vx - wx * vz) - Wy)
         b3 = (Ixx - Izz) * wz * wx + (h - R) * (m * (wy * vz - wz * vy) - Wx + ka * vx * abs(vx)) + (t1 + t2 + t3 + t4)
         self._u[:] = (fs1, fs2, fs3, fs4, g1, g2, g3, v1, v2, v3, v4, b1, b2, b3, fs1, fs2, fs3, fs4)
+        # body-parameter parts (p dG/dp): derivative-type g, value-type b, per channel of _body_ch
+        wxwz, wywz = wx * wz, wy * wz
+        self._ub[:] = (
+            g1,
+            -h * m * vy,
+            (h - R) * m * vx,
+            Ixx * wx,
+            0.0,
+            0.0,
+            Iyy * wy,
+            m * (wx * vy - wy * vx) - Wz,
+            -h * (m * (wz * vx - wx * vz) - Wy),
+            (h - R) * (m * (wy * vz - wz * vy) - Wx),
+            0.0,
+            Ixx * wxwz,
+            -Iyy * wywz,
+            0.0,
+        )
 
     def step(self, values: np.ndarray, fresh: np.ndarray, valid: np.ndarray) -> ResidualSample:
         """One tick: values (20,) latest valid samples, fresh (20,) new this tick, valid (20,) bool."""
@@ -395,7 +504,27 @@ class ResidualGenerator:
         np.matmul(self.P, rate[self._ch_force :], out=absw[self.n_channels :])
         np.abs(absw, out=absw)
         np.matmul(self._Gscale, absw, out=self._scale)
+        self._body_step(all_in, fresh)
         return self._sample
+
+    def _body_step(self, all_in: bool, fresh: np.ndarray) -> None:
+        """The body-parameter channels: the generalised forces' channel 17's mask and state."""
+        slot = self._slot
+        self._qhist_b[slot] = self._qb
+        np.matmul(self._w_ring[slot], self._qhist_b, out=self._u_int_b)
+        bb = self.bank_b
+        bb.predict(self._u_int_b)
+        ch = self._ch_force
+        if (all_in and fresh.all()) or self._upd[ch]:
+            bb.update(self._pb)
+        if self._new[ch]:  # channel 17 came back up this tick: so do these
+            bb.reset(self._pb)
+            self._qhist_b[:] = self._qb
+            self._new[ch] = False
+        if self._settled[ch] and self._was_ok[ch]:
+            np.matmul(self._Zmap, bb.x[1], out=self._Z_damp)
+        else:
+            self._Z[4:] = 0.0
 
     def _status(self, ok_in: np.ndarray, all_in: bool) -> None:
         """Channel up/down, re-initialisation, settling and residual usability."""

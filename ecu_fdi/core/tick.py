@@ -13,10 +13,14 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ecu_fdi.contract.frame import Frame
+
+if TYPE_CHECKING:
+    from ecu_fdi.core.load import LoadEstimate
 
 
 class NodeStatus(enum.IntEnum):
@@ -67,3 +71,5 @@ class TickOutput:
     estimates: np.ndarray  # (8,) estimated relative change per component, NaN if none
     events: tuple[DtcEvent, ...]  # DTC status changes at this tick
     frames: tuple[Frame, ...]  # frames the ECU transmits at this tick (counter and CRC set)
+    load: LoadEstimate | None = None  # this trip's load estimate once ready ([load] enabled), else None
+    learning: np.ndarray | None = None  # (11,) baseline learning progress while learning, else None

@@ -165,6 +165,7 @@ class BaselineLearner:
         self.gamma = np.asarray(ev.corr_ticks, dtype=float)
         self.prior_info = 1.0 / ev.id_prior**2
         self.n_tau = max(1.0, lc.noise_tau_s / self.dt)
+        self.n_warm = max(1.0, ev.sigma_warmup_s / self.dt)  # the noise level must have seen this much first
         v = cal.vehicle
         self.nominal = np.array([*v.Ks, *v.Bs, v.m, v.Ixx, v.Iyy], dtype=float)
         self.target = np.array([lc.target_sigma_Ks] * 4 + [lc.target_sigma_Bs] * 4 + [lc.target_sigma_body] * 3)
@@ -212,19 +213,21 @@ class BaselineLearner:
         xs = np.where(u[:, :4], np.diagonal(self._S[:, :4, :4], axis1=1, axis2=2), 0.0)  # (B, 4) spring regressors
         X = np.concatenate([self._S[:, 4:, 4:], self._Z[:, 4:, :]], axis=2)  # (B, 3, 7)
         X = np.where(u[:, 4:, None], X, 0.0)
-        # fit error with the current estimate, normalised by the noise model: Huber weights and the noise level
+        # fit error with the current estimate, normalised by the noise floor: the online noise level.
+        # The weights depend on it per block only, never on a sample's own error (that would bias
+        # the estimate towards the current one)
         pred = np.concatenate([xs * self.theta[:4], np.einsum("bjk,k->bj", X, self.theta[4:])], axis=1)
         e2 = (R - pred) ** 2 / self.sigma2
         nu = np.maximum(self.nu_est, 1.0)
-        z2 = e2 / nu
-        hub = np.where(z2 > _HUBER_K**2, _HUBER_K / np.sqrt(np.maximum(z2, 1e-300)), 1.0)
-        w = u * hub / (self.sigma2 * nu * self.gamma)  # information weight of each sample
+        w = u / (self.sigma2 * nu * self.gamma)  # information weight of each sample
         # online noise level (clipped mean of the normalised square error, exponential memory)
         n = u.sum(axis=0)
         clip = np.minimum(e2, _HUBER_K**2 * nu) * u
         self.n_seen += n
         n_eff = np.clip(self.n_seen, 1.0, self.n_tau)
         self.nu_est += (clip.sum(axis=0) / _HUBER_CONSISTENCY - n * self.nu_est) / n_eff
+        warm = (self.n_seen - n) >= self.n_warm  # before that, the level that weights them is not yet known
+        w = w * warm
         # springs: one regressor each
         ws = w[:, :4]
         self.As += (ws * xs * xs).sum(axis=0)

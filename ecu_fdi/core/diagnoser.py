@@ -25,7 +25,12 @@ Besides, per tick (``docs/method.md#load-of-each-trip``, ``#baseline-learning``)
 * while learning (:meth:`DiagnoserCore.start_learning`), a
   :class:`~ecu_fdi.core.learning.BaselineLearner` fed with every residual sample. The
   residuals keep the calibration's vehicle while it learns (a load estimate is applied
-  when learning stops).
+  when learning stops);
+* the commands of the tick (``TickInput.commands``: ``FDI_LearnRequest``) go to the
+  :class:`~ecu_fdi.core.learnctl.BaselineControl` first, which starts, stops, aborts or
+  clears the learning and adopts a learned baseline (:meth:`DiagnoserCore.adopt`); its
+  state goes out in ``FDI_LearnStatus``, the load in ``FDI_Load``/``FDI_LoadInertia``, and
+  a baseline adopted (to store) or cleared (to erase) in the ``TickOutput``.
 """
 
 from __future__ import annotations
@@ -35,17 +40,20 @@ from cantools.database.can import Database
 
 from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.diagnostics import Diagnostics
+from ecu_fdi.core.learnctl import COMMAND_MESSAGE, COMMAND_SIGNAL, BaselineControl
 from ecu_fdi.core.learning import BaselineLearner, LearnResult
 from ecu_fdi.core.load import LoadEstimate, LoadEstimator
 from ecu_fdi.core.residuals import ResidualGenerator
 from ecu_fdi.core.tick import TickInput, TickOutput
-from ecu_fdi.core.tx import Transmitter
+from ecu_fdi.core.tx import LoadView, Transmitter
 
 
 class DiagnoserCore:
     """Residuals, evaluation, DTC handling and output frames, one tick at a time."""
 
-    def __init__(self, cal: Calibration, db: Database) -> None:
+    def __init__(self, cal: Calibration, db: Database, control: BaselineControl | None = None) -> None:
+        """``control``: the baseline's start-up state (``ecu_fdi.shell.startup``); default: the
+        calibration's values, nothing stored."""
         self.cal = cal
         self.residuals = ResidualGenerator(cal)
         self.diagnostics = Diagnostics(cal)
@@ -63,6 +71,9 @@ class DiagnoserCore:
         self._hold[4:] = False  # while the load is not known: Res5..Res7 not completed
         self._feed_z = False
         self._base_uncertainty()
+        tx = self.tx
+        self.control = control or BaselineControl(cal, tx.learn_states, tx.baseline_sources)
+        self._load_states = tx.load_states
 
     # -- parameter uncertainty and the load -------------------------------------------------
 
@@ -111,6 +122,26 @@ class DiagnoserCore:
             self._apply_load(self.load.estimate)
         return result
 
+    def abort_learning(self) -> None:
+        """Drop a learning in progress (nothing adopted)."""
+        self.learner = None
+        if self.load is not None and self.load.ready:
+            self._apply_load(self.load.estimate)
+
+    def adopt(self, cal: Calibration) -> None:
+        """Diagnose with ``cal`` from the next tick (a learned baseline adopted, or cleared):
+        the residuals and the evaluation restart on its vehicle and uncertainty (tests not
+        completed while they settle), the trip's load is estimated afresh on the new base;
+        the Dem keeps its memory and the operation cycle goes on."""
+        self.cal = cal
+        self.learner = None
+        self.residuals.set_vehicle(cal.vehicle)
+        self.diagnostics.set_calibration(cal)
+        self.evaluator = self.diagnostics.evaluator
+        self.load = LoadEstimator(cal, cal.vehicle) if cal.load.enabled else None
+        self._load_applied = False
+        self._base_uncertainty()
+
     def learning_progress(self) -> np.ndarray | None:
         """(11,) progress per learned parameter (``ecu_fdi.core.learning.PARAMS``), None if not learning."""
         return None if self.learner is None else self.learner.progress()
@@ -136,6 +167,12 @@ class DiagnoserCore:
             # the previous tick, so their state no longer matches the signals. Restart them;
             # every residual is then unusable (its tests not completed) for [kalman].settle_s.
             self.residuals.reset()
+        control = self.control
+        control.to_store, control.to_erase = None, False
+        for name, signals in inp.commands:
+            if name == COMMAND_MESSAGE:
+                control.command(self, signals[COMMAND_SIGNAL])
+        self.diagnostics.set_baseline_results(control.implausible_result, control.discarded_result)
         rs = self.residuals.step(inp.values, inp.fresh, inp.valid)
         usable = rs.usable
         load = self.load
@@ -180,6 +217,8 @@ class DiagnoserCore:
             active=active,
             rx_counts=inp.rx_counts,
             tx_failed=inp.tx_failed,
+            learn=control.view(learning),
+            load=self._load_view(),
         )
         out = TickOutput(
             tick=self.tick,
@@ -193,6 +232,8 @@ class DiagnoserCore:
             frames=tuple(frames),
             load=load.estimate if load is not None else None,
             learning=learning,
+            store_baseline=control.to_store,
+            erase_baseline=control.to_erase,
         )
         if load is not None and not load.ready:
             load.step(inp.values, inp.valid)
@@ -202,3 +243,14 @@ class DiagnoserCore:
             self._overrun_unreported = False
         self.tick += 1
         return out
+
+    def _load_view(self) -> LoadView:
+        """FDI_Load / FDI_LoadInertia of this tick."""
+        states = self._load_states
+        load = self.load
+        if load is None:
+            return LoadView(states["OFF"], *(float("nan"),) * 7)
+        if not load.ready:
+            return LoadView(states["ESTIMATING"], *(float("nan"),) * 7)
+        e = load.estimate
+        return LoadView(states["ESTIMATED"], e.m, e.x_cg, e.y_cg, e.m_sigma, e.Ixx, e.Iyy, e.Izz)

@@ -18,7 +18,15 @@ from ecu_fdi.contract.names import COMPONENTS, SENSOR_NODES
 from ecu_fdi.contract.uds import CONFIRMED_DTC
 from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.dem import Dem, TestResult, ticks
-from ecu_fdi.core.dtc import DTC_TABLE, NOT_ISOLABLE, OVERRUN, component_dtc, node_dtc
+from ecu_fdi.core.dtc import (
+    BASELINE_DISCARDED,
+    BASELINE_IMPLAUSIBLE,
+    DTC_TABLE,
+    NOT_ISOLABLE,
+    OVERRUN,
+    component_dtc,
+    node_dtc,
+)
 from ecu_fdi.core.evaluation import N_COMP, Evaluator
 from ecu_fdi.core.isolation import Isolation, Isolator
 from ecu_fdi.core.signature import FSM
@@ -66,6 +74,9 @@ class Diagnostics:
         self._comp_single = [(c,) for c in COMPONENTS]
         self._not_isolable = idx[NOT_ISOLABLE.dtc]
         self._overrun = idx[OVERRUN.dtc]
+        self._implausible = idx[BASELINE_IMPLAUSIBLE.dtc]
+        self._discarded = idx[BASELINE_DISCARDED.dtc]
+        self._baseline_dirty = False
         self._missing = np.array([idx[node_dtc(n, "missing").dtc] for n in SENSOR_NODES], dtype=np.intp)
         self._invalid = np.array([idx[node_dtc(n, "invalid").dtc] for n in SENSOR_NODES], dtype=np.intp)
         self._comp_rows = self.evaluator.comp_rows
@@ -89,6 +100,23 @@ class Diagnostics:
         self._nis_cands: tuple[str, ...] | None = None
         self.dem.idle = False
 
+    def set_calibration(self, cal: Calibration) -> None:
+        """Evaluate against ``cal`` from now on (an adopted baseline): a new evaluator and a
+        fresh isolation; the Dem and the other monitors keep their state."""
+        self.cal = cal
+        self.evaluator = Evaluator(cal, self.evaluator.fsm)
+        self.isolator.reset()
+        self._comp_key = None
+        self._nis_cands = None
+
+    def set_baseline_results(self, implausible: int, discarded: int) -> None:
+        """This tick's results of the baseline DTCs (C1A40-64, C1A41-56), from the learning control."""
+        res = self._results
+        if res[self._implausible] != implausible or res[self._discarded] != discarded:
+            res[self._implausible] = implausible
+            res[self._discarded] = discarded
+            self._baseline_dirty = True
+
     def step(
         self,
         r: np.ndarray,
@@ -110,7 +138,8 @@ class Diagnostics:
             ev.version,
         )
         res = self._results
-        dirty = False  # did any monitor's result change since the last tick?
+        dirty = self._baseline_dirty  # did any monitor's result change since the last tick?
+        self._baseline_dirty = False
         est: dict[int, float] | None = None
         cands: dict[int, tuple[str, ...]] | None = None
         named = iso.component if iso.decided else None

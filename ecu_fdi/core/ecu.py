@@ -37,6 +37,7 @@ from ecu_fdi.contract.errors import TraceError
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.core.calibration import Calibration, load_calibration
 from ecu_fdi.core.diagnoser import DiagnoserCore
+from ecu_fdi.core.learnctl import BaselineControl
 from ecu_fdi.core.rx import Receiver
 from ecu_fdi.core.tick import TickOutput
 
@@ -54,11 +55,15 @@ class TimeError(TraceError):
 class Ecu:
     """Receiver and core together; ``on_frame`` for every bus frame, ``tick`` at the fixed rate."""
 
-    def __init__(self, cal: Calibration | None = None, db: Database | None = None) -> None:
+    def __init__(
+        self, cal: Calibration | None = None, db: Database | None = None, control: BaselineControl | None = None
+    ) -> None:
+        """``control``: the learned baseline's start-up state, as the shell resolved it from
+        non-volatile memory (``ecu_fdi.shell.startup``); default: the calibration's values."""
         self.cal = cal if cal is not None else load_calibration()
         self.db = db if db is not None else default_database()
         self.receiver = Receiver(self.db, self.cal.rx, sensor_sigma=self.cal.sensors.sigma)
-        self.core = DiagnoserCore(self.cal, self.db)
+        self.core = DiagnoserCore(self.cal, self.db, control)
         self.dt = self.cal.ecu.dt
         self.on_frame = self.receiver.on_frame
 

@@ -20,6 +20,7 @@ import numpy as np
 from ecu_fdi.contract.frame import Frame
 
 if TYPE_CHECKING:
+    from ecu_fdi.core.baseline import Baseline
     from ecu_fdi.core.load import LoadEstimate
 
 
@@ -73,3 +74,5 @@ class TickOutput:
     frames: tuple[Frame, ...]  # frames the ECU transmits at this tick (counter and CRC set)
     load: LoadEstimate | None = None  # this trip's load estimate once ready ([load] enabled), else None
     learning: np.ndarray | None = None  # (11,) baseline learning progress while learning, else None
+    store_baseline: Baseline | None = None  # a baseline adopted at this tick: the shell stores it durably
+    erase_baseline: bool = False  # the learned baseline was cleared at this tick: the shell erases it

@@ -51,9 +51,15 @@ A scenario is a TOML file:
   [inputs]
   motor_torque_nm = [95.0, 95.0, 0.0, 0.0]  # N m, wheels FL FR RL RR
   steering = { t_s = [0, 6, 7.5, 9], delta_rad = [0, 0, 0.04, 0] }   # piecewise linear
-  road = [ { kind = "sine", amplitude_mps = 1.0, omega_radps = 20.0 },  # vertical road speed
+  # or: speed_profile = { t_s = [0, 5, 8], mps = [0, 15, 0] }   # target speed, driver model
+  road = [ { kind = "sine", amplitude_mps = 1.0, omega_radps = 20.0 },  # vertical road speed in time
            { kind = "zero" }, { kind = "zero" },
-           { kind = "iso8608", class = "C", speed_mps = 10.0 } ]
+           { kind = "iso8608", class = "C", seed = 1 } ]             # a track over distance
+  [[payload]]                               # optional loads: kg, CoM in the unloaded body frame
+  mass_kg = 80.0
+  x_m = -0.3
+  y_m = 0.35
+  z_m = 0.0
   [[faults]]
   component = "Ks1"                         # Ks1..Ks4, Bs1..Bs4
   change = -0.05                            # relative change of the nominal value
@@ -327,7 +333,15 @@ def _check(args: argparse.Namespace) -> int:
         f"Ks {list(v.Ks)} N/m, Bs {list(v.Bs)} N s/m"
     )
     tp = inputs.torque_profile
-    if len(tp.t_s) == 1:
+    for q in scenario.payload:
+        print(f"  payload: {q.mass_kg:g} kg at ({q.x_m:g}, {q.y_m:g}, {q.z_m:g}) m (unloaded body frame)")
+    if scenario.payload:
+        print(f"  loaded: m {session.vehicle.m:g} kg, a/b {session.vehicle.a:.3f}/{session.vehicle.b:.3f} m, "
+              f"h {session.vehicle.h:.3f} m")  # fmt: skip
+    if inputs.speed_profile is not None:
+        vp = inputs.speed_profile
+        print(f"  driver model: target speed, {len(vp.t_s)} breakpoints, max {max(vp.mps):g} m/s")
+    elif len(tp.t_s) == 1:
         print(f"  motor torque: {list(tp.nm[0])} N m (constant)")
     else:
         print(f"  motor torque: piecewise linear, {len(tp.t_s)} breakpoints over {tp.t_s[0]:g}..{tp.t_s[-1]:g} s")
@@ -341,7 +355,7 @@ def _check(args: argparse.Namespace) -> int:
             height = road.amplitude_mps / road.omega_radps
             desc = f"sine {road.amplitude_mps:g} m/s at {road.omega_radps:g} rad/s (height amplitude {height:.4g} m)"
         elif road.kind == "iso8608":
-            desc = f"ISO 8608 class {road.road_class} at {road.speed_mps:g} m/s"
+            desc = f"ISO 8608 class {road.road_class} over distance, seed {road.seed}"
         else:
             desc = "flat"
         print(f"  road {corner}: {desc}")

@@ -74,7 +74,9 @@ class PlantSession:
     record_truth : keep the ground truth of every emitted sample (see :mod:`plant_sim.truth`).
     chunk_samples : sample instants integrated per call of the compiled RK4.
     vehicle : the plant's parameters, instead of the scenario's ``vehicle`` (a campaign's
-        dispersed vehicle: the plant's truth differs from the ECU's calibration).
+        dispersed vehicle: the plant's truth differs from the ECU's calibration). The
+        scenario's ``[[payload]]`` items are loaded onto it (``params.with_payload``), as
+        onto the scenario's own vehicle: pass the unloaded vehicle.
 
     Attributes: ``dt`` (integrator step, s), ``sample_period`` (sensor grid, s), ``t``
     (time of the last emitted sample, s; 0 before the first), ``k`` (its index, -1 before
@@ -95,7 +97,10 @@ class PlantSession:
         sc = self.scenario
         where = str(sc.source) if sc.source is not None else sc.name
         self.db = db if db is not None else default_database()
-        self.vehicle = vehicle if vehicle is not None else load_vehicle(sc.vehicle_ref())
+        try:
+            self.vehicle = sc.loaded_vehicle(vehicle if vehicle is not None else load_vehicle(sc.vehicle_ref()))
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
         self._p = self.vehicle.to_array()
         if noise is not None and noise not in ("default", "none"):
             raise ConfigError(f"noise: expected 'default' or 'none', got {noise!r}")
@@ -121,7 +126,7 @@ class PlantSession:
         if chunk_samples < 1:
             raise ValueError(f"chunk_samples: expected >= 1, got {chunk_samples}")
         self.chunk_samples = int(chunk_samples)
-        self.inputs = InputSchedule(sc, model.INPUT_NAMES)
+        self.inputs = InputSchedule(sc, model.INPUT_NAMES, wheelbase=self.vehicle.wheelbase)
         self.record_truth = record_truth
 
         # bench side
@@ -224,7 +229,20 @@ class PlantSession:
             u_table = self.inputs.evaluate(
                 half_step_times(step0, self.dt, n_steps), self.bench, uniform=(step0 * self.dt, 0.5 * self.dt)
             )
-            _, traj = model.integrate(self._x_last, step0 * self.dt, self.dt, n_steps, u_table, self._p)
+            tracks = self.inputs.tracks
+            if tracks.active:
+                # the distance the chunk can reach: at most 15 m/s^2 of acceleration (1.5 g), plus a margin;
+                # beyond the window the compiled step sums the waves exactly, so the bound only costs speed
+                span = n_steps * self.dt
+                v = abs(float(self._x_last[model.IVX]))
+                s = float(self._x_last[model.IPATH])
+                reach = v * span + 7.5 * span * span + 0.5
+                tracks.cover(s - reach, s + reach)
+                _, traj = model.integrate_road(
+                    self._x_last, step0 * self.dt, self.dt, n_steps, u_table, self._p, *tracks.args()
+                )
+            else:
+                _, traj = model.integrate(self._x_last, step0 * self.dt, self.dt, n_steps, u_table, self._p)
             x_rows.append(traj[sps - 1 :: sps])  # traj[k] is the state after step k
         x = np.concatenate(x_rows) if len(x_rows) > 1 else np.ascontiguousarray(x_rows[0])
         k_idx = np.arange(k_first, k_first + n)
@@ -233,10 +251,16 @@ class PlantSession:
         u = self.inputs.evaluate(
             (2 * sps * k_idx) * (0.5 * self.dt), self.bench, uniform=(k_first * sps * self.dt, sps * self.dt)
         )
+        road_speed = self.inputs.road_speed(t)
+        if self.inputs.tracks.active:
+            slope = self.inputs.fill_roads(u, x[:, model.IPATH])
         out = model.outputs(x, u, self._p)
+        if self.inputs.tracks.active:
+            on_track = self.inputs.tracks.wheel_track >= 0
+            road_speed[:, on_track] = slope[:, on_track] * out["PathSpeed"][:, None]
         exact = self.sensors.exact_matrix(out, n)
         measured = self.sensors.measure(exact, k_first)
-        self._chunk = {"t": t, "x": x, "u": u, "out": out, "measured": measured}
+        self._chunk = {"t": t, "x": x, "u": u, "out": out, "measured": measured, "road_speed": road_speed}
         self._chunk_rows = measured.tolist()
         self._chunk_k0 = k_first
         self._pos = 0
@@ -313,13 +337,19 @@ class PlantSession:
             return
         n = self._pos
         c = self._chunk
-        part = {"t": c["t"][:n], "x": c["x"][:n], "u": c["u"][:n], "measured": c["measured"][:n]}
+        part = {
+            "t": c["t"][:n],
+            "x": c["x"][:n],
+            "u": c["u"][:n],
+            "measured": c["measured"][:n],
+            "road_speed": c["road_speed"][:n],
+        }
         part.update({f"out_{k}": v[:n] for k, v in c["out"].items()})
         self._truth_parts.append(part)
         # mark as committed: a later commit of the same chunk adds only newer rows
         self._chunk = {
             **c,
-            **{key: v[n:] for key, v in (("t", c["t"]), ("x", c["x"]), ("u", c["u"]), ("measured", c["measured"]))},
+            **{key: c[key][n:] for key in ("t", "x", "u", "measured", "road_speed")},
             "out": {k: v[n:] for k, v in c["out"].items()},
         }
         self._chunk_rows = self._chunk_rows[n:]
@@ -337,6 +367,7 @@ class PlantSession:
         cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
         t = cat.pop("t")
         u = cat.pop("u")
+        road_speed = cat.pop("road_speed")
         outputs = {key[4:]: cat.pop(key) for key in list(cat) if key.startswith("out_")}
         return Truth(
             t=t,
@@ -345,7 +376,7 @@ class PlantSession:
             input=u,
             input_names=tuple(model.INPUT_NAMES),
             outputs=outputs,
-            road_speed=self.inputs.road_speed(t),
+            road_speed=road_speed,
             fault_change=self.inputs.fault_changes(u),
             components=COMPONENTS,
             measured=cat.pop("measured"),

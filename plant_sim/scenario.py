@@ -15,15 +15,25 @@ key and the problem. The schema (every key but ``duration_s`` is optional)::
     step_s = 0.001                    # integrator step (RK4); divides the frame period
     initial_speed_mps = 0.0           # start rolling straight ahead at this speed (0: at rest)
 
+    [[payload]]                       # any number of rigid loads on the sprung body
+    mass_kg = 80.0                    # 0..5000 kg
+    x_m = -0.3                        # its CoM in the UNLOADED body frame (origin at the unloaded
+    y_m = 0.35                        # sprung-mass CoM, x forward, y left, z up), m
+    z_m = 0.0
+    Ixx = 0.0                         # optional: its own inertias about its CoM, kg m^2 (default 0)
+
     [inputs]
     motor_torque_nm = [95.0, 95.0, 0.0, 0.0]          # constant torque, FL FR RL RR, N m
     # or, instead, a piecewise-linear profile (held at the ends):
     # motor_torque = { t_s = [0, 10, 12], nm = [[95, 95, 0, 0], [95, 95, 0, 0], [0, 0, 0, 0]] }
+    # or, instead of motor torques, a target speed for the driver model (piecewise linear,
+    # held at the ends; docs/plant.md#driver-model):
+    # speed_profile = { t_s = [0, 5, 8, 10, 12], mps = [0, 15, 0, 0, 10], drive_front = 1.0 }
     steering = { t_s = [0, 6, 7.5], delta_rad = [0, 0, 0.04] }   # piecewise linear, held
-    road = [                                           # vertical road SPEED per wheel
+    road = [                                           # per wheel FL FR RL RR
       { kind = "sine", amplitude_mps = 1.0, omega_radps = 20.0, phase_rad = 0.0 },
       { kind = "zero" },
-      { kind = "iso8608", class = "C", speed_mps = 10.0, seed = 1, delay_s = 0.0 },
+      { kind = "iso8608", class = "C", seed = 1 },
       { kind = "zero" },
     ]
 
@@ -38,16 +48,21 @@ key and the problem. The schema (every key but ``duration_s`` is optional)::
     sigma = { BodyVx = 0.02 }         # per-signal 1-sigma overrides, SI (DBC signal names)
     bias = { SpringForce_FL = 25.0 }  # per-signal constant bias, SI (applies with noise "none" too)
 
-Road kinds (each wheel's road is a vertical road speed; the road *height* the tyre sees
-is its integral from 0, so every road starts at height 0):
+Road kinds (every road starts at height 0):
 
 * ``"zero"``: flat road.
-* ``"sine"``: speed ``A sin(w t + p)``, height ``A/w (cos p - cos(w t + p))``.
-* ``"iso8608"``: a random road of an ISO 8608 class (A..H), driven at the constant
-  ``speed_mps``: a sum of ``n_waves`` cosines over 0.011..2.83 cycles/m with
-  displacement PSD ``Gd(n) = Gd(n0) (n/n0)^-2`` (n0 = 0.1 cycles/m, Gd(n0) = 16e-6 m^3
-  for class A, x4 per class), random phases from ``seed``; ``delay_s`` shifts it in time
-  (a rear wheel on the front wheel's track: same seed, delay (a+b)/V).
+* ``"sine"``: a test-rig excitation in *time*: vertical road speed ``A sin(w t + p)``,
+  height ``A/w (cos p - cos(w t + p))`` (the paper's inputs), whatever the car does.
+* ``"iso8608"``: a random road of an ISO 8608 class (A..H) over *travelled distance*: a
+  track z(x) = sum of ``n_waves`` cosines over 0.011..2.83 cycles/m with displacement PSD
+  ``Gd(n) = Gd(n0) (n/n0)^-2`` (n0 = 0.1 cycles/m, Gd(n0) = 16e-6 m^3 for class A, x4 per
+  class), random phases from ``seed`` (default: scenario seed for the left wheels, + 1 for
+  the right ones). A front wheel is at x = s, a rear wheel at x = s - (a + b), with s the
+  car's travelled distance, so a rear wheel with the front wheel's class, seed and
+  n_waves rides on its track one wheelbase behind; before x = 0 the ground is flat. A
+  stopped car sees a constant road, a braking one a slowing profile. ``speed_mps`` and
+  ``delay_s`` (the old time roads) are deprecated: accepted with a FutureWarning and
+  ignored (the distance road needs neither; docs/plant.md#roads-over-distance).
 
 Precedence of faults: a scenario fault applies over its window; a fault injected at run
 time by the bench frame (``HIL_FaultInject``) adds to it (see ``plant_sim.runner``).
@@ -57,6 +72,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -66,6 +82,7 @@ import numpy as np
 from ecu_fdi.contract.config import from_table, read_toml, require
 from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.contract.names import COMPONENTS, CORNERS
+from plant_sim.params import Payload, VehicleParams
 
 #: Default 1-sigma sensor noise per DBC signal, SI units (docs/calibration.md#the-plants-sensor-noise).
 DEFAULT_SIGMA: dict[str, float] = {
@@ -103,17 +120,18 @@ class RoadSpec:
     phase_rad: float | None = None  # sine: phase at t = 0, rad
     # ``class`` is a Python keyword; the TOML key ``class`` is mapped onto this field.
     road_class: str | None = None  # iso8608: class letter A..H
-    speed_mps: float | None = None  # iso8608: constant driving speed, m/s
-    seed: int | None = None  # iso8608: phase seed (default: scenario seed + wheel index)
+    speed_mps: float | None = None  # iso8608: deprecated (time roads), ignored
+    seed: int | None = None  # iso8608: phase seed (default: scenario seed, + 1 on the right wheels)
     n_waves: int | None = None  # iso8608: number of cosines (default 200)
-    delay_s: float | None = None  # iso8608: time shift, s
+    delay_s: float | None = None  # iso8608: deprecated (time roads), ignored
 
     _KEYS = {
         "zero": (),
         "sine": ("amplitude_mps", "omega_radps", "phase_rad"),
         "iso8608": ("road_class", "speed_mps", "seed", "n_waves", "delay_s"),
     }
-    _REQUIRED = {"zero": (), "sine": ("amplitude_mps", "omega_radps"), "iso8608": ("road_class", "speed_mps")}
+    _REQUIRED = {"zero": (), "sine": ("amplitude_mps", "omega_radps"), "iso8608": ("road_class",)}
+    _DEPRECATED = {"speed_mps": "speed", "delay_s": "time shift"}
 
     def validate(self, where: str) -> None:
         allowed = self._KEYS[self.kind]
@@ -144,7 +162,15 @@ class RoadSpec:
                 _key(where, "class"),
                 f"expected one of {', '.join(ISO8608_GD0)}, got {self.road_class!r}",
             )
-            require(self.speed_mps > 0.0, _key(where, "speed_mps"), f"expected > 0, got {self.speed_mps}")
+            for name, what in self._DEPRECATED.items():
+                if getattr(self, name) is not None:
+                    warnings.warn(
+                        f"{_key(where, name)}: deprecated and ignored: an iso8608 road is a function of travelled "
+                        f"distance and needs no {what} (a rear wheel with the front wheel's class and seed follows "
+                        "its track one wheelbase behind); remove the key",
+                        FutureWarning,
+                        stacklevel=2,
+                    )
             require(
                 self.n_waves is None or 1 <= self.n_waves <= 5000,
                 _key(where, "n_waves"),
@@ -194,12 +220,46 @@ def _check_breakpoints(t_s: tuple[float, ...], n_values: int, where: str, values
 
 
 @dataclass(frozen=True, slots=True)
+class SpeedProfile:
+    """Target speed of the driver model, piecewise linear in time, held beyond the ends.
+
+    ``drive_front``: share of the drive torque on the front wheels (1 front-wheel drive,
+    0 rear, 0.5 all four); braking always uses all four wheels (docs/plant.md#driver-model).
+    """
+
+    t_s: tuple[float, ...]
+    mps: tuple[float, ...]
+    drive_front: float = 1.0
+
+    #: steepest slope of a profile, m/s^2 (a dry-tarmac tyre gives about 1 g)
+    MAX_SLOPE = 9.0
+
+    def validate(self, where: str) -> None:
+        _check_breakpoints(self.t_s, len(self.mps), where, "mps")
+        require(
+            all(math.isfinite(v) and 0.0 <= v <= 70.0 for v in self.mps),
+            _key(where, "mps"),
+            f"expected speeds of 0..70 m/s (the driver never reverses), got {list(self.mps)}",
+        )
+        for i in range(len(self.t_s) - 1):
+            slope = (self.mps[i + 1] - self.mps[i]) / (self.t_s[i + 1] - self.t_s[i])
+            require(
+                abs(slope) <= self.MAX_SLOPE,
+                _key(where, "mps"),
+                f"expected accelerations within +-{self.MAX_SLOPE:g} m/s^2, got {slope:.3g} m/s^2 between "
+                f"t = {self.t_s[i]:g} and {self.t_s[i + 1]:g} s",
+            )
+        require(0.0 <= self.drive_front <= 1.0, _key(where, "drive_front"), f"expected 0..1, got {self.drive_front}")
+
+
+@dataclass(frozen=True, slots=True)
 class InputsSpec:
     """Driver and road inputs (the ``[inputs]`` table)."""
 
     motor_torque_nm: tuple[float, float, float, float] | None = None
     motor_torque: TorqueProfile | None = None
     steering: SteeringProfile | None = None
+    speed_profile: SpeedProfile | None = None
     road: tuple[RoadSpec, RoadSpec, RoadSpec, RoadSpec] = (
         RoadSpec("zero"),
         RoadSpec("zero"),
@@ -212,6 +272,11 @@ class InputsSpec:
             self.motor_torque_nm is None or self.motor_torque is None,
             _key(where, "motor_torque"),
             "expected either motor_torque_nm (constant) or motor_torque (profile), got both",
+        )
+        require(
+            self.speed_profile is None or (self.motor_torque_nm is None and self.motor_torque is None),
+            _key(where, "speed_profile"),
+            "expected either a speed_profile (the driver model sets the torques) or motor torques, got both",
         )
 
     @property
@@ -297,6 +362,7 @@ class Scenario:
     vehicle: str = "default"
     step_s: float = 0.001
     initial_speed_mps: float = 0.0
+    payload: tuple[Payload, ...] = ()
     inputs: InputsSpec = field(default_factory=InputsSpec)
     faults: tuple[FaultSpec, ...] = ()
     sensors: SensorSpec = field(default_factory=SensorSpec)
@@ -338,6 +404,16 @@ class Scenario:
         """
         return self.vehicle
 
+    def loaded_vehicle(self, vehicle: VehicleParams | None = None) -> VehicleParams:
+        """The plant's vehicle: ``vehicle`` (default: this scenario's, loaded) carrying the scenario's payloads.
+
+        ConfigError (key ``payload``) if the loaded vehicle is not physical.
+        """
+        from plant_sim.params import load_vehicle, with_payload
+
+        base = vehicle if vehicle is not None else load_vehicle(self.vehicle_ref())
+        return with_payload(base, self.payload)
+
     def fault_windows(self) -> list[tuple[int, float, float, float]]:
         """``(component index, change, start_s, end_s)`` of every scenario fault."""
         return [(f.index, f.change, f.start_s, f.end_s) for f in self.faults]
@@ -367,7 +443,12 @@ def scenario_from_table(table: dict, where: str = "", source: Path | None = None
     ``"s.toml: faults[1].component: expected one of Ks1, ..., got 'Ks9'"``.
     """
     try:
-        scenario = from_table(Scenario, _normalise_road_keys(table), "")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            scenario = from_table(Scenario, _normalise_road_keys(table), "")
+        for w in caught:  # re-issued with the file's name
+            message = str(w.message).replace("road_class", "class")
+            warnings.warn(f"{where}: {message}" if where else message, w.category, stacklevel=3)
     except ConfigError as exc:
         message = str(exc).replace("road_class", "class")  # the TOML spelling of RoadSpec.road_class
         message = message[2:] if message.startswith(": ") else message
@@ -396,17 +477,21 @@ def load_scenario(path: str | Path, check_vehicle: bool = True) -> Scenario:
         from plant_sim.params import load_vehicle
 
         try:
-            load_vehicle(scenario.vehicle_ref())
+            vehicle = load_vehicle(scenario.vehicle_ref())
         except ConfigError as exc:
             raise ConfigError(f"{path}: vehicle: cannot load {scenario.vehicle!r}: {exc}") from None
+        try:
+            scenario.loaded_vehicle(vehicle)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
     return scenario
 
 
 def iso8608_waves(spec: RoadSpec, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Amplitudes (m), angular frequencies (rad/s) and phases (rad) of an ISO 8608 road in time.
+    """Amplitudes (m), spatial angular frequencies (rad/m) and phases (rad) of an ISO 8608 track.
 
-    Height h(x) = sum_i sqrt(2 Gd(n_i) dn) cos(2 pi n_i x + phi_i), x = V t: each spatial
-    band dn of the displacement PSD Gd carries variance Gd(n_i) dn.
+    Height h(x) = sum_i sqrt(2 Gd(n_i) dn) cos(2 pi n_i x + phi_i) over travelled distance
+    x: each spatial band dn of the displacement PSD Gd carries variance Gd(n_i) dn.
     """
     n_waves = spec.n_waves or 200
     n_lo, n_hi = ISO8608_BAND
@@ -415,7 +500,7 @@ def iso8608_waves(spec: RoadSpec, seed: int) -> tuple[np.ndarray, np.ndarray, np
     dn = np.diff(edges)
     gd = ISO8608_GD0[spec.road_class] * (n / ISO8608_N0) ** -2.0  # Gd(n) = Gd(n0) (n/n0)^-2, m^3
     amplitude = np.sqrt(2.0 * gd * dn)
-    omega = 2.0 * math.pi * n * spec.speed_mps  # temporal angular frequency at speed V, rad/s
+    wavenumber = 2.0 * math.pi * n  # rad/m
     rng = np.random.default_rng(spec.seed if spec.seed is not None else seed)
     phase = rng.uniform(0.0, 2.0 * math.pi, n_waves)
-    return amplitude, omega, phase
+    return amplitude, wavenumber, phase

@@ -8,15 +8,18 @@ sprung-mass CoM (x forward, y left, z up); corners 1..4 = FL FR RL RR.
 array                  shape        meaning
 =====================  ===========  =======================================================
 ``t``                  (N,)         sample time, s (= frame timestamps)
-``state``              (N, 24)      plant state, columns ``state_names``
+``state``              (N, 26)      plant state, columns ``state_names``
                                     (``plant_sim.model.STATE_NAMES``: X Y Z m, phi theta
                                     psi rad, vx vy vz m/s, wx wy wz rad/s, s_1..4 m,
-                                    sd_1..4 m/s, om_1..4 rad/s)
-``state_names``        (24,)        str
-``input``              (N, 17)      plant input at t, columns ``input_names``: T_1..4 N m,
-                                    delta rad, zr_1..4 road height m, ks_change_1..4,
-                                    bs_change_1..4 (relative, 0 = nominal)
-``input_names``        (17,)        str
+                                    sd_1..4 m/s, om_1..4 rad/s, s_path m, e_int m)
+``state_names``        (26,)        str
+``input``              (N, 21)      plant input at t, columns ``input_names``: T_1..4 N m
+                                    (scheduled motor torque; what the wheels got is
+                                    out_MotorTorque_*), delta rad, zr_1..4 road height m
+                                    (distance roads included), ks_change_1..4,
+                                    bs_change_1..4 (relative, 0 = nominal), driver,
+                                    v_target m/s, a_target m/s^2, drive_front
+``input_names``        (21,)        str
 ``out_<NAME>``         (N,)|(N, 3)  exact output of ``plant_sim.model.outputs``; NAME is a
                                     DBC signal (SpringForce_FL N, WheelSpeedZ_FL m/s,
                                     BodyVx m/s, BodyRateX rad/s, BodyRoll rad,
@@ -30,7 +33,8 @@ array                  shape        meaning
                                     BodyAngAccel (N, 3) = d/dt (wx, wy, wz) rad/s^2,
                                     GravityBody (N, 3) body-frame gravity m/s^2
 ``output_names``       (n,)         the NAMEs above
-``road_speed``         (N, 4)       exact vertical road speed under each wheel, m/s
+``road_speed``         (N, 4)       vertical road speed under each wheel, m/s (a distance
+                                    road: its slope times the path speed)
 ``fault_change``       (N, 8)       active relative change per component (scenario + bench),
                                     columns ``components`` = Ks1..Ks4, Bs1..Bs4
 ``components``         (8,)         str
@@ -41,7 +45,7 @@ array                  shape        meaning
 ``sigma``, ``bias``    (21,)        sensor noise 1-sigma and bias per ``measured_names``, SI
 ``bench_events``       (M, 4)       applied bench commands: t s, FI_Component (1..8, 0 =
                                     clear all), FI_Change, FI_Active
-``params_array``       (48,)        ``VehicleParams.to_array()`` (layout ``plant_sim.params.P_*``)
+``params_array``       (57,)        ``VehicleParams.to_array()`` (layout ``plant_sim.params.P_*``)
 ``vehicle_json``       ()           the vehicle parameters as JSON (``VehicleParams`` fields)
 ``scenario_name``,     ()           str
 ``noise``

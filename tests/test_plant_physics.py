@@ -67,10 +67,10 @@ def test_static_equilibrium_loads_deflections_and_rest(vehicle):
     Fs = np.array([out[f"SpringForce_{c}"] for c in M.CORNERS])
     L = p.a + p.b
     # corner loads carry the whole weight, body plus four unsprung masses
-    assert Fz.sum() == pytest.approx((p.m + 4 * p.mu) * p.g, rel=1e-12)
+    assert Fz.sum() == pytest.approx((p.m + sum(p.mu)) * p.g, rel=1e-12)
     # front/rear split by the lever rule on the sprung mass; each wheel carries its own weight
-    assert Fz[0] + Fz[1] == pytest.approx(p.m * p.g * p.b / L + 2 * p.mu * p.g, rel=1e-12)
-    assert Fz[2] + Fz[3] == pytest.approx(p.m * p.g * p.a / L + 2 * p.mu * p.g, rel=1e-12)
+    assert Fz[0] + Fz[1] == pytest.approx(p.m * p.g * p.b / L + (p.mu[0] + p.mu[1]) * p.g, rel=1e-12)
+    assert Fz[2] + Fz[3] == pytest.approx(p.m * p.g * p.a / L + (p.mu[2] + p.mu[3]) * p.g, rel=1e-12)
     assert Fs.sum() == pytest.approx(p.m * p.g, rel=1e-12)
     # static spring deflection = sprung corner load / Ks
     s = x0[M.IS : M.IS + 4]
@@ -101,7 +101,7 @@ def quarter_car_frequencies(ms, mu, ks, kt):
 def test_heave_and_wheel_hop_frequencies_match_quarter_car(vehicle):
     p = vehicle
     ms_front = p.m * (p.b / (p.a + p.b)) * (p.d / (p.c + p.d))  # sprung share of corner FL
-    f_heave, f_hop = quarter_car_frequencies(ms_front, p.mu, p.Ks[0], p.Kt)
+    f_heave, f_hop = quarter_car_frequencies(ms_front, p.mu[0], p.Ks[0], p.Kt[0])
     # undamped linearisation at equilibrium: the dampers are removed through the fault inputs
     u = M.make_input(bs_change=(-1.0, -1.0, -1.0, -1.0))
     ev, vecs = np.linalg.eig(jacobian(p, M.initial_state(p), u))
@@ -135,13 +135,13 @@ def mechanical_energy(p, X):
     s, sd, om = X[:, 12:16], X[:, 16:20], X[:, 20:24]
     ke = 0.5 * p.m * (v**2).sum(1) + 0.5 * (p.Ixx * w[:, 0] ** 2 + p.Iyy * w[:, 1] ** 2 + p.Izz * w[:, 2] ** 2)
     wheel_vz = v[:, 2:3] + w[:, 0:1] * xy[:, 1] - w[:, 1:2] * xy[:, 0] + sd
-    ke += 0.5 * p.mu * (wheel_vz**2).sum(1) + 0.5 * p.Iw * (om**2).sum(1)
+    ke += 0.5 * (np.array(p.mu) * wheel_vz**2).sum(1) + 0.5 * p.Iw * (om**2).sum(1)
     pe = p.m * p.g * X[:, 2]
     for i in range(4):
         z_i = (
             np.array([(rotation(r[3], r[4], r[5]) @ np.array([xy[i, 0], xy[i, 1], r[12 + i]]))[2] for r in X]) + X[:, 2]
         )
-        pe += p.mu * p.g * z_i + 0.5 * p.Kt * np.maximum(0.0, p.R - z_i) ** 2
+        pe += p.mu[i] * p.g * z_i + 0.5 * p.Kt[i] * np.maximum(0.0, p.R - z_i) ** 2
     pe += 0.5 * (np.array(p.Ks) * (s - np.array(p.s_free())) ** 2).sum(1)
     return ke + pe
 
@@ -158,7 +158,7 @@ def test_free_decay_after_drop_never_gains_energy(vehicle):
     # dampers and tyre slip only dissipate: energy never rises beyond round-off
     assert np.diff(E).max() < 1e-6 * E[0]
     # and it really dissipates most of the drop energy (m_total g 3 cm)
-    drop = (p.m + 4 * p.mu) * p.g * 0.03
+    drop = (p.m + sum(p.mu)) * p.g * 0.03
     assert E[0] - E[-1] > 0.5 * drop
 
 
@@ -236,7 +236,7 @@ def test_steady_cornering_kinematics_roll_and_load_transfer(set_a):
     # roll angle from the roll stiffness (springs in series with tyres, roll about the ground)
     track_y = np.array([y for _, y in p.corner_xy])
     k_spring = sum(k * y * y for k, y in zip(p.Ks, track_y, strict=True))
-    k_tyre = p.Kt * (track_y**2).sum()
+    k_tyre = (np.array(p.Kt) * track_y**2).sum()
     k_roll = 1.0 / (1.0 / k_spring + 1.0 / k_tyre)
     phi_expected = p.m * a_lat * p.h / (k_roll - p.m * p.g * p.h)
     assert x[M.IPHI] == pytest.approx(phi_expected, rel=0.05)
@@ -259,9 +259,9 @@ def test_steady_cornering_kinematics_roll_and_load_transfer(set_a):
     # ... equals the weight plus the vertical inertia: the body's, and the struts' along the
     # tilted body z axis (their only inertia), here the body-z part of the centripetal acceleration
     a_body = out["BodyAccel"] + np.cross(x[9:12], x[6:9])
-    inertia = p.m * (R @ a_body)[2] + 4 * p.mu * a_body[2] * R[2, 2]
-    assert inertia < -2e-3 * (p.m + 4 * p.mu) * p.g  # significant: the tilted struts feel the centripetal acceleration
-    assert Fz.sum() + lift == pytest.approx((p.m + 4 * p.mu) * p.g + inertia, rel=5e-4)
+    inertia = p.m * (R @ a_body)[2] + sum(p.mu) * a_body[2] * R[2, 2]
+    assert inertia < -2e-3 * (p.m + sum(p.mu)) * p.g  # significant: the tilted struts feel the centripetal acceleration
+    assert Fz.sum() + lift == pytest.approx((p.m + sum(p.mu)) * p.g + inertia, rel=5e-4)
 
 
 # ---------------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ windows are half-open, and an ISO 8608 road has the variance of its class.
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -281,40 +282,80 @@ def test_half_step_times_are_exact_multiples():
     assert len(t) == 11 and t[0] == 5.0 and t[-1] == 5.005 and t[1] == 5.0005
 
 
-def test_iso8608_road_has_the_variance_of_its_class(tmp_path):
+ISO_TRACKS = BASE.replace(
+    '{ kind = "zero" },\n  { kind = "zero" },',
+    '{ kind = "iso8608", class = "C", seed = 3 },\n  { kind = "iso8608", class = "D" },',
+)
+
+
+def test_iso8608_track_has_the_variance_of_its_class(tmp_path):
+    sched = schedule(tmp_path, ISO_TRACKS)
+    track = sched.tracks.tracks[sched.tracks.wheel_track[2]]
+    x = np.arange(0.0, 20000.0, 0.5)
+    h = track.height(x)
+    # var = integral of Gd(n0) (n/n0)^-2 dn over the band = Gd(n0) n0^2 (1/n_lo - 1/n_hi)
+    n_lo, n_hi = ISO8608_BAND
+    var = ISO8608_GD0["C"] * ISO8608_N0**2 * (1.0 / n_lo - 1.0 / n_hi)
+    assert abs(np.std(h) / math.sqrt(var) - 1.0) < 0.15
+    assert abs(h[0]) < 1e-12 and np.all(track.height(np.array([-3.0, -0.1])) == 0.0)  # starts at 0, flat before
+    # the slope is the derivative of the height
+    xx = np.linspace(10.0, 12.0, 20001)
+    assert np.allclose(np.gradient(track.height(xx), xx)[1:-1], track.slope(xx)[1:-1], atol=1e-4)
+    # the default seed of a right wheel is the scenario's + 1 (class D on RR here)
+    assert sched.tracks.tracks[sched.tracks.wheel_track[3]].key == ("D", 5 + 1, 200)
+    assert list(sched.tracks.wheel_track[:2]) == [-1, -1]  # the sine wheels stay time roads
+
+
+def test_rear_wheel_rides_the_front_track_one_wheelbase_behind(tmp_path):
+    text = BASE.replace(
+        """road = [
+  { kind = "sine", amplitude_mps = 1.0, omega_radps = 20.0 },
+  { kind = "sine", amplitude_mps = 0.25, omega_radps = 30.0, phase_rad = 0.5 },
+  { kind = "zero" },
+  { kind = "zero" },
+]""",
+        """road = [
+  { kind = "iso8608", class = "C", seed = 11 },
+  { kind = "iso8608", class = "B", seed = 12 },
+  { kind = "iso8608", class = "C", seed = 11 },
+  { kind = "iso8608", class = "B", seed = 12 },
+]""",
+    )
+    sched = InputSchedule(load_scenario(write(tmp_path, text)), INPUT_NAMES, wheelbase=2.54)
+    tracks = sched.tracks
+    assert len(tracks.tracks) == 2 and list(tracks.wheel_track) == [0, 1, 0, 1]
+    s = np.linspace(0.0, 30.0, 3001)
+    tracks.cover(0.0, 30.0)
+    z, _ = tracks.heights(s)
+    z_later, _ = tracks.heights(s + 2.54)
+    # rear at s + L is the front at s (to the rounding of (s + L) - L)
+    np.testing.assert_allclose(z_later[:, 2:], z[:, :2], rtol=0, atol=1e-14)
+    assert np.all(z[s < 2.54, 2:] == 0.0)  # the rear wheels start on the flat before the track
+    # the interpolation (1 cm nodes, cubic Hermite with exact slopes) against the exact wave sums
+    exact = np.stack([tracks.tracks[0].height(s), tracks.tracks[1].height(s)], axis=1)
+    assert np.max(np.abs(z[:, :2] - exact)) < 1e-8
+    # and the same outside the node window (exact fallback), and for any window
+    tracks.cover(100.0, 110.0)
+    z2, _ = tracks.heights(s)
+    assert np.max(np.abs(z2 - z)) < 1e-8
+    tracks.cover(0.0, 5.0)
+    z3, _ = tracks.heights(s[:200])
+    np.testing.assert_array_equal(z3, z[:200])  # nodes never depend on the window
+
+
+def test_deprecated_time_road_keys_warn_and_are_ignored(tmp_path):
     text = BASE.replace(
         '{ kind = "zero" },\n  { kind = "zero" },',
         '{ kind = "iso8608", class = "C", speed_mps = 10.0, seed = 3 },\n'
         '  { kind = "iso8608", class = "C", speed_mps = 10.0, seed = 3, delay_s = 0.25 },',
     )
-    sched = schedule(tmp_path, text)
-    t = np.arange(0.0, 2000.0, 0.05)
-    h = sched.roads[2].height(t)
-    # var = integral of Gd(n0) (n/n0)^-2 dn over the band = Gd(n0) n0^2 (1/n_lo - 1/n_hi)
-    n_lo, n_hi = ISO8608_BAND
-    var = ISO8608_GD0["C"] * ISO8608_N0**2 * (1.0 / n_lo - 1.0 / n_hi)
-    assert abs(np.std(h) / math.sqrt(var) - 1.0) < 0.15
-    assert abs(h[0]) < 1e-12  # every road starts at height 0
-    # the delayed road is the same profile 0.25 s later (and flat before it starts)
-    h4 = sched.roads[3].height(t[:2000])
-    assert np.all(h4[t[:2000] < 0.25] == 0.0)
-    shift = 5  # 0.25 s at 0.05 s per sample
-    assert np.allclose(h4[shift:], h[: 2000 - shift], atol=1e-12)
-    # road speed is the derivative of the height
-    tt = np.linspace(1.0, 2.0, 20001)
-    hh = sched.roads[2].height(tt)
-    assert np.allclose(np.gradient(hh, tt)[1:-1], sched.roads[2].speed(tt)[1:-1], atol=1e-3)
-
-
-def test_uniform_grid_evaluation_matches_the_direct_one(tmp_path):
-    text = BASE.replace(
-        '{ kind = "zero" },\n  { kind = "zero" },',
-        '{ kind = "iso8608", class = "D", speed_mps = 15.0 },\n'
-        '  { kind = "iso8608", class = "B", speed_mps = 5.0, delay_s = 0.1 },',
-    )
-    sched = schedule(tmp_path, text)
-    for step0, dt, n in ((0, 0.001, 100), (1234, 0.001, 100), (40, 0.0005, 7)):
-        t = half_step_times(step0, dt, n)
-        direct = sched.evaluate(t)
-        fast = sched.evaluate(t, uniform=(step0 * dt, 0.5 * dt))
-        assert np.allclose(fast, direct, rtol=0, atol=1e-12)
+    path = write(tmp_path, text)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sc = load_scenario(path)
+    messages = sorted(str(w.message) for w in caught if w.category is FutureWarning)
+    assert len(messages) == 3  # speed_mps twice, delay_s once, each naming the file and the key
+    assert all(m.startswith(f"{path}: inputs.road[") and "deprecated and ignored" in m for m in messages)
+    assert any("road[3].delay_s" in m for m in messages)
+    sched = InputSchedule(sc, INPUT_NAMES, wheelbase=2.54)
+    assert list(sched.tracks.wheel_track) == [-1, -1, 0, 0]  # one track: speed and delay play no part

@@ -15,9 +15,9 @@ def test_shipped_vehicles_load_with_reading_values():
     a = load_vehicle("default")
     assert (a.m, a.Ixx, a.Iyy, a.Izz) == (1400.0, 900.0, 2000.0, 2420.0)  # set A (docs/calibration.md#set-a-and-set-b)
     assert a.Ks == (35000.0, 35000.0, 30000.0, 30000.0) and a.Bs == (2500.0, 2500.0, 2000.0, 2000.0)
-    assert (a.mu, a.Kt, a.R, a.Iw) == (80.0, 200000.0, 0.285, 1.0)
+    assert (a.mu, a.Kt, a.R, a.Iw) == ((80.0,) * 4, (200000.0,) * 4, 0.285, 1.0)
     b = load_vehicle("bmw320i")
-    assert b.m == pytest.approx(966.0, abs=0.5) and b.Kt == pytest.approx(158294.0, abs=1.0)  # set B
+    assert b.m == pytest.approx(966.0, abs=0.5) and b.Kt == pytest.approx((158294.0,) * 4, abs=1.0)  # set B
     assert b.c + b.d == pytest.approx((1.387 + 1.364) / 2, abs=1e-3)  # mean track
     # loading by path gives the same object
     assert load_vehicle(VEHICLES_DIR / "default.toml") == a

@@ -378,14 +378,14 @@ def draw_run(spec: CampaignSpec, index: int) -> RunDraw:
         )
         road_desc = {"kind": "sine", "inputs": "paper"}
     else:
-        delay = wheelbase / speed
+        # roads over travelled distance: the rear wheels ride the front wheels' tracks one wheelbase behind
         left, right = track_seeds
-        kw = {"road_class": road_class, "speed_mps": speed, "n_waves": spec.road.n_waves}
+        kw = {"road_class": road_class, "n_waves": spec.road.n_waves}
         roads = (
             RoadSpec("iso8608", seed=left, **kw),
             RoadSpec("iso8608", seed=right, **kw),
-            RoadSpec("iso8608", seed=left, delay_s=delay, **kw),
-            RoadSpec("iso8608", seed=right, delay_s=delay, **kw),
+            RoadSpec("iso8608", seed=left, **kw),
+            RoadSpec("iso8608", seed=right, **kw),
         )
         road_desc = {"kind": "iso8608", "class": road_class, "seeds": track_seeds}
 

@@ -32,7 +32,15 @@ the spec's seed and their index: the same spec gives the same results on any num
 workers, locally or on a Dask cluster. A run that fails is reported with its index and seed
 and does not stop the campaign.
 
-The spec schema is in the docstring of plant_sim/bench/campaign/spec.py; campaigns/ has examples.
+A fleet spec (a [fleet] table: campaigns/fleet.toml) draws cars with production tolerance,
+learns each car once from its own healthy drive (phase 1, the cars in parallel), then diagnoses
+its trips (payload, road, speeds, manoeuvres, faults relative to the car as built) with that
+car's learned calibration (phase 2); the report adds the learned baseline per car, the load
+estimate per trip, road A apart and the targets. --only then names trips (their cars are
+learned again, deterministically).
+
+The spec schemas are in the docstrings of plant_sim/bench/campaign/spec.py and fleet.py;
+campaigns/ has examples.
 """
 
 EPILOG = """\
@@ -44,7 +52,8 @@ examples:
   fdi-campaign campaigns/smoke.toml --only 17 --plot-runs --out rerun-17   # ... and plot its residuals
 
 DIR gets summary.md (read it first), summary.json, runs.jsonl (one line per run: parameters,
-seed, outcome) and PNG plots (with matplotlib: pip install '.[plot]').
+seed, outcome), for a fleet cars.jsonl (one line per car: tolerance, learned vs true) and PNG
+plots (with matplotlib: pip install '.[plot]').
 
 exit status: 0 all runs completed (whatever their verdicts), 1 some runs failed (listed in
 summary.md), 2 bad input (spec, options, output folder, unreachable scheduler), 130 interrupted
@@ -157,10 +166,11 @@ def _rerun_command(spec_path: str, index: int) -> str:
 def _main(args: argparse.Namespace) -> int:
     require_extra("fdi-campaign", "bench", "numba", "tqdm", "threadpoolctl")
     from plant_sim.bench.campaign.execute import default_workers, run_campaign
+    from plant_sim.bench.campaign.fleet import FleetSpec, load_any_spec
     from plant_sim.bench.campaign.report import write_report
-    from plant_sim.bench.campaign.spec import load_spec
 
-    spec = load_spec(args.spec)
+    spec = load_any_spec(args.spec)
+    fleet = isinstance(spec, FleetSpec)
     if args.only is not None:
         bad = [i for i in args.only if not 0 <= i < spec.n_runs]
         if bad:
@@ -190,9 +200,18 @@ def _main(args: argparse.Namespace) -> int:
         if args.scheduler
         else ("this process" if workers == 1 else f"{workers} local worker processes")
     )
+    sweep_text = f", threshold factors {list(factors)}" if len(factors) > 1 else ""
+    if fleet:
+        n_cars = len({spec.car_of(i)[0] for i in indices})
+        print(
+            f"fdi-campaign: {spec.name}: {n_cars} cars learned ({spec.learn.method}, {spec.learn.duration_s:g} s "
+            f"each), then {len(indices)} trips of {spec.trip.duration_s[0]:g}..{spec.trip.duration_s[1]:g} s"
+            f"{sweep_text} on {where}",
+            file=sys.stderr,
+        )
+        return _fleet_main(args, spec, indices, factors, workers, out, runs_path, fh)
     print(
-        f"fdi-campaign: {spec.name}: {len(indices)} runs of {spec.duration_s:g} s"
-        f"{f', threshold factors {list(factors)}' if len(factors) > 1 else ''} on {where}",
+        f"fdi-campaign: {spec.name}: {len(indices)} runs of {spec.duration_s:g} s{sweep_text} on {where}",
         file=sys.stderr,
     )
     spec_arg = str(args.spec)
@@ -263,6 +282,127 @@ def _main(args: argparse.Namespace) -> int:
         )
         return 130
     return 1 if failures else 0
+
+
+def _fleet_main(args, spec, indices, factors, workers, out: Path, runs_path: Path, fh) -> int:
+    """A fleet: phase 1 (cars) then phase 2 (trips), cars.jsonl beside runs.jsonl."""
+    from plant_sim.bench.campaign.execute import run_fleet
+    from plant_sim.bench.campaign.report import write_fleet_report
+
+    cars_path = out / "cars.jsonl"
+    try:
+        cfh = open(cars_path, "w", encoding="utf-8")
+    except OSError as exc:
+        fh.close()
+        raise FdiError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
+    n_cars = len({spec.car_of(i)[0] for i in indices})
+    spec_arg = str(args.spec)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        tqdm.monitor_interval = 0  # no monitor thread: the local pool forks this process
+        bar = tqdm(
+            total=n_cars + len(indices), unit="job", file=sys.stderr, desc=f"{spec.name} learn", dynamic_ncols=True
+        )
+    failures = 0
+    cars: list[dict] = []
+    done: list[dict] = []
+    learn_end: float | None = None
+
+    def say(message: str) -> None:
+        (bar.write if bar is not None else lambda m: print(m, file=sys.stderr))(message)
+
+    def on_car(record: dict) -> None:
+        nonlocal learn_end
+        cars.append(record)
+        cfh.write(json.dumps(record, sort_keys=True) + "\n")
+        cfh.flush()
+        if record["status"] != "ok":
+            say(f"car {record['car']} (seed {record['seed']}) not learned: {record.get('error')}")
+        if bar is not None:
+            bar.update(1)
+            if len(cars) == n_cars:
+                bar.set_description(f"{spec.name} trips", refresh=False)
+        if len(cars) == n_cars:
+            learn_end = time.perf_counter()
+
+    def on_record(record: dict) -> None:
+        nonlocal failures
+        record["rerun"] = _rerun_command(spec_arg, record["index"])
+        done.append(record)
+        fh.write(json.dumps(record, sort_keys=True) + "\n")
+        fh.flush()
+        if record["status"] != "ok":
+            failures += 1
+            say(f"trip {record['index']} (car {record.get('car')}, seed {record['seed']}) failed: {record['error']}")
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(failed=failures, refresh=False)
+
+    started = time.perf_counter()
+    interrupted = False
+    cals: dict = {}
+    try:
+        run_fleet(
+            spec,
+            indices,
+            factors,
+            workers=workers,
+            scheduler=args.scheduler,
+            on_car=on_car,
+            on_record=on_record,
+            calibrations=cals,
+        )
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        fh.close()
+        cfh.close()
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - started
+    cars = sorted(cars, key=lambda r: r["car"])
+    records = sorted(done, key=lambda r: r["index"])
+    cars_path.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in cars), encoding="utf-8")
+    runs_path.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records), encoding="utf-8")
+    learn_s = None if learn_end is None else learn_end - started
+    timing = {
+        "workers": None if args.scheduler else workers,
+        "scheduler": args.scheduler,
+        "wall_s": wall,
+        "learn_s": learn_s,
+        "runs_per_min": 60.0 * len(records) / wall if wall > 0 else None,
+        "runs": len(records),
+        "interrupted": interrupted,
+    }
+    result = write_fleet_report(out, spec, cars, records, factors=factors if len(factors) > 1 else None, timing=timing)
+    print(
+        f"fdi-campaign: {len(cars)} cars and {len(records)} trips in {wall:.1f} s "
+        f"(learning {'—' if learn_s is None else f'{learn_s:.1f} s'}), {failures} trips failed; "
+        f"report: {out / 'summary.md'}",
+        file=sys.stderr,
+    )
+    for name in [*result.get("files", []), str(cars_path)]:
+        print(f"  {name}", file=sys.stderr)
+    if args.plot_runs and not interrupted:
+        from plant_sim.bench.campaign.fleet_run import plot_trip
+
+        for i in indices:
+            cal = cals.get(spec.car_of(i)[0])
+            if cal is None:
+                continue
+            path = out / f"run-{i}.png"
+            plot_trip(spec, i, cal, path)
+            print(f"  {path}", file=sys.stderr)
+    if interrupted:
+        print(
+            f"fdi-campaign: interrupted after {len(cars)} cars and {len(records)} of {len(indices)} trips; "
+            "the report covers those",
+            file=sys.stderr,
+        )
+        return 130
+    return 1 if failures or any(c["status"] != "ok" for c in cars) else 0
 
 
 if __name__ == "__main__":

@@ -68,8 +68,14 @@ def render(spec: CampaignSpec, s: dict, timing: dict | None, plots: list[str], s
     L.append(f"- Healthy driving: {fa['hours']:.3f} h ({fa['exposure_s']:.1f} s)")
     L.append(f"- Spec seed: {camp['seed']}")
     L.append("")
+    L += body_lines(spec, s, timing, plots, skipped)
+    return "\n".join(L) + "\n"
 
-    L += ["## Detection and isolation per component", ""]
+
+def body_lines(spec, s: dict, timing: dict | None, plots: list[str], skipped: str | None) -> list[str]:
+    """Every section of ``summary.md`` after its overview (the fleet report has them too)."""
+    fa = s["false_alarms"]
+    L: list[str] = ["## Detection and isolation per component", ""]
     rows = []
     for c, v in s["components"].items():
         d, i = v["detection"], v["isolation"]
@@ -298,6 +304,7 @@ def render(spec: CampaignSpec, s: dict, timing: dict | None, plots: list[str], s
         L.append(
             f"{where}; wall time {'—' if wall is None else f'{wall:.1f} s'}; "
             f"{'—' if rpm is None else f'{rpm:.1f}'} runs/min"
+            + (f" (of which the cars' learning {timing['learn_s']:.1f} s)" if timing.get("learn_s") is not None else "")
             + ("; interrupted (the report covers the runs finished)" if timing.get("interrupted") else "")
             + "."
         )
@@ -309,4 +316,4 @@ def render(spec: CampaignSpec, s: dict, timing: dict | None, plots: list[str], s
     else:
         L.append("Not recorded.")
     L.append("")
-    return "\n".join(L) + "\n"
+    return L

@@ -17,7 +17,7 @@ from plant_sim.bench.campaign import markdown, plots
 from plant_sim.bench.campaign.spec import CampaignSpec
 from plant_sim.bench.campaign.summary import ReportError, poisson_upper, summarise, wilson
 
-__all__ = ["ReportError", "poisson_upper", "summarise", "wilson", "write_report"]
+__all__ = ["ReportError", "poisson_upper", "summarise", "wilson", "write_fleet_report", "write_report"]
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -62,5 +62,49 @@ def write_report(
             drawn.append("roc.png")
     _write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     _write_text(out_dir / "summary.md", markdown.render(spec, summary, timing, drawn, skipped))
+    files = [str(out_dir / name) for name in ("summary.md", "summary.json", *drawn)]
+    return {**summary, "files": files, "plots_skipped": skipped}
+
+
+def write_fleet_report(
+    out_dir: Path,
+    spec,
+    cars: Sequence[dict],
+    records: Sequence[dict],
+    factors: Sequence[float] | None = None,
+    timing: dict | None = None,
+) -> dict:
+    """The report of a fleet (:mod:`~plant_sim.bench.campaign.fleet_summary` defines its figures):
+    ``summary.md``, ``summary.json`` and the campaign plots over roads B-D."""
+    from plant_sim.bench.campaign.fleet_markdown import render_fleet
+    from plant_sim.bench.campaign.fleet_summary import summarise_fleet
+
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ReportError(f"{out_dir}: cannot create the report folder: {exc.strerror or exc}") from None
+    summary = summarise_fleet(spec, cars, records, factors)
+    body = summary["body"]
+    faulty = [
+        r
+        for r in records
+        if r.get("status") == "ok" and r["params"]["component"] is not None and r["params"]["road"]["class"] != "A"
+    ]
+    drawn: list[str] = []
+    skipped = None
+    plt = plots.pyplot()
+    if plt is None:
+        skipped = "matplotlib is not installed"
+    else:
+        plots.plot_confusion(plt, body, out_dir / "confusion.png")
+        plots.plot_detection_vs_size(plt, body, faulty, out_dir / "detection_vs_size.png")
+        plots.plot_delays(plt, body, faulty, out_dir / "delay.png")
+        drawn = ["confusion.png", "detection_vs_size.png", "delay.png"]
+        if factors is not None and len(factors) > 1:
+            plots.plot_roc(plt, body, out_dir / "roc.png")
+            drawn.append("roc.png")
+    _write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    _write_text(out_dir / "summary.md", render_fleet(spec, summary, timing, drawn, skipped))
     files = [str(out_dir / name) for name in ("summary.md", "summary.json", *drawn)]
     return {**summary, "files": files, "plots_skipped": skipped}

@@ -352,3 +352,96 @@ def test_calibration_knobs_are_validated():
         from_table(EvalConfig, {"windows_s": [0.5, 0.2]}, "cal.toml: [evaluation]")
     with pytest.raises(ConfigError, match="unknown key"):
         from_table(EvalConfig, {"window_s": 0.25}, "cal.toml: [evaluation]")
+
+
+# -- parameter uncertainty in the tests (docs/method.md#parameter-uncertainty-in-the-tests) ----------
+
+
+def run_uncertain(cal, t, r, S, usable, Z=None, delta_comp=None, delta_body=None):
+    """As :func:`run`, with the evaluator's parameter bounds set and Z fed before every tick."""
+    diag = Diagnostics(cal)
+    if delta_comp is not None or delta_body is not None:
+        diag.evaluator.set_uncertainty(
+            np.zeros(8) if delta_comp is None else delta_comp, np.zeros(3) if delta_body is None else delta_body
+        )
+    out = {"alarms": [], "thresholds": [], "events": []}
+    for k in range(t.size):
+        if Z is not None:
+            diag.evaluator.feed_body(Z[k])
+        res = diag.step(r[k], S[k], usable[k], None, OK_NODES, False)
+        out["alarms"].append(res.alarms)
+        out["thresholds"].append(res.thresholds)
+        out["events"] += [(t[k], e) for e in res.events]
+    out["alarms"] = np.array(out["alarms"])
+    out["thresholds"] = np.array(out["thresholds"])
+    return out
+
+
+def test_zero_uncertainty_changes_nothing():
+    t, r, S, u = scenario(6.0, faults=[("Bs2", 0.1, 3.0, 6.0)], seed=11)
+    plain = run(CAL, t, r, S, u)
+    zero = run_uncertain(CAL, t, r, S, u, Z=np.zeros((t.size, 7, 3)), delta_comp=np.zeros(8), delta_body=np.zeros(3))
+    assert np.array_equal(plain["alarms"], zero["alarms"])
+    assert np.array_equal(plain["thresholds"], zero["thresholds"])
+
+
+def test_a_spring_known_to_half_a_percent_barely_changes_its_test():
+    """delta_Ks = 0.5 % adds exactly 0.5 points to the relevance limit of the spring rows: the displayed
+    spring thresholds grow by a few %, a 5 % spring fault is still confirmed as fast."""
+    t, r, S, u = scenario(8.0, faults=[("Ks2", 0.05, 4.0, 8.0)], seed=12)
+    plain = run_uncertain(CAL, t, r, S, u)
+    dc = np.r_[[0.005] * 4, [0.0] * 4]
+    unc = run_uncertain(CAL, t, r, S, u, delta_comp=dc)
+    healthy = slice(int(1.0 / DT), int(4.0 / DT))
+    growth = unc["thresholds"][healthy, :4].mean(axis=0) / plain["thresholds"][healthy, :4].mean(axis=0) - 1.0
+    assert (growth > 0).all() and (growth < 0.10).all(), growth
+    assert np.array_equal(unc["thresholds"][:, 4:], plain["thresholds"][:, 4:])  # the damper rows: untouched
+
+    def first_alarm(out):
+        return t[np.argmax(out["alarms"][:, 1])]
+
+    assert plain["alarms"][:, 1].any() and unc["alarms"][:, 1].any()
+    assert first_alarm(unc) - first_alarm(plain) <= 0.1
+    assert failed_dtcs(unc) == failed_dtcs(plain) == {component_dtc("Ks2").dtc}
+
+
+def _mass_like_bs1(t, S, k=10.0 / 3.0):
+    """Z whose m column is k times Bs1's column: a 3 % mass error reads as a 10 % change of Bs1."""
+    Z = np.zeros((t.size, 7, 3))
+    Z[:, 4:, 0] = k * S[:, 4:, 4]
+    return Z
+
+
+def test_a_declared_mass_uncertainty_absorbs_a_mass_error_with_a_damper_signature():
+    t, r, S, u = scenario(8.0, seed=13)
+    Z = _mass_like_bs1(t, S)
+    r = r + Z[:, :, 0] * 0.03  # the car is 3 % heavier than the calibration
+    bare = run_uncertain(CAL, t, r, S, u, Z=Z)
+    assert bare["alarms"][:, 4:].any()  # without the bound: a damper alarm
+    assert failed_dtcs(bare) & C_DTCS
+    told = run_uncertain(CAL, t, r, S, u, Z=Z, delta_body=np.array([0.033, 0.0, 0.0]))
+    assert not told["alarms"].any()
+    assert not failed_dtcs(told) & C_DTCS
+    # the bound on another parameter does not hide it
+    other = run_uncertain(CAL, t, r, S, u, Z=Z, delta_body=np.array([0.0, 0.05, 0.05]))
+    assert other["alarms"][:, 4:].any()
+    # the displayed thresholds carry delta |Z|
+    late = slice(int(3.0 / DT), None)
+    assert (told["thresholds"][late, 4:] >= 0.033 * np.abs(Z[late, 4:, 0]) + 0.02 * np.abs(S[late, 4:, 4])).all()
+
+
+def test_a_real_damper_fault_beyond_the_bound_is_still_found():
+    t, r, S, u = scenario(8.0, faults=[("Bs2", 0.15, 4.0, 8.0)], seed=14)
+    Z = _mass_like_bs1(t, S)
+    out = run_uncertain(CAL, t, r, S, u, Z=Z, delta_body=np.array([0.01, 0.0, 0.0]))
+    assert component_dtc("Bs2").dtc in failed_dtcs(out)
+
+
+def test_uncertainty_bounds_are_validated():
+    ev = Evaluator(CAL)
+    with pytest.raises(FdiError):
+        ev.set_uncertainty(np.full(8, -0.1), np.zeros(3))
+    with pytest.raises(FdiError):
+        ev.set_uncertainty(np.zeros(7), np.zeros(3))
+    with pytest.raises(FdiError):
+        ev.feed_body(np.zeros((7, 2)))

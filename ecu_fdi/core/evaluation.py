@@ -163,8 +163,12 @@ class Evaluator:
     def set_uncertainty(self, delta_components, delta_body) -> None:
         """Bounds of the relative parameter errors: ``delta_components`` (8,) Ks1..Bs4,
         ``delta_body`` (3,) m, Ixx, Iyy. Takes effect at the next block; all zero switches it off."""
-        dc = np.asarray(delta_components, dtype=float).reshape(N_COMP)
-        db = np.asarray(delta_body, dtype=float).reshape(N_BODY)
+        dc = np.asarray(delta_components, dtype=float)
+        db = np.asarray(delta_body, dtype=float)
+        if dc.shape != (N_COMP,) or db.shape != (N_BODY,):
+            raise EvaluationError(
+                f"uncertainty: expected ({N_COMP},) and ({N_BODY},) bounds, got shapes {dc.shape}, {db.shape}"
+            )
         if not (np.isfinite(dc).all() and np.isfinite(db).all() and (dc >= 0).all() and (db >= 0).all()):
             raise EvaluationError(f"uncertainty: expected finite bounds >= 0, got {dc.tolist()}, {db.tolist()}")
         self.delta_comp, self.delta_body = dc, db
@@ -377,22 +381,28 @@ class Evaluator:
         complete = (u[-1] & (self.n_sig >= self.n_warm)) & (cnt >= self.fill[:, None]) & (res0 | res1)
         # |theta_hat_k| / theta_min_k of the resolved regressors: the change is relevant above 1
         if self._unc_comp or self._unc_body:
-            # the limit grows by the bias the uncertain parameters can cause in this window: delta_k on
-            # the row's own components, sum_i delta_i |(A^-1 sum w x z_i)_k| from the body parameters
-            lim0 = self.tmin_slot[:, 0] + self.dslot[:, 0]
-            lim1 = self.tmin_slot[:, 1] + self.dslot[:, 1]
+            # the uncertain parameters can bias each estimate by delta_k (the row's own components) plus
+            # sum_i delta_i |(A^-1 sum w x z_i)_k| (the body parameters): only the part of the estimate
+            # beyond that bias counts, for the significance (GLR) and for the relevance (theta_min)
+            bias0 = np.broadcast_to(self.dslot[:, 0], th0.shape)
+            bias1 = np.broadcast_to(self.dslot[:, 1], th1.shape)
             if self._unc_body:
                 c = self.sumsz[: 2 * N_BODY].reshape(2, N_BODY, self.n_win, N_RES)
                 c0, c1 = c[0] * res0, c[1] * res1  # (3, n_win, 7)
                 db = self.delta_body[:, None, None]
-                lim0 = lim0 + (db * np.abs(i00 * c0 + i01 * c1)).sum(axis=0) * res0
-                lim1 = lim1 + (db * np.abs(i01 * c0 + i11 * c1)).sum(axis=0) * res1
+                bias0 = bias0 + (db * np.abs(i00 * c0 + i01 * c1)).sum(axis=0) * res0
+                bias1 = bias1 + (db * np.abs(i01 * c0 + i11 * c1)).sum(axis=0) * res1
                 complete &= ~self.body_rows | (self.sumsz[-1] >= cnt)  # the body sums must cover the window
-            mag = np.maximum(np.abs(th0) / np.maximum(lim0, 1e-12) * res0, np.abs(th1) / np.maximum(lim1, 1e-12) * res1)
+            s0 = np.sign(th0) * np.maximum(np.abs(th0) - bias0, 0.0) * res0
+            s1 = np.sign(th1) * np.maximum(np.abs(th1) - bias1, 0.0) * res1
+            T = (s0 * (A00 * s0 + A01 * s1) + s1 * (A01 * s0 + A11 * s1)) / gnu
+            ratio = T / crit
+            mag = np.maximum(np.abs(s0) * self.inv_tmin_slot[:, 0], np.abs(s1) * self.inv_tmin_slot[:, 1])
         else:
             mag = np.maximum(
                 np.abs(th0) * self.inv_tmin_slot[:, 0] * res0, np.abs(th1) * self.inv_tmin_slot[:, 1] * res1
             )
+            ratio = None
         # consistency of the latest data with the identified change: on the shortest window, the
         # distance of its estimate from the identified one, d2 = D^T (C_window + C_id)^-1 D (chi-square, p)
         d2 = llr = None
@@ -415,7 +425,8 @@ class Evaluator:
             llr = (B0[0] * t0 + B1[0] * t1 - 0.5 * (A00[0] * t0 * t0 + 2.0 * A01[0] * t0 * t1 + A11[0] * t1 * t1)) / gnu
             llr *= complete[0]
         h = np.where(self.alarm, cfg.release_ratio, 1.0) * cfg.threshold_factor  # hysteresis once alarmed
-        ratio = T / crit
+        if ratio is None:
+            ratio = T / crit
         fire = complete & (ratio > h) & (mag > h)
         alarm = fire.any(axis=0)
         if llr is not None:

@@ -21,6 +21,7 @@ from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.core.residuals import (
     DERIVATIVE_KEYS,
     ResidualGenerator,
+    body_sensitivities_exact,
     corner_force_map,
     corner_force_residuals,
     residuals_exact,
@@ -331,3 +332,75 @@ def test_settle_time_shorter_than_the_filter_is_refused(cal):
     bad = dataclasses.replace(cal, kalman=dataclasses.replace(cal.kalman, settle_s=0.05))
     with pytest.raises(ConfigError, match=r"\[kalman\]\.settle_s: expected >= 0\.4"):
         ResidualGenerator(bad)
+
+
+# -- body-parameter sensitivities Z and set_vehicle --------------------------------------------
+
+BODY_THETA = np.array([0.05, -0.08, 0.06])  # relative errors of m, Ixx, Iyy of the calibration
+
+
+def _true_body(nom, theta_body):
+    import dataclasses
+
+    return dataclasses.replace(
+        nom, m=nom.m * (1 + theta_body[0]), Ixx=nom.Ixx * (1 + theta_body[1]), Iyy=nom.Iyy * (1 + theta_body[2])
+    )
+
+
+def _run_z(gen, d):
+    vals = np.stack([d[c] for c in CHANNELS], axis=1)
+    ones = np.ones(len(CHANNELS), dtype=bool)
+    R, S, Z, U = [], [], [], []
+    for k in range(vals.shape[0]):
+        s = gen.step(vals[k], ones, ones)
+        R.append(s.r.copy()), S.append(s.S.copy()), Z.append(s.Z.copy()), U.append(s.usable.copy())
+    return np.array(R), np.array(S), np.array(Z), np.array(U)
+
+
+def test_exact_body_sensitivities_give_the_residual_of_a_wrong_body(cal):
+    """A car heavier / with other inertias than the calibration: Res5..7 = Z theta_body exactly, Res1..4 untouched."""
+    d = synthesize(_true_body(cal.vehicle, BODY_THETA), np.zeros(8))
+    res = residuals_exact(d, _deriv(d), cal.vehicle)
+    Z = body_sensitivities_exact(d, _deriv(d), cal.vehicle)
+    assert Z.shape == (d["t"].size, 7, 3) and not Z[:, :4].any()
+    scale = np.abs(res[:, 4:]).max()
+    np.testing.assert_allclose(res[:, 4:], Z[:, 4:] @ BODY_THETA, atol=1e-9 * scale)
+    np.testing.assert_allclose(res[:, :4], 0.0, atol=1e-9)
+
+
+def test_streaming_z_is_matched_and_recovers_the_body_error(cal, healthy):
+    d = synthesize(_true_body(cal.vehicle, BODY_THETA), np.zeros(8))
+    R, S, Z, U = _run_z(ResidualGenerator(cal), d)
+    sel = (d["t"] > 1.0) & U[:, 4:].all(axis=1)
+    assert not Z[:, :4].any()
+    X = np.concatenate([S[sel][:, 4:, 4:], Z[sel][:, 4:, :]], axis=2).reshape(-1, 7)
+    est = np.linalg.lstsq(X, R[sel][:, 4:].reshape(-1), rcond=None)[0]
+    np.testing.assert_allclose(est[4:], BODY_THETA, atol=2e-3)  # m, Ixx, Iyy
+    np.testing.assert_allclose(est[:4], 0.0, atol=2e-3)  # no damper is blamed
+    # matched: the filtered residual is Z theta up to the quadrature error, tick by tick
+    fit = np.einsum("tjp,p->tj", Z[sel], BODY_THETA)
+    assert np.sqrt(((R[sel][:, 4:] - fit[:, 4:]) ** 2).mean()) < 1e-3 * np.sqrt((fit[:, 4:] ** 2).mean())
+
+
+def test_set_vehicle_restarts_and_equals_a_fresh_generator_of_that_vehicle(cal, healthy):
+    import dataclasses
+
+    loaded = dataclasses.replace(
+        _true_body(cal.vehicle, BODY_THETA), a=cal.vehicle.a + 0.05, b=cal.vehicle.b - 0.05, c=0.72, d=0.78, h=0.8
+    )
+    d = synthesize(loaded, np.zeros(8))
+    gen = ResidualGenerator(cal)
+    _run_z(gen, healthy)
+    gen.set_vehicle(loaded)
+    R, S, Z, U = _run_z(gen, d)
+    R_ref, S_ref, Z_ref, U_ref = _run_z(ResidualGenerator(dataclasses.replace(cal, vehicle=loaded)), d)
+    np.testing.assert_array_equal(R, R_ref)
+    np.testing.assert_array_equal(S, S_ref)
+    np.testing.assert_array_equal(Z, Z_ref)
+    np.testing.assert_array_equal(U, U_ref)
+    settle = int(np.ceil(cal.kalman.settle_s / DT - 1e-9))
+    assert not U[:settle].any() and U[settle + 1 :].all()  # unusable for settle_s, as after a signal loss
+    # the loaded body's healthy residuals stay as small as the nominal one's
+    sel = d["t"] > 1.0
+    R0, _, _, _ = _run(ResidualGenerator(cal), healthy)
+    assert (np.abs(R[sel]).max(axis=0) < 5 * np.abs(R0[sel]).max(axis=0) + 1e-9).all()

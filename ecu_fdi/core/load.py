@@ -206,7 +206,7 @@ class LoadEstimator:
             )
             dy = (J[_YF] - roll) / J[_F]
             dx = (J[_XF] + pitch) / J[_F]
-        return m, dx, dy
+        return float(m), float(dx), float(dy)
 
     def _solve(self) -> LoadEstimate:
         cfg, b = self.cfg, self.base

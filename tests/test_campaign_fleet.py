@@ -72,7 +72,7 @@ def test_shipped_fleet_specs_load_and_the_others_stay_campaigns():
     smoke = load_any_spec(ROOT / "campaigns" / "fleet-smoke.toml")
     assert isinstance(full, FleetSpec) and isinstance(smoke, FleetSpec)
     assert full.n_runs == full.fleet.cars * full.fleet.trips_per_car == 1000
-    assert smoke.n_runs == 16 and smoke.fleet.cars == 4
+    assert smoke.n_runs == 12 and smoke.fleet.cars == 4
     assert full.learn.duration_s == smoke.learn.duration_s == 600.0 and full.learn.method == "ecu"
     for name in ("smoke", "full", "ideal"):
         assert isinstance(load_any_spec(ROOT / "campaigns" / f"{name}.toml"), CampaignSpec)

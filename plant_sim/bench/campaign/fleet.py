@@ -66,6 +66,10 @@ The schema (every table is optional; the values shown are the defaults)::
     [sensors]
     noise = "default"                 # "default" | "none"
 
+    [ecu]
+    load_estimation = true            # the calibration's [load] enabled = true: the ECU estimates
+                                      # each trip's load at its start (the shipped one has it off)
+
 **Layout.** Trip ``g = car * trips_per_car + t`` (the index of ``--only`` and runs.jsonl) is
 healthy when ``floor((g + 1) h) > floor(g h)`` (h = ``healthy_fraction``), else the j-th
 faulty trip has a fault of ``components[j % n]``: every prefix of the fleet is balanced.
@@ -292,6 +296,11 @@ class FleetFault:
 
 
 @dataclass(frozen=True, slots=True)
+class EcuOptions:
+    load_estimation: bool = True
+
+
+@dataclass(frozen=True, slots=True)
 class FleetSpec:
     """A validated fleet spec, with its vehicle and calibration loaded (picklable: it travels
     to the workers as it is)."""
@@ -308,6 +317,7 @@ class FleetSpec:
     payload: PayloadDraw = field(default_factory=PayloadDraw)
     fault: FleetFault = field(default_factory=FleetFault)
     sensors: SensorDraw = field(default_factory=SensorDraw)
+    ecu: EcuOptions = field(default_factory=EcuOptions)
     source: Path | None = field(default=None, init=False, compare=False)
     vehicle_params: VehicleParams | None = field(default=None, init=False, compare=False)
     cal: Calibration | None = field(default=None, init=False, compare=False)
@@ -371,6 +381,9 @@ def fleet_from_table(table: dict, where: str = "", source: Path | None = None) -
         cal = load_calibration(None if cal_ref == "default" else cal_ref)
     except ConfigError as exc:
         raise ConfigError(f"{where}: calibration: cannot load {spec.calibration!r}: {exc}") from None
+    load = getattr(cal, "load", None)
+    if load is not None and spec.ecu.load_estimation and not load.enabled:
+        cal = dataclasses.replace(cal, load=dataclasses.replace(load, enabled=True))
     object.__setattr__(spec, "source", source)
     object.__setattr__(spec, "vehicle_params", vehicle)
     object.__setattr__(spec, "cal", cal)

@@ -67,25 +67,18 @@ def _learn_with_ecu(spec: FleetSpec, draw: CarDraw, db) -> tuple[Calibration | N
     except ImportError as exc:
         raise RuntimeError(f"baseline learning is not available (ecu_fdi.shell.learn): {exc}") from None
     outcome = learn_frames(_frames(make_plant(draw, db)), spec.cal, db)
-    result = getattr(outcome, "result", None)
+    result = outcome.result
     info = {
         "ok": bool(outcome.ok),
-        "message": str(getattr(outcome, "message", "")),
-        "values": _floats(getattr(result, "values", None)),
-        "sigma": _floats(getattr(result, "sigma", None)),
-        "identified": _bools(getattr(result, "identified", None)),
+        "state": str(getattr(outcome, "state", "")),
+        "message": str(outcome.message),
+        "values": {str(k): float(v) for k, v in outcome.values.items()},  # Ks1..Bs4, m, Ixx, Iyy
+        "sigma": {str(k): float(v) for k, v in outcome.sigma.items()},  # relative 1-sigma
+        "identified": None
+        if result is None
+        else {str(n): bool(i) for n, i in zip(result.names, result.identified, strict=True)},
     }
     return (outcome.calibration if outcome.ok else None), info
-
-
-def _floats(d) -> dict | None:
-    return None if d is None else {str(k): float(v) for k, v in dict(d).items()}
-
-
-def _bools(d) -> dict | None:
-    if d is None or not hasattr(d, "items"):
-        return None
-    return {str(k): bool(v) for k, v in d.items()}
 
 
 def learn_car(spec: FleetSpec, car: int) -> tuple[dict, Calibration | None]:
@@ -159,7 +152,11 @@ class LoadProbe:
                         self._take(out.t, float(sig["LoadMass"]), float(sig["LoadCogX"]), float(sig["LoadCogY"]), "bus")
                         sigma = float(sig.get("LoadMassSigma", float("nan")))
                         self.last["mass_sigma_kg"] = sigma
-                elif self._inertia is not None and f.arbitration_id == self._inertia.frame_id:
+                elif (
+                    self._inertia is not None
+                    and f.arbitration_id == self._inertia.frame_id
+                    and self.state == LOAD_ESTIMATED
+                ):
                     sig = self._inertia.decode(f.data, decode_choices=False)
                     self.inertia = {k: float(sig[f"Load{k}"]) for k in ("Ixx", "Iyy", "Izz")}
         if not seen and self.source != "bus":

@@ -103,8 +103,8 @@ class VehicleParams:
     Ks: tuple[float, float, float, float]  # spring rate per corner, N/m
     Bs: tuple[float, float, float, float]  # damper rate per corner, N s/m
     # wheels and tyres
-    mu: Corners | float  # unsprung mass per corner, kg (a number: the same at every corner)
-    Kt: Corners | float  # tyre vertical stiffness per corner, N/m (a number: the same at every corner)
+    mu: tuple[float, ...] | float  # unsprung mass per corner, kg (a number: the same at every corner)
+    Kt: tuple[float, ...] | float  # tyre vertical stiffness per corner, N/m (a number: the same at every corner)
     R: float  # wheel (rolling) radius, m
     Iw: float  # wheel spin inertia, kg m^2
     # aerodynamics and environment

@@ -170,3 +170,39 @@ def test_learning_is_off_by_default_and_stop_without_start_is_an_error():
     assert ecu.core.learning_progress() is None
     with pytest.raises(RuntimeError):
         ecu.core.stop_learning()
+
+
+def test_the_calibration_takes_the_baseline_record_and_the_uncertainty_table(tmp_path):
+    from ecu_fdi.contract.errors import ConfigError
+    from ecu_fdi.core.calibration import DEFAULT_CALIBRATION
+
+    text = DEFAULT_CALIBRATION.read_text()
+    assert load_calibration().baseline is None
+    record = """
+[baseline]
+calibration_id = "VIN123-2026-01"
+software_version = "0.2.0"
+learned_from = ["drive1.log", "drive2.log"]
+[baseline.nominal]
+Ks = [35000.0, 35000.0, 30000.0, 30000.0]
+Bs = [2500.0, 2500.0, 2000.0, 2000.0]
+m = 1400.0
+Ixx = 900.0
+Iyy = 2000.0
+"""
+    path = tmp_path / "learned.toml"
+    path.write_text(text + record)
+    cal = load_calibration(path)
+    assert cal.baseline.calibration_id == "VIN123-2026-01"
+    assert cal.baseline.learned_from == ("drive1.log", "drive2.log")
+    assert cal.baseline.nominal.Ks == (35000.0, 35000.0, 30000.0, 30000.0)
+    for old, bad in (('"VIN123-2026-01"', '""'), ("m = 1400.0", "m = -1400.0")):
+        path.write_text(text + record.replace(old, bad))
+        with pytest.raises(ConfigError):
+            load_calibration(path)
+    path.write_text(text.replace("Ks = [0.0, 0.0, 0.0, 0.0]\nBs", "Ks = [0.001, 0.001, 0.6, 0.001]\nBs"))
+    with pytest.raises(ConfigError, match="uncertainty.Ks"):
+        load_calibration(path)
+    path.write_text(text.replace("sub_window_s = 0.5", "sub_window_s = 3.0"))
+    with pytest.raises(ConfigError, match="load.sub_window_s"):
+        load_calibration(path)

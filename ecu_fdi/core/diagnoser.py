@@ -72,7 +72,7 @@ class DiagnoserCore:
         self._feed_z = False
         self._base_uncertainty()
         tx = self.tx
-        self.control = control or BaselineControl(cal, tx.learn_states, tx.baseline_sources)
+        self.control = control or BaselineControl(cal, db)
         self._load_states = tx.load_states
 
     # -- parameter uncertainty and the load -------------------------------------------------

@@ -28,13 +28,14 @@ or cleared; its test is completed only where the shell checked a stored baseline
 from __future__ import annotations
 
 import numpy as np
+from cantools.database.can import Database
 
 from ecu_fdi.contract.cli import version as software_version
 from ecu_fdi.core.baseline import PARAMETERS, Baseline, apply_baseline, calibration_id, discard_baseline
 from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.dem import TestResult
 from ecu_fdi.core.learning import LearnResult, implausible
-from ecu_fdi.core.tx import LearnView
+from ecu_fdi.core.tx import LearnView, value_table
 
 #: the command message and its signal (``FDI_LearnRequest.LR_Command``)
 COMMAND_MESSAGE, COMMAND_SIGNAL = "FDI_LearnRequest", "LR_Command"
@@ -64,8 +65,7 @@ class BaselineControl:
     def __init__(
         self,
         cal: Calibration,
-        choices: dict[str, int],
-        sources: dict[str, int],
+        db: Database,
         source: str = "CALIBRATION",
         discarded: str | None = None,
         version: str | None = None,
@@ -74,7 +74,10 @@ class BaselineControl:
         self.cal = cal  # what the diagnosis runs on (the adopted baseline's values once adopted)
         self.nominal = discard_baseline(cal)  # the calibration's own values: the tolerance's reference
         self.version = version or software_version()
-        self._choices, self._sources = choices, sources
+        # the DBC's value tables: LS_State and LS_Baseline values by name, LR_Command names by value
+        self._choices = value_table(db, "FDI_LearnStatus", "LS_State")
+        self._sources = value_table(db, "FDI_LearnStatus", "LS_Baseline")
+        self._commands = {v: k for k, v in value_table(db, COMMAND_MESSAGE, COMMAND_SIGNAL).items()}
         self.state = "IDLE"
         self.source = "DISCARDED" if discarded else source
         self.discarded_reason = discarded
@@ -96,8 +99,7 @@ class BaselineControl:
 
     def command(self, core, raw: int) -> None:
         """Act on one ``LR_Command`` value (``core``: the DiagnoserCore it runs in)."""
-        names = {v: k for k, v in self._choices.items()}
-        what = names.get(int(raw), "None")
+        what = self._commands.get(int(raw), "None")
         if what == "Start":
             core.start_learning()
             self.state = "LEARNING"

@@ -62,6 +62,30 @@ record runs the core on the same inputs (bit for bit, unless a tick overran).
 """
 
 
+EPILOG_LEARN = """\
+examples:
+  ecu-fdi learn drive1.log drive2.log --out car42.toml
+  ecu-fdi replay trip.log --calibration car42.toml
+
+Learns what the drives identify: the four spring rates and damper rates always (else it
+fails), the sprung mass and the roll and pitch inertias where the drives excite them
+(else they keep the base calibration's values, with its production tolerance as their
+uncertainty). The drives must be healthy: learning refuses a value beyond the
+production tolerance of the nominal one (docs/calibration.md#baseline-learning), since a
+worn car must not become its own reference. Rough roads (ISO 8608 class B-C) and some
+cornering and braking teach fastest: about 10 minutes are enough.
+
+The result is the base calibration (--calibration, default the shipped one) with the
+learned values in [vehicle], their relative 1-sigma in [uncertainty] and their origin in
+[baseline] (calibration id, software version, drives). It is what a live ECU stores in its
+--nvm after FDI_LearnRequest Start and Stop around the same drives, number for number.
+
+Exit 0 with the calibration written; exit 2, nothing written, when the drives do not
+identify every spring and damper (the message says how much more driving, and what
+kind) or when a learned value is implausible (e.g. 'Ks2 -18 %').
+"""
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--calibration",
@@ -115,6 +139,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="timeline of every status-bit change (also the test-completed bits)",
     )
+    p.add_argument(
+        "--nvm",
+        metavar="DIR",
+        help="non-volatile memory directory: a baseline learned on the bus (FDI_LearnRequest) is stored there "
+        "and used from the next start (it takes precedence over --calibration's vehicle values); "
+        "without it the ECU keeps no memory across runs",
+    )
     _common(p)
 
     p = sub.add_parser(
@@ -151,6 +182,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="frame time: the bus's receive timestamp (SocketCAN: the kernel's, as candump records it) "
         "or the arrival in this process; auto = bus on socketcan, arrival otherwise",
     )
+    p.add_argument(
+        "--nvm",
+        metavar="DIR",
+        help="non-volatile memory directory: a baseline learned on the bus (FDI_LearnRequest) is stored there "
+        "and used from the next start (it takes precedence over --calibration's vehicle values); "
+        "without it the ECU keeps no memory across runs",
+    )
+    _common(p)
+
+    p = sub.add_parser(
+        "learn",
+        help="learn the car's own springs, dampers and body from healthy drives; write a calibration",
+        epilog=EPILOG_LEARN,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("traces", nargs="+", metavar="TRACE", help="healthy drives of the car (any replay format)")
+    p.add_argument("--out", required=True, metavar="CAL.toml", help="the learned calibration to write")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no table")
     _common(p)
 
     p = sub.add_parser("dtcs", help="print the DTC table")
@@ -170,8 +219,9 @@ def _load(args: argparse.Namespace):
 def cmd_replay(args: argparse.Namespace) -> int:
     from ecu_fdi.contract.errors import TraceError
     from ecu_fdi.contract.logio import CandumpWriter, TraceReader
-    from ecu_fdi.core.ecu import MAX_GAP_S, Ecu, TimeError
+    from ecu_fdi.core.ecu import MAX_GAP_S, TimeError
     from ecu_fdi.shell.replay import replay
+    from ecu_fdi.shell.startup import make_ecu, persist
 
     if args.time_scale is not None and not args.time_scale > 0:
         raise FdiError(f"--time-scale: expected a positive number, got {args.time_scale}")
@@ -181,7 +231,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     reader = TraceReader(trace, skip_bad=args.skip_bad)
     reader.check()  # the format and its package, before the ECU is built
     cal, db = _load(args)
-    ecu = Ecu(cal, db)
+    ecu, startup = make_ecu(cal, db, args.nvm)
     bad = reader.bad
     progress = None
     bar = None
@@ -192,7 +242,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         progress = bar.update
     started = time.perf_counter()
     try:
-        res = replay(reader, ecu, keep_frames=bool(args.out), progress=progress, time_scale=args.time_scale)
+        on_tick = (lambda out: persist(out, startup.nvm)) if startup.nvm is not None else None
+        res = replay(
+            reader, ecu, on_tick=on_tick, keep_frames=bool(args.out), progress=progress, time_scale=args.time_scale
+        )
     except TimeError as exc:  # the core knows stamps, the reader where they came from
         raise reader.error(str(exc), reader.where()) from exc
     finally:
@@ -215,8 +268,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         "bad_lines": [{"line": b.lineno, "position": b.where, "reason": b.reason} for b in bad],
         "power_cycles": [{"from_s": round(a, 6), "to_s": round(b, 6)} for a, b in res.power_cycles],
         "ticks": res.ticks,
+        "baseline": _baseline_report(ecu, startup),
     }
     if not args.quiet:
+        if startup.discarded:
+            print(f"baseline: {startup.discarded} (DTC C1A41-56)")
         lines = res.dtcs.timeline_lines(every_change=args.verbose)
         print(f"DTC timeline ({len(lines)} changes):" if lines else "DTC timeline: no DTC failed")
         for line in lines:
@@ -251,22 +307,25 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from ecu_fdi.contract.bus import open_bus
-    from ecu_fdi.core.ecu import Ecu
+    from ecu_fdi.shell.startup import make_ecu
 
     if args.time_scale <= 0:
         raise FdiError(f"--time-scale: expected a positive number, got {args.time_scale}")
     cal, db = _load(args)
-    ecu = Ecu(cal, db)
+    ecu, startup = make_ecu(cal, db, args.nvm)
+    if startup.discarded:
+        print(f"ecu-fdi: baseline: {startup.discarded} (DTC C1A41-56)", file=sys.stderr)
     stamps = args.timestamps if args.timestamps != "auto" else ("bus" if args.interface == "socketcan" else "arrival")
     bus = open_bus(args.interface, args.channel)
     try:
-        return _run_live(args, cal, db, ecu, bus, stamps)
+        return _run_live(args, cal, db, ecu, bus, stamps, startup)
     finally:
         bus.shutdown()  # this command opened the bus, so it closes it (after the loop's Notifier stopped)
 
 
-def _run_live(args: argparse.Namespace, cal, db, ecu, bus, stamps: str) -> int:
+def _run_live(args: argparse.Namespace, cal, db, ecu, bus, stamps: str, startup) -> int:
     from ecu_fdi.shell.live import LiveEcu
+    from ecu_fdi.shell.startup import persist
     from ecu_fdi.shell.verdict import DtcMonitor
 
     live = LiveEcu(bus, ecu, time_scale=args.time_scale, stamps=stamps)
@@ -274,6 +333,9 @@ def _run_live(args: argparse.Namespace, cal, db, ecu, bus, stamps: str) -> int:
     dtcs = DtcMonitor(db)
 
     def watch(out):
+        if out.store_baseline is not None or out.erase_baseline:
+            persist(out, startup.nvm)  # rare (a learning adopted or cleared): the tick waits for the fsync
+            print(f"  baseline: {ecu.core.control.message}", flush=True)
         for f in out.frames:
             n = len(dtcs.main_timeline)
             dtcs.on_frame(f)
@@ -309,8 +371,72 @@ def _run_live(args: argparse.Namespace, cal, db, ecu, bus, stamps: str) -> int:
                 "send_errors": live.send_errors,
                 "timestamps": stamps,
                 "stamp0": live.stamp0,  # the stamp of ECU time 0 (bus or arrival clock)
+                "baseline": _baseline_report(ecu, startup),
             },
         )
+    return 0
+
+
+def _baseline_report(ecu, startup) -> dict:
+    """The report's ``baseline`` block: which values were used, and what learning did."""
+    control = ecu.core.control
+    return {
+        "source_at_start": startup.source,
+        "source": control.source,
+        "discarded": startup.discarded,
+        "learning": control.state,
+        "message": control.message,
+        "nvm": str(startup.nvm.dir) if startup.nvm is not None else None,
+    }
+
+
+def cmd_learn(args: argparse.Namespace) -> int:
+    from ecu_fdi.contract.errors import TraceError
+    from ecu_fdi.contract.logio import TraceReader
+    from ecu_fdi.core.ecu import TimeError
+    from ecu_fdi.shell.learn import LearnError, learn_drives, write_calibration
+
+    readers = []
+    for name in args.traces:
+        trace = Path(name)
+        if not trace.is_file():
+            raise TraceError(f"{trace}: no such trace file")
+        reader = TraceReader(trace)
+        reader.check()
+        readers.append(reader)
+    cal, db = _load(args)
+    bar = None
+    progress = None
+    if not args.quiet:
+        from ecu_fdi.shell.progress import frame_progress
+
+        bar = frame_progress(f"learn from {len(readers)} drive(s)")
+        progress = bar.update
+    current = readers[0]
+
+    def track(reader):  # the drive being read, for the position of a time error
+        nonlocal current
+        current = reader
+        yield from reader
+
+    try:
+        outcome = learn_drives([track(r) for r in readers], cal, db, progress=progress, learned_from=args.traces)
+    except TimeError as exc:
+        raise current.error(str(exc), current.where()) from exc
+    finally:
+        if bar is not None:
+            bar.close()
+    if not outcome.ok:
+        hint = " (DTC C1A40-64)" if outcome.state == "IMPLAUSIBLE" else ""
+        raise LearnError(f"{outcome.message}{hint}; nothing written to {args.out}")
+    write_calibration(args.out, outcome.calibration, outcome)
+    if not args.quiet:
+        r = outcome.result
+        print(f"learned from {len(readers)} drive(s), {r.driven_s / 60.0:.1f} min of usable driving:")
+        for name, value, sig, theta, ok in zip(r.names, r.value, r.rel_sigma, r.theta, r.identified, strict=True):
+            tag = "" if ok else "  (not identified: kept, known to its tolerance)"
+            print(f"  {name:<4} {value:12.2f}  +- {100 * sig:.3f} %  ({100 * theta:+.2f} % vs nominal){tag}")
+        print(f"wrote {args.out}")
     return 0
 
 
@@ -329,7 +455,7 @@ def _write_json(path: str, obj: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    handlers = {"replay": cmd_replay, "run": cmd_run, "dtcs": cmd_dtcs}
+    handlers = {"replay": cmd_replay, "run": cmd_run, "learn": cmd_learn, "dtcs": cmd_dtcs}
     args = build_parser().parse_args(argv)
     return guarded(handlers[args.command], args, "ecu-fdi")
 

@@ -9,7 +9,8 @@ testFailed rose again on an already confirmed DTC) and closes when testFailed fa
 (``cleared_s``). ``estimated_change`` is the last estimate carried while open.
 ``component`` is the single candidate of the frame's DTC_Candidates mask, or None when
 the mask lists several (an ambiguous detection); communication and ECU DTCs (U codes)
-go to ``other_dtcs``.
+and the baseline's own DTCs (C1A40-64 learning refused, C1A41-56 stored baseline
+discarded: C codes that name no suspension part) go to ``other_dtcs``.
 """
 
 from __future__ import annotations
@@ -22,10 +23,17 @@ from ecu_fdi.contract.e2e import E2EStatus, check, e2e_spec
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.contract.uds import CONFIRMED_DTC, PENDING_DTC, TEST_FAILED, status_text
-from ecu_fdi.core.dtc import dtc_to_str
+from ecu_fdi.core.dtc import DTC_TABLE, Kind, dtc_to_str
 from ecu_fdi.core.tx import est_not_available, mask_candidates
 
 _MAIN_BITS = TEST_FAILED | PENDING_DTC | CONFIRMED_DTC
+#: C codes of the table that are not a suspension fault (the baseline's own DTCs)
+_NOT_SUSPENSION = frozenset(d.dtc for d in DTC_TABLE if d.kind is Kind.BASELINE)
+
+
+def is_suspension_fault(dtc: int) -> bool:
+    """A DTC that reports a suspension fault: a C code, but not one of the baseline's own."""
+    return dtc_to_str(dtc)[0] == "C" and dtc not in _NOT_SUSPENSION
 
 
 @dataclass(slots=True)
@@ -109,9 +117,9 @@ class DtcMonitor:
         """Suspension-fault episodes (C codes) in the report's JSON form."""
         out = []
         for ep in self.episodes:
-            text = dtc_to_str(ep.dtc)
-            if text[0] != "C":
+            if not is_suspension_fault(ep.dtc):
                 continue
+            text = dtc_to_str(ep.dtc)
             cands = sorted(ep.candidates, key=_component_order)
             out.append(
                 {
@@ -126,7 +134,7 @@ class DtcMonitor:
         return out
 
     def other_dtcs(self) -> list[dict]:
-        """Communication and ECU episodes (U codes)."""
+        """Communication, ECU and baseline episodes (U codes, C1A40-64, C1A41-56)."""
         return [
             {
                 "dtc": dtc_to_str(ep.dtc),
@@ -134,7 +142,7 @@ class DtcMonitor:
                 "cleared_s": None if ep.cleared_s is None else round(ep.cleared_s, 6),
             }
             for ep in self.episodes
-            if dtc_to_str(ep.dtc)[0] != "C"
+            if not is_suspension_fault(ep.dtc)
         ]
 
     def timeline_lines(self, every_change: bool = False) -> list[str]:
@@ -147,7 +155,7 @@ class DtcMonitor:
             extra = ""
             if rec.candidates:
                 extra = f"  {'/'.join(rec.candidates)}"
-                if dtc_to_str(rec.dtc)[0] == "C":
+                if is_suspension_fault(rec.dtc):
                     extra += "  est n/a" if rec.est_change is None else f"  est {rec.est_change * 100:+.1f} %"
             lines.append(f"{rec.t:9.3f} s  {dtc_to_str(rec.dtc)}  status 0x{rec.status:02X} {flags}{extra}")
         return lines

@@ -43,6 +43,8 @@ FAULT_INPUTS = (
     "bs_change_4",
 )
 DRIVER_INPUTS = ("driver", "v_target", "a_target", "drive_front")
+#: the driver's target acceleration ramps over this long at a corner of the speed profile, s
+DRIVER_RAMP_S = 0.4
 #: node spacing of the distance-road tracks, m: cubic Hermite with exact slopes on 1 cm is
 #: within 3e-9 m of the exact wave sum on a class C track (4.5e-8 m on 2 cm)
 TRACK_STEP_M = 0.01
@@ -231,8 +233,6 @@ class InputSchedule:
         if speed is not None:
             self.speed_t = np.asarray(speed.t_s, dtype=float)
             self.speed_v = np.asarray(speed.mps, dtype=float)
-            slopes = np.diff(self.speed_v) / np.diff(self.speed_t) if len(self.speed_t) > 1 else np.zeros(0)
-            self.speed_slope = np.concatenate([[0.0], slopes, [0.0]])  # per interval, 0 beyond the ends
         self.roads = [_Road(spec) for spec in scenario.inputs.road]
         # distance roads: one track per distinct (class, seed, n_waves); the default seed is the
         # scenario's on the left wheels (FL, RL) and + 1 on the right ones, so rear follows front
@@ -274,8 +274,14 @@ class InputSchedule:
             return out
         out[:, 0] = 1.0
         out[:, 1] = np.interp(t, self.speed_t, self.speed_v)
-        # the slope of the interval holding t (the later one at a breakpoint), 0 beyond the ends
-        out[:, 2] = self.speed_slope[np.searchsorted(self.speed_t, t, side="right")]
+        # the profile's slope averaged over DRIVER_RAMP_S around t: at a breakpoint the target
+        # acceleration ramps over DRIVER_RAMP_S instead of stepping (a driver's pedal, a brake's
+        # pressure build-up), so the wheel torques rise at a few kN m/s, not in one step; the
+        # receive path's gradient check on MotorTorque_* ([rx.max_rate], 50 kN m/s) is physical
+        half = 0.5 * DRIVER_RAMP_S
+        out[:, 2] = (
+            np.interp(t + half, self.speed_t, self.speed_v) - np.interp(t - half, self.speed_t, self.speed_v)
+        ) / (2.0 * half)
         out[:, 3] = self.speed_profile.drive_front
         return out
 

@@ -122,12 +122,12 @@ def test_inertias_from_the_parallel_axis_theorem_within_their_sigma(estimates):
             assert abs(err) / truth[key] < 0.06, (name, speed, key, err)
 
 
-def test_the_core_holds_the_damper_tests_until_the_load_is_known_then_uses_it(estimates):
+def test_the_core_holds_the_tests_until_the_load_is_known_then_uses_it(estimates):
     truth, est, outs, ecu = estimates["400 kg in the boot", 12.0]
     ready = next(k for k, o in enumerate(outs) if o.load is not None)
     assert ready * CAL.ecu.dt == pytest.approx(CAL.load.window_s, abs=0.05)
-    assert not any(o.completed[4:].any() for o in outs[:ready])  # damper tests not completed before
-    assert any(o.completed[:4].any() for o in outs[:ready])  # the spring tests run meanwhile
+    # no test completed before: the damper residuals need the body, the spring residuals its CoG
+    assert not any(o.completed.any() for o in outs[:ready])  # (they run once it is known: the next test)
     v = ecu.core.residuals.vehicle
     assert v.m == pytest.approx(truth["m"], rel=0.005)
     assert v.a == pytest.approx(CAL.vehicle.a - truth["x"], abs=0.01)
@@ -145,6 +145,7 @@ def test_a_loaded_trip_with_the_load_estimated_raises_no_damper_alarm(tmp_path):
     failed = {e.dtc for o in outs for e in o.events if e.status & TEST_FAILED}
     assert not failed & C_DTCS
     late = [o for o in outs if o.t > CAL.load.window_s + 2 * CAL.kalman.settle_s]
+    assert any(o.completed[:4].all() for o in late)  # the tests held for the load run once it is known
     assert all(o.completed[4:].all() or not o.completed.any() for o in late[-200:])
     assert not any(o.alarms.any() for o in late)
 

@@ -52,6 +52,8 @@ OVERRUN_CODE = OVERRUN.code
 CONSUMED = frozenset(
     m.frame_id for m in DB.messages if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
 )
+#: ...of which those with a deadline (cyclic: the sensors'); a command (FDI_LearnRequest) has none
+MONITORED = frozenset(i for i in CONSUMED if DB.get_message_by_frame_id(i).cycle_time)
 
 #: Residuals (1..7) that use a node's signals (docs/method.md#inputs-of-each-residual).
 USES = {
@@ -305,7 +307,7 @@ def test_every_node_silent_at_once_is_a_bus_off_without_c_codes(stream):
     episodes = out.dtcs.other_dtcs()
     assert sorted(e["dtc"] for e in episodes) == sorted(node_dtc(n, "missing").code for n in SENSOR_NODES)
     assert all(e["cleared_s"] is not None and 2.5 < e["cleared_s"] <= 3.0 for e in episodes)
-    rejected(out, timeout=len(CONSUMED))
+    rejected(out, timeout=len(MONITORED))
 
 
 # ------------------------------------------------------------------------------ range

@@ -18,8 +18,9 @@ One tick, in order::
 Besides, per tick (``docs/method.md#load-of-each-trip``, ``#baseline-learning``):
 
 * with ``[load].enabled``, a :class:`~ecu_fdi.core.load.LoadEstimator` from each start
-  (power cycle). Until it is ready the residuals use the base vehicle and the damper
-  tests (Res5..Res7) are held not completed; once ready, the residuals switch to the
+  (power cycle). Until it is ready the residuals use the base vehicle and every test is
+  held not completed (the damper residuals need the body, the spring residuals the corner
+  positions about its CoG); once ready, the residuals switch to the
   loaded body (``set_vehicle``) and the evaluation's parameter bounds to what is still
   uncertain (``set_uncertainty``: ``[uncertainty]`` and the load estimate's 1-sigma);
 * while learning (:meth:`DiagnoserCore.start_learning`), a
@@ -67,8 +68,10 @@ class DiagnoserCore:
         self.load = LoadEstimator(cal, cal.vehicle) if cal.load.enabled else None
         self.learner: BaselineLearner | None = None
         self._load_applied = False
-        self._hold = np.ones(7, dtype=bool)
-        self._hold[4:] = False  # while the load is not known: Res5..Res7 not completed
+        # while the load is not known every test is held not completed: the damper residuals need the
+        # body's mass and inertias, and the spring residuals the corner positions about the (loaded)
+        # CoG, at which the body signals are taken (a 35 cm CoG shift fakes a 4 % spring change)
+        self._hold = np.zeros(7, dtype=bool)
         self._feed_z = False
         self._base_uncertainty()
         tx = self.tx
@@ -177,7 +180,7 @@ class DiagnoserCore:
         usable = rs.usable
         load = self.load
         if load is not None and not load.ready and self.learner is None:
-            usable = usable & self._hold  # damper tests wait for the trip's body
+            usable = usable & self._hold  # the tests wait for the trip's body
         if self._feed_z:
             self.evaluator.feed_body(rs.Z)
         d = self.diagnostics.step(rs.r, rs.S, usable, rs.scale, inp.node_status, inp.overrun)

@@ -447,3 +447,33 @@ def test_learning_with_the_ecu_when_it_has_it(tmp_path):
     if record["status"] == "ok":
         assert cal is not None and set(record["learned_error"]) == set(COMPS)
         assert all(math.isfinite(v) and abs(v) < 0.3 for v in record["learned_error"].values())
+
+
+def test_a_tiny_fleet_on_a_dask_cluster_gives_the_local_results(tmp_path):
+    """Both phases as Dask tasks (the learned calibrations travel with the trips): the same
+    cars.jsonl, runs.jsonl and summary.json as the local pool."""
+    import logging
+
+    distributed = pytest.importorskip("distributed", reason="Dask's distributed is an optional extra")
+    spec_path = _write_tiny(tmp_path)
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    ) as cluster:
+        code = main([str(spec_path), "--out", str(tmp_path / "dask"), "--scheduler", cluster.scheduler_address, "-q"])
+        assert code == 0
+    assert main([str(spec_path), "--out", str(tmp_path / "local"), "--workers", "2", "-q"]) == 0
+    for name in ("cars.jsonl", "runs.jsonl", "summary.json"):
+        assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
+
+
+def test_a_plotted_trip_rerun(tmp_path):
+    pytest.importorskip("matplotlib", reason="the plot extra: pip install '.[plot]'")
+    spec_path = _write_tiny(tmp_path)
+    out = tmp_path / "plot"
+    assert main([str(spec_path), "--only", "1", "--plot-runs", "--out", str(out), "-q"]) == 0
+    assert (out / "run-1.png").stat().st_size > 10_000

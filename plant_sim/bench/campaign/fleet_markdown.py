@@ -84,6 +84,15 @@ def render_fleet(spec: FleetSpec, s: dict, timing: dict | None, plots: list[str]
         f"within ±2 %: {_pct(lrn['Bs_within_2pct'])} of the dampers.",
         "",
     ]
+    kz, bz = lrn["Ks_abs_z"], lrn["Bs_abs_z"]
+    if kz["n"] or bz["n"]:
+        L += [
+            f"Error over the learning's own 1-sigma (|error| / sigma; about 1 median and 2 p95 when it knows its "
+            f"accuracy, which the ECU's tests rely on): springs median {_f(kz['median'], '.1f')}, p95 "
+            f"{_f(kz['p95'], '.1f')}, max {_f(kz['max'], '.1f')}; dampers median {_f(bz['median'], '.1f')}, p95 "
+            f"{_f(bz['p95'], '.1f')}, max {_f(bz['max'], '.1f')}.",
+            "",
+        ]
 
     L += ["## Load estimate per trip", ""]
     mq, xq, yq = ld["mass_abs_error_pct"], ld["cog_x_abs_error_cm"], ld["cog_y_abs_error_cm"]

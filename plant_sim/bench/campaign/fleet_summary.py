@@ -19,7 +19,10 @@ report has too, as ``body``):
   target.
 * ``learning``: per car, ``learned / true - 1`` of every Ks and Bs (and the learning's
   1-sigma when it reports one); over the learned cars: the largest ``|error|`` of the
-  springs, the 95th percentile of ``|error|`` of the dampers and the share within +-2 %.
+  springs, the 95th percentile of ``|error|`` of the dampers and the share within +-2 %;
+  ``Ks_abs_z``, ``Bs_abs_z``: ``|error| / sigma``, whether the learning knows its own
+  accuracy (the ECU widens its tests by that sigma: a z far above 2 is an overconfident
+  baseline).
 * ``load``: per trip, the ECU's last load estimate against the payload's truth
   (:func:`~.fleet_run.load_error`): mass error in % of the loaded sprung mass, CoG x and y
   errors in cm; over the trips with an estimate: median and 95th percentile of each ``|error|``.
@@ -108,8 +111,14 @@ def learning_summary(cars: Sequence[dict]) -> dict:
     rows = []
     ks_err: list[float] = []
     bs_err: list[float] = []
+    z: dict[str, list[float]] = {"Ks": [], "Bs": []}
     for c in sorted(cars, key=lambda r: r["car"]):
         err = c.get("learned_error") or {}
+        sig = c.get("learned_sigma") or {}
+        if c["status"] == "ok":
+            for k, e in err.items():
+                if sig.get(k):
+                    z[k[:2]].append(abs(e) / sig[k])
         rows.append(
             {
                 "car": c["car"],
@@ -133,6 +142,9 @@ def learning_summary(cars: Sequence[dict]) -> dict:
         "Bs_abs_error_pct": _abs_q(bs_err),
         "Ks_within_0.5pct": float(np.mean(np.abs(ks_err) <= 0.5)) if ks_err else None,
         "Bs_within_2pct": float(np.mean(bs_abs <= 2.0)) if bs_err else None,
+        # |error| / the learning's own 1-sigma: about 1 (p95 about 2) when the learning knows its accuracy
+        "Ks_abs_z": _abs_q(z["Ks"]),
+        "Bs_abs_z": _abs_q(z["Bs"]),
         "per_car": rows,
     }
 

@@ -108,7 +108,8 @@ def test_the_result_gives_the_vehicle_and_its_uncertainty(learned):
     unc = res.uncertainty()
     assert set(unc) == {"Ks", "Bs", "m", "Ixx", "Iyy"}
     assert all(s <= CAL.learning.target_sigma_Ks for s in unc["Ks"])
-    assert all(s <= CAL.learning.target_sigma_Bs for s in unc["Bs"])
+    # a learned damper is never trusted to better than the floor that covers its bias
+    assert all(s == CAL.learning.sigma_floor_Bs for s in unc["Bs"])
     # it is what the calibration's [uncertainty] table takes
     table = dataclasses.replace(CAL.uncertainty, Ks=tuple(unc["Ks"]), Bs=tuple(unc["Bs"]), m=unc["m"])
     table.validate("uncertainty")

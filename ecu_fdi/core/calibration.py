@@ -464,10 +464,17 @@ class LearningConfig:
     plausible_m: float = 0.10  # of the sprung mass (empty car, options)
     plausible_Ixx: float = 0.20
     plausible_Iyy: float = 0.20
+    # the least relative 1-sigma a learned damper is written with: the damper estimates come out
+    # 0.3..1.5 % low (errors in the regressors: the compression speeds are measured with noise), up
+    # to 6 of their own statistical sigmas; the thresholds must not trust them more than that
+    sigma_floor_Bs: float = 0.01
 
     def validate(self, where: str) -> None:
         for name in ("target_sigma_Ks", "target_sigma_Bs", "target_sigma_body", "noise_tau_s"):
             require(getattr(self, name) > 0.0, f"{where}.{name}", f"expected > 0, got {getattr(self, name)}")
+        require(
+            0.0 <= self.sigma_floor_Bs < 0.5, f"{where}.sigma_floor_Bs", f"expected 0..0.5, got {self.sigma_floor_Bs}"
+        )
         for name in ("plausible_Ks", "plausible_Bs", "plausible_m", "plausible_Ixx", "plausible_Iyy"):
             require(0.0 < getattr(self, name) < 1.0, f"{where}.{name}", f"expected 0..1, got {getattr(self, name)}")
 

@@ -68,6 +68,7 @@ class LearnResult:
     minutes_left: np.ndarray  # (11,) about how many more minutes of such driving each needs (0 when identified)
     tolerance: np.ndarray  # (11,) production tolerance (relative) of each parameter ([learning].plausible_*)
     z: float = 3.0  # [uncertainty].z: a parameter not identified is known to its tolerance / z (1-sigma)
+    floor: np.ndarray | None = None  # (11,) least relative 1-sigma written to [uncertainty] ([learning].sigma_floor_Bs)
 
     @property
     def complete(self) -> bool:
@@ -95,6 +96,8 @@ class LearnResult:
         """Relative 1-sigma per parameter for the calibration's ``[uncertainty]`` table: the learned
         sigma where identified, else the production tolerance over z (the value stays nominal)."""
         sig = np.where(self.identified, self.rel_sigma, np.maximum(self.rel_sigma, self.tolerance / self.z))
+        if self.floor is not None:
+            sig = np.maximum(sig, self.floor)  # [learning].sigma_floor_Bs: the dampers' known bias
         sig = np.minimum(sig, 0.49)
         return {
             "Ks": [float(s) for s in sig[0:4]],
@@ -169,6 +172,7 @@ class BaselineLearner:
         v = cal.vehicle
         self.nominal = np.array([*v.Ks, *v.Bs, v.m, v.Ixx, v.Iyy], dtype=float)
         self.target = np.array([lc.target_sigma_Ks] * 4 + [lc.target_sigma_Bs] * 4 + [lc.target_sigma_body] * 3)
+        self.floor = np.array([0.0] * 4 + [lc.sigma_floor_Bs] * 4 + [0.0] * 3)
         self.tolerance = np.array(
             [lc.plausible_Ks] * 4 + [lc.plausible_Bs] * 4 + [lc.plausible_m, lc.plausible_Ixx, lc.plausible_Iyy]
         )
@@ -276,6 +280,7 @@ class BaselineLearner:
             driven_s=driven,
             minutes_left=left,
             tolerance=self.tolerance.copy(),
+            floor=self.floor.copy(),
             z=self.z,
         )
 

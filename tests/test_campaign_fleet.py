@@ -71,14 +71,14 @@ def test_shipped_fleet_specs_load_and_the_others_stay_campaigns():
     full = load_any_spec(ROOT / "campaigns" / "fleet.toml")
     smoke = load_any_spec(ROOT / "campaigns" / "fleet-smoke.toml")
     assert isinstance(full, FleetSpec) and isinstance(smoke, FleetSpec)
-    assert full.n_runs == full.fleet.cars * full.fleet.trips_per_car == 1000
+    assert full.n_runs == full.fleet.cars * full.fleet.trips_per_car == 400
     assert smoke.n_runs == 12 and smoke.fleet.cars == 4
     assert full.learn.duration_s == smoke.learn.duration_s == 600.0 and full.learn.method == "ecu"
     for name in ("smoke", "full", "ideal"):
         assert isinstance(load_any_spec(ROOT / "campaigns" / f"{name}.toml"), CampaignSpec)
     layout = full.layout()
     healthy = sum(c is None for c in layout)
-    assert healthy == 300
+    assert healthy == 160
     counts = {c: layout.count(c) for c in COMPS}
     assert max(counts.values()) - min(counts.values()) <= 1  # every component its share
 

@@ -356,3 +356,27 @@ def test_the_plotted_rerun_is_the_same_run(tmp_path):
     rec = execute(spec, 0)
     outcome = run_mod.plot_run(spec, 0, tmp_path / "run-0.png")
     assert {k: v for k, v in rec["outcome"].items() if k not in ("factor", "ticks", "frames_in")} == outcome
+
+
+def test_cli_calibration_replaces_the_specs_and_the_rerun_says_so(tmp_path, capsys):
+    spec_path = tmp_path / "tiny.toml"
+    spec_path.write_text(
+        'name = "tiny"\nseed = 7\nduration_s = 5.0\ncomponents = ["Ks1"]\n'
+        "runs_per_component = 1\nhealthy_runs = 0\n"
+        "[fault]\nonset_s = [1.8, 2.0]\nduration_s = [2.5, 3.0]\nsize = [0.15, 0.15]\n"
+    )
+    # a calibration that tolerates 50 % changes: a 15 % spring change is no fault to it
+    text = (ROOT / "ecu_fdi" / "core" / "calibrations" / "default.toml").read_text()
+    blind = tmp_path / "blind.toml"
+    tolerant = text.replace("theta_min = [0.02, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02]", "theta_min = [0.5] * 8")
+    blind.write_text(tolerant.replace("[0.5] * 8", "[" + ", ".join(["0.5"] * 8) + "]"))
+    assert blind.read_text() != text
+    out, out_blind = tmp_path / "rep", tmp_path / "rep-blind"
+    assert main([str(spec_path), "--out", str(out), "--workers", "1", "-q"]) == 0
+    assert main([str(spec_path), "--out", str(out_blind), "--workers", "1", "-q", "--calibration", str(blind)]) == 0
+    (run,) = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    (run_blind,) = [json.loads(line) for line in (out_blind / "runs.jsonl").read_text().splitlines()]
+    assert run["outcome"]["isolated"] and not run_blind["outcome"]["detected"]
+    assert run_blind["rerun"] == f"fdi-campaign {spec_path} --calibration {blind} --only 0 --out rerun-0"
+    assert main([str(spec_path), "--out", str(tmp_path / "x"), "-q", "--calibration", str(tmp_path / "none.toml")]) == 2
+    assert "calibration: cannot load" in capsys.readouterr().err

@@ -147,6 +147,12 @@ def build_parser() -> argparse.ArgumentParser:
             "(as fdi-hil --plot)"
         ),
     )
+    p.add_argument(
+        "--calibration",
+        metavar="CAL.toml",
+        help="the ECU's calibration instead of the spec's 'calibration' (e.g. a car learned with ecu-fdi learn; "
+        "in a fleet: what each car's learning starts from)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite a previous campaign's report in DIR")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -159,8 +165,15 @@ def main(argv: list[str] | None = None) -> int:
     return guarded(_main, parser.parse_args(argv), "fdi-campaign")
 
 
-def _rerun_command(spec_path: str, index: int) -> str:
-    return f"fdi-campaign {shlex.quote(spec_path)} --only {index} --out rerun-{index}"
+def _spec_arg(args: argparse.Namespace) -> str:
+    """The spec's path and the --calibration given, if any, quoted for a shell."""
+    out = shlex.quote(str(args.spec))
+    return out + (f" --calibration {shlex.quote(args.calibration)}" if args.calibration else "")
+
+
+def _rerun_command(spec_arg: str, index: int) -> str:
+    """``spec_arg``: the spec's path, quoted where needed, and the --calibration given, if any."""
+    return f"fdi-campaign {spec_arg} --only {index} --out rerun-{index}"
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -169,7 +182,7 @@ def _main(args: argparse.Namespace) -> int:
     from plant_sim.bench.campaign.fleet import FleetSpec, load_any_spec
     from plant_sim.bench.campaign.report import write_report
 
-    spec = load_any_spec(args.spec)
+    spec = load_any_spec(args.spec, calibration=args.calibration)
     fleet = isinstance(spec, FleetSpec)
     if args.only is not None:
         bad = [i for i in args.only if not 0 <= i < spec.n_runs]
@@ -214,7 +227,7 @@ def _main(args: argparse.Namespace) -> int:
         f"fdi-campaign: {spec.name}: {len(indices)} runs of {spec.duration_s:g} s{sweep_text} on {where}",
         file=sys.stderr,
     )
-    spec_arg = str(args.spec)
+    spec_arg = _spec_arg(args)
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -296,7 +309,7 @@ def _fleet_main(args, spec, indices, factors, workers, out: Path, runs_path: Pat
         fh.close()
         raise FdiError(f"--out {out}: cannot write there: {exc.strerror or exc}") from None
     n_cars = len({spec.car_of(i)[0] for i in indices})
-    spec_arg = str(args.spec)
+    spec_arg = _spec_arg(args)
     bar = None
     if not args.quiet:
         from tqdm import tqdm

@@ -394,13 +394,16 @@ def is_fleet_table(table: dict) -> bool:
     return "fleet" in table
 
 
-def load_any_spec(path: str | Path):
+def load_any_spec(path: str | Path, calibration: str | Path | None = None):
     """A :class:`~plant_sim.bench.campaign.spec.CampaignSpec`, or a :class:`FleetSpec` when the
-    file has a ``[fleet]`` table."""
+    file has a ``[fleet]`` table. ``calibration`` (``fdi-campaign --calibration``) replaces the
+    spec's ``calibration`` (a path relative to the working directory, as on a command line)."""
     from plant_sim.bench.campaign.spec import spec_from_table
 
     path = Path(path)
     table = read_toml(path)
+    if calibration is not None:
+        table["calibration"] = str(Path(calibration).resolve())
     if is_fleet_table(table):
         return fleet_from_table(table, str(path), source=path.resolve())
     return spec_from_table(table, str(path), source=path.resolve())

@@ -86,6 +86,16 @@ kind) or when a learned value is implausible (e.g. 'Ks2 -18 %').
 """
 
 
+def _nvm(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--nvm",
+        metavar="DIR",
+        help="non-volatile memory directory: a baseline learned on the bus (FDI_LearnRequest) is stored there "
+        "and used from the next start (it takes precedence over --calibration's vehicle values); "
+        "without it the ECU keeps no memory across runs",
+    )
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--calibration",
@@ -139,13 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="timeline of every status-bit change (also the test-completed bits)",
     )
-    p.add_argument(
-        "--nvm",
-        metavar="DIR",
-        help="non-volatile memory directory: a baseline learned on the bus (FDI_LearnRequest) is stored there "
-        "and used from the next start (it takes precedence over --calibration's vehicle values); "
-        "without it the ECU keeps no memory across runs",
-    )
+    _nvm(p)
     _common(p)
 
     p = sub.add_parser(
@@ -182,13 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="frame time: the bus's receive timestamp (SocketCAN: the kernel's, as candump records it) "
         "or the arrival in this process; auto = bus on socketcan, arrival otherwise",
     )
-    p.add_argument(
-        "--nvm",
-        metavar="DIR",
-        help="non-volatile memory directory: a baseline learned on the bus (FDI_LearnRequest) is stored there "
-        "and used from the next start (it takes precedence over --calibration's vehicle values); "
-        "without it the ECU keeps no memory across runs",
-    )
+    _nvm(p)
     _common(p)
 
     p = sub.add_parser(

@@ -79,6 +79,10 @@ class Nvm:
             except FileNotFoundError:
                 pass
             raise
+        self._sync_dir()
+
+    def _sync_dir(self) -> None:
+        """fsync the directory: a rename or an unlink in it survives a power loss."""
         dfd = os.open(self.dir, os.O_RDONLY)
         try:
             os.fsync(dfd)
@@ -111,8 +115,4 @@ class Nvm:
                 path.unlink()
             except FileNotFoundError:
                 pass
-        dfd = os.open(self.dir, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+        self._sync_dir()

@@ -111,14 +111,13 @@ from typing import Literal
 
 import numpy as np
 
-from ecu_fdi.contract.config import from_table, read_toml, require
-from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.contract.config import read_toml, require
 from ecu_fdi.contract.names import COMPONENTS
-from ecu_fdi.core.calibration import Calibration, load_calibration
+from ecu_fdi.core.calibration import Calibration
 from plant_sim import params as plant_params
 from plant_sim import scenario as plant_scenario
-from plant_sim.bench.campaign.spec import SensorDraw, _key, _range
-from plant_sim.params import VehicleParams, load_vehicle
+from plant_sim.bench.campaign.spec import SensorDraw, _key, _range, attach, parse_spec
+from plant_sim.params import VehicleParams
 from plant_sim.scenario import ISO8608_GD0, Scenario, scenario_from_table
 
 MANOEUVRES = ("speed_change", "braking", "stop", "lane_change", "steady_turn")
@@ -360,34 +359,11 @@ class FleetSpec:
 
 
 def fleet_from_table(table: dict, where: str = "", source: Path | None = None) -> FleetSpec:
-    try:
-        spec = from_table(FleetSpec, table, "")
-    except ConfigError as exc:
-        message = str(exc)
-        message = message[2:] if message.startswith(": ") else message
-        raise ConfigError(f"{where}: {message}" if where else message) from None
-    base = source.parent if source is not None else Path.cwd()
-
-    def resolve(ref: str) -> str:
-        looks_like_path = ref.endswith(".toml") or "/" in ref
-        return str(base / ref) if looks_like_path and not Path(ref).is_absolute() else ref
-
-    vehicle_ref, cal_ref = resolve(spec.vehicle), resolve(spec.calibration)
-    try:
-        vehicle = load_vehicle(vehicle_ref)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: vehicle: cannot load {spec.vehicle!r}: {exc}") from None
-    try:
-        cal = load_calibration(None if cal_ref == "default" else cal_ref)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: calibration: cannot load {spec.calibration!r}: {exc}") from None
+    spec, vehicle, cal = parse_spec(FleetSpec, table, where, source)
     load = getattr(cal, "load", None)
     if load is not None and spec.ecu.load_estimation and not load.enabled:
         cal = dataclasses.replace(cal, load=dataclasses.replace(load, enabled=True))
-    object.__setattr__(spec, "source", source)
-    object.__setattr__(spec, "vehicle_params", vehicle)
-    object.__setattr__(spec, "cal", cal)
-    return spec
+    return attach(spec, source, vehicle, cal)
 
 
 def is_fleet_table(table: dict) -> bool:

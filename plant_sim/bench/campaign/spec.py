@@ -267,9 +267,12 @@ class CampaignSpec:
         return out
 
 
-def spec_from_table(table: dict, where: str = "", source: Path | None = None) -> CampaignSpec:
+def parse_spec(cls: type, table: dict, where: str = "", source: Path | None = None):
+    """``(spec, vehicle, calibration)``: a spec dataclass ``cls`` from ``table``, validated, with
+    its vehicle and calibration loaded (paths relative to the spec's folder). Errors name the
+    file and the key. Shared by campaign and fleet specs."""
     try:
-        spec = from_table(CampaignSpec, table, "")
+        spec = from_table(cls, table, "")
     except ConfigError as exc:
         message = str(exc)
         message = message[2:] if message.startswith(": ") else message
@@ -289,10 +292,20 @@ def spec_from_table(table: dict, where: str = "", source: Path | None = None) ->
         cal = load_calibration(None if cal_ref == "default" else cal_ref)
     except ConfigError as exc:
         raise ConfigError(f"{where}: calibration: cannot load {spec.calibration!r}: {exc}") from None
+    return spec, vehicle, cal
+
+
+def attach(spec, source: Path | None, vehicle: VehicleParams, cal: Calibration):
+    """Set the loaded parts on a (frozen) spec; returns it."""
     object.__setattr__(spec, "source", source)
     object.__setattr__(spec, "vehicle_params", vehicle)
     object.__setattr__(spec, "cal", cal)
     return spec
+
+
+def spec_from_table(table: dict, where: str = "", source: Path | None = None) -> CampaignSpec:
+    spec, vehicle, cal = parse_spec(CampaignSpec, table, where, source)
+    return attach(spec, source, vehicle, cal)
 
 
 def load_spec(path: str | Path) -> CampaignSpec:

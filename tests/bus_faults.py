@@ -369,6 +369,8 @@ def silent_nodes(frames, t0: float, t1: float, tail: bool = True, *, db: Databas
             times.setdefault(f.arbitration_id, []).append(f.timestamp)
     out = set()
     for fid, msg in consumed.items():
+        if cycle_time_s(msg) is None:
+            continue  # a command (FDI_LearnRequest): no deadline, its silence is no timeout
         ts = sorted(times.get(fid, [])) + ([math.inf] if tail else [])
         limit = timeout_cycles * cycle_time_s(msg)
         if any(b - a > limit and a < t1 and b > t0 for a, b in zip(ts, ts[1:])):

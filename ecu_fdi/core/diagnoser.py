@@ -220,8 +220,9 @@ class DiagnoserCore:
             active=active,
             rx_counts=inp.rx_counts,
             tx_failed=inp.tx_failed,
-            learn=control.view(learning),
-            load=self._load_view(),
+            # the views are built only at the ticks their frames go out (every 100 ms)
+            learn=control.view(learning) if self.tx.learn_due(self.tick) else None,
+            load=self._load_view() if self.tx.load_due(self.tick) else None,
         )
         out = TickOutput(
             tick=self.tick,

@@ -202,6 +202,14 @@ class Transmitter:
         """True if the FDI_Status frame goes out at ``tick``."""
         return tick % self._status_every == 0
 
+    def learn_due(self, tick: int) -> bool:
+        """True if FDI_LearnStatus goes out at ``tick`` (the caller builds its view only then)."""
+        return tick % self._learn_every == 0
+
+    def load_due(self, tick: int) -> bool:
+        """True if FDI_Load or FDI_LoadInertia goes out at ``tick``."""
+        return tick % self._load_every == 0 or tick % self._inertia_every == 0
+
     def _ticks(self, message) -> int:
         period = cycle_time_s(message)
         return max(1, int(round(period / self.dt))) if period else 1

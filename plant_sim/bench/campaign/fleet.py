@@ -116,7 +116,7 @@ from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.core.calibration import Calibration
 from plant_sim import params as plant_params
 from plant_sim import scenario as plant_scenario
-from plant_sim.bench.campaign.spec import SensorDraw, _key, _range, attach, parse_spec
+from plant_sim.bench.campaign.spec import SensorDraw, _key, _range, attach, check_components, parse_spec
 from plant_sim.params import VehicleParams
 from plant_sim.scenario import ISO8608_GD0, Scenario, scenario_from_table
 
@@ -169,17 +169,7 @@ class FleetDraw:
             _key(where, "components"),
             "expected at least one component (or healthy_fraction = 1)",
         )
-        for c in self.components:
-            require(
-                c in COMPONENTS,
-                _key(where, "components"),
-                f"expected components among {', '.join(COMPONENTS)}, got {c!r}",
-            )
-        require(
-            len(set(self.components)) == len(self.components),
-            _key(where, "components"),
-            f"expected each component once, got {list(self.components)}",
-        )
+        check_components(self.components, _key(where, "components"))
 
 
 @dataclass(frozen=True, slots=True)

@@ -47,19 +47,7 @@ def write_report(
         raise ReportError(f"{out_dir}: cannot create the report folder: {exc.strerror or exc}") from None
     summary = summarise(spec, records, factors)
     faulty = [r for r in records if r.get("status") == "ok" and r["params"]["component"] is not None]
-    drawn: list[str] = []
-    skipped = None
-    plt = plots.pyplot()
-    if plt is None:
-        skipped = "matplotlib is not installed"
-    else:
-        plots.plot_confusion(plt, summary, out_dir / "confusion.png")
-        plots.plot_detection_vs_size(plt, summary, faulty, out_dir / "detection_vs_size.png")
-        plots.plot_delays(plt, summary, faulty, out_dir / "delay.png")
-        drawn = ["confusion.png", "detection_vs_size.png", "delay.png"]
-        if factors is not None and len(factors) > 1:
-            plots.plot_roc(plt, summary, out_dir / "roc.png")
-            drawn.append("roc.png")
+    drawn, skipped = _figures(out_dir, summary, faulty, factors)
     _write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     _write_text(out_dir / "summary.md", markdown.render(spec, summary, timing, drawn, skipped))
     files = [str(out_dir / name) for name in ("summary.md", "summary.json", *drawn)]
@@ -91,20 +79,24 @@ def write_fleet_report(
         for r in records
         if r.get("status") == "ok" and r["params"]["component"] is not None and r["params"]["road"]["class"] != "A"
     ]
-    drawn: list[str] = []
-    skipped = None
-    plt = plots.pyplot()
-    if plt is None:
-        skipped = "matplotlib is not installed"
-    else:
-        plots.plot_confusion(plt, body, out_dir / "confusion.png")
-        plots.plot_detection_vs_size(plt, body, faulty, out_dir / "detection_vs_size.png")
-        plots.plot_delays(plt, body, faulty, out_dir / "delay.png")
-        drawn = ["confusion.png", "detection_vs_size.png", "delay.png"]
-        if factors is not None and len(factors) > 1:
-            plots.plot_roc(plt, body, out_dir / "roc.png")
-            drawn.append("roc.png")
+    drawn, skipped = _figures(out_dir, body, faulty, factors)
     _write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     _write_text(out_dir / "summary.md", render_fleet(spec, summary, timing, drawn, skipped))
     files = [str(out_dir / name) for name in ("summary.md", "summary.json", *drawn)]
     return {**summary, "files": files, "plots_skipped": skipped}
+
+
+def _figures(out_dir: Path, summary: dict, faulty: list[dict], factors) -> tuple[list[str], str | None]:
+    """The report's figures from ``summary`` (a campaign's, or a fleet's B-D body): the files
+    drawn, and why none were (None if they were)."""
+    plt = plots.pyplot()
+    if plt is None:
+        return [], "matplotlib is not installed"
+    plots.plot_confusion(plt, summary, out_dir / "confusion.png")
+    plots.plot_detection_vs_size(plt, summary, faulty, out_dir / "detection_vs_size.png")
+    plots.plot_delays(plt, summary, faulty, out_dir / "delay.png")
+    drawn = ["confusion.png", "detection_vs_size.png", "delay.png"]
+    if factors is not None and len(factors) > 1:
+        plots.plot_roc(plt, summary, out_dir / "roc.png")
+        drawn.append("roc.png")
+    return drawn, None

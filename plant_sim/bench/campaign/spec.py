@@ -102,6 +102,13 @@ def _key(where: str, name: str) -> str:
     return f"{where}.{name}" if where else name
 
 
+def check_components(components: tuple[str, ...], where: str) -> None:
+    """Each of ``components`` a component of ``COMPONENTS``, each once (campaign and fleet specs)."""
+    for c in components:
+        require(c in COMPONENTS, where, f"expected components among {', '.join(COMPONENTS)}, got {c!r}")
+    require(len(set(components)) == len(components), where, f"expected each component once, got {list(components)}")
+
+
 def _range(value: tuple[float, float], where: str, lo: float, hi: float) -> None:
     require(len(value) == 2, where, f"expected [min, max], got {list(value)}")
     require(lo <= value[0] <= value[1] <= hi, where, f"expected {lo} <= min <= max <= {hi}, got {list(value)}")
@@ -213,17 +220,7 @@ class CampaignSpec:
             _key(where, "components"),
             "expected at least one component",
         )
-        for c in self.components:
-            require(
-                c in COMPONENTS,
-                _key(where, "components"),
-                f"expected components among {', '.join(COMPONENTS)}, got {c!r}",
-            )
-        require(
-            len(set(self.components)) == len(self.components),
-            _key(where, "components"),
-            f"expected each component once, got {list(self.components)}",
-        )
+        check_components(self.components, _key(where, "components"))
         require(
             self.runs_per_component >= 0,
             _key(where, "runs_per_component"),

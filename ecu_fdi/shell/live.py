@@ -23,7 +23,7 @@ import gc
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Literal
 
 import can
@@ -65,7 +65,12 @@ class LiveEcu:
         stamps: Literal["arrival", "bus"] = "arrival",
         catch_up_ticks: int = 10,
         epoch: Callable[[], float] = time.time,
+        services: Sequence[object] = (),
     ) -> None:
+        """``services``: objects with ``start(live, notifier)``, ``after_tick(live, out)`` and
+        ``stop()``, run in the loop thread (the NvM keeper and the UDS server,
+        ``ecu_fdi.shell.uds.LiveServices``): ``after_tick`` runs after each tick's frames
+        are sent, so nothing it does delays them."""
         if stamps not in ("arrival", "bus"):
             raise ValueError(f"stamps: expected 'arrival' or 'bus', got {stamps!r}")
         self.bus, self.ecu = bus, ecu
@@ -81,9 +86,19 @@ class LiveEcu:
         self.max_late_s = 0.0  # worst lateness of a tick start, in ECU seconds
         self.sent = 0
         self.send_errors = 0
+        self.services = tuple(services)
+        self.restarts = 0
+        self._restarted = False  # the ECU was rebuilt (ECUReset): the next lateness is no overrun
 
     def stop(self, *_: object) -> None:
         self._stop.set()
+
+    def replace(self, ecu: Ecu) -> None:
+        """Serve ``ecu`` from the next tick (an ECUReset rebuilt it). The ticks missed while it
+        was rebuilt are skipped, not reported as an overrun; frames queued meanwhile go to it."""
+        self.ecu = ecu
+        self.restarts += 1
+        self._restarted = True
 
     def install_signal_handlers(self) -> None:
         signal.signal(signal.SIGINT, self.stop)
@@ -114,11 +129,17 @@ class LiveEcu:
         gc.freeze()
         inbox = _Inbox(self.clock)
         notifier = can.Notifier(self.bus, [inbox], timeout=0.05)
+        started = []
         try:
+            for svc in self.services:
+                svc.start(self, notifier)
+                started.append(svc)
             origin, frame_clock = self._start(inbox, start_on_traffic)
             if origin is not None:
                 self._loop(inbox, frame_clock, origin, duration_s, on_tick)
         finally:
+            for svc in reversed(started):
+                svc.stop()
             notifier.stop()
 
     def _start(self, inbox: _Inbox, start_on_traffic: bool) -> tuple[float | None, FrameClock]:
@@ -160,7 +181,14 @@ class LiveEcu:
                 now = self.clock()
             late = now - deadline
             overrun = late > overrun_after
-            if overrun:
+            if self._restarted:  # the time an ECUReset took: skip it on the grid, it is no overrun
+                self._restarted = False
+                if late > period:
+                    n += int(late // period)
+                    deadline = origin + n * period
+                    late = now - deadline
+                overrun = False
+            elif overrun:
                 self.overruns += 1
                 # Skip the missed ticks (stay on the grid) rather than burst to catch up.
                 n += int(late // period)
@@ -174,6 +202,8 @@ class LiveEcu:
             out = self.ecu.tick(t_ecu, overrun=overrun, tx_failed=self.send_errors)
             self.ticks += 1
             self._send(out)
+            for svc in self.services:
+                svc.after_tick(self, out)
             if on_tick is not None:
                 on_tick(out)
             if inbox.error is not None:

@@ -10,6 +10,11 @@ never a half-written file. A read takes copy a if its CRC holds, else copy b; if
 holds the block is *unreadable* and the caller is told why (the ECU then falls back to its
 calibration and reports it with a DTC). Without ``--nvm`` the ECU keeps no memory across
 runs.
+
+Fault injection (the kill test, ``tools/nvm_kill.py``): with ``FDI_NVM_KILL_AT=STEP:N`` in
+the environment the process SIGKILLs itself at the N-th time (from 1) it reaches write
+step STEP of :data:`WRITE_STEPS` (the steps of one copy's replacement, for every copy of
+every block). Without it the hook costs one attribute test per step.
 """
 
 from __future__ import annotations
@@ -22,6 +27,33 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ecu_fdi.contract.errors import FdiError
+
+#: The steps of one copy's replacement, where the fault-injection hook may strike.
+WRITE_STEPS = ("begin", "tmp-written", "tmp-synced", "renamed", "dir-synced")
+KILL_ENV = "FDI_NVM_KILL_AT"
+
+
+class _KillHook:
+    """SIGKILL this process at the N-th passage of one write step (``FDI_NVM_KILL_AT``)."""
+
+    def __init__(self, spec: str) -> None:
+        step, _, n = spec.partition(":")
+        if step not in WRITE_STEPS or not n.isdigit() or int(n) < 1:
+            raise NvmError(f"{KILL_ENV}: expected STEP:N with STEP one of {', '.join(WRITE_STEPS)}, got {spec!r}")
+        self.step, self.left = step, int(n)
+
+    def __call__(self, step: str) -> None:
+        if step == self.step:
+            self.left -= 1
+            if self.left == 0:
+                import signal
+
+                os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _hook_from_env():
+    spec = os.environ.get(KILL_ENV)
+    return _KillHook(spec) if spec else None
 
 
 class NvmError(FdiError):
@@ -54,6 +86,12 @@ class Nvm:
             raise NvmError(f"--nvm {self.dir}: not a directory")
         if not os.access(self.dir, os.W_OK):
             raise NvmError(f"--nvm {self.dir}: not writable")
+        self.hook = _hook_from_env()  # None unless the kill test asks for it
+        for stale in self.dir.glob(".*.tmp"):  # a write cut short (power loss): its copy is intact
+            try:
+                stale.unlink()
+            except OSError:
+                pass
 
     def paths(self, name: str) -> tuple[Path, Path]:
         return self.dir / f"{name}.a.json", self.dir / f"{name}.b.json"
@@ -66,13 +104,22 @@ class Nvm:
             self._replace(path, text.encode())
 
     def _replace(self, path: Path, data: bytes) -> None:
+        hook = self.hook
+        if hook:
+            hook("begin")
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=self.dir)
         try:
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
                 fh.flush()
+                if hook:
+                    hook("tmp-written")
                 os.fsync(fh.fileno())
+            if hook:
+                hook("tmp-synced")
             os.replace(tmp, path)
+            if hook:
+                hook("renamed")
         except BaseException:
             try:
                 os.unlink(tmp)
@@ -80,6 +127,8 @@ class Nvm:
                 pass
             raise
         self._sync_dir()
+        if hook:
+            hook("dir-synced")
 
     def _sync_dir(self) -> None:
         """fsync the directory: a rename or an unlink in it survives a power loss."""

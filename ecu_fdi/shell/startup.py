@@ -16,10 +16,15 @@ that cannot be read, and a learned calibration of another software version, are
 diagnosis runs on the calibration's values. A baseline the ECU adopts while running is
 written to ``--nvm`` at once (``TickOutput.store_baseline``, :func:`persist`); a cleared
 one is erased there.
+
+With ``--nvm``, :func:`make_ecu` also loads the DTC memory (statuses, counters, snapshots)
+and the operator's settings into the new ECU (``ecu_fdi.shell.memory.restore``): a DTC
+memory that cannot be read leaves the memory empty and fails DTC U3000-44.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,6 +53,7 @@ class Startup:
     discarded: str | None
     nvm: Nvm | None
     checked: bool  # a stored or learned baseline was looked at (C1A41-56 completed)
+    restored: object | None = None  # ecu_fdi.shell.memory.Restored: what the DTC memory and settings gave
 
 
 def resolve(cal: Calibration, nvm_dir: str | Path | None = None, version: str | None = None) -> Startup:
@@ -97,7 +103,12 @@ def make_ecu(cal: Calibration, db: Database, nvm_dir: str | Path | None = None) 
         discarded=st.discarded,
         checked=st.checked,
     )
-    return Ecu(st.cal, db, control), st
+    ecu = Ecu(st.cal, db, control)
+    if st.nvm is not None:
+        from ecu_fdi.shell.memory import restore
+
+        st = dataclasses.replace(st, restored=restore(ecu, st.nvm))
+    return ecu, st
 
 
 def persist(out: TickOutput, nvm: Nvm | None) -> None:

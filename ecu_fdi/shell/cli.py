@@ -200,6 +200,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no table")
     _common(p)
 
+    p = sub.add_parser(
+        "monitor",
+        help="watch a CAN bus live: residuals, ECU state, DTCs, load and learning, frame rates and rejects",
+        description="A live terminal view of a CAN bus, from the frames on it alone: the ECU's residuals\n"
+        "against their thresholds, its test states, the DTCs with their status bits and texts,\n"
+        "the load estimate and the learning progress; per message id the frame rate, and the\n"
+        "frames that do not decode or fail their E2E checks (CRC, alive counter).",
+        epilog="""\
+examples:
+  ecu-fdi monitor                                   # socketcan vcan0, redrawn 4 times a second
+  ecu-fdi monitor --interface socketcan --channel can0 --refresh-hz 10
+  ecu-fdi monitor --duration 10 > snapshot.txt      # not a terminal: one view, at the end
+  fdi-hil scenarios/single/ks1.toml --monitor       # the bench in one process, watched in real time
+
+Ctrl-C (or SIGTERM) ends it, exit 0. Any python-can interface works; a python-can
+'virtual' bus does not cross processes, so to watch the in-process bench use
+fdi-hil --monitor. Rates are frames per second over the last --window seconds, timed
+by arrival here. 'crc', 'cnt', 'lost' count E2E failures a receiver sees (CRC wrong,
+alive counter repeated or out of sequence, frames missing by a counter jump), 'bad'
+frames that do not decode (wrong length, CAN FD, bad content); the ECU's own receive
+counts are its FDI_BusStats.
+""",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--interface", default="socketcan", help="python-can interface (default: socketcan)")
+    p.add_argument("--channel", default="vcan0", help="channel (default: vcan0)")
+    p.add_argument("--refresh-hz", type=float, default=4.0, metavar="HZ", help="redraws per second (default 4)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument(
+        "--window", type=float, default=1.0, metavar="S", help="sliding window of the frame rates (default 1 s)"
+    )
+    p.add_argument("--dbc", metavar="FILE.dbc", help="bus contract (default: dbc/fdi_vehicle.dbc)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+
     p = sub.add_parser("dtcs", help="print the DTC table")
     p.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     return parser
@@ -452,8 +486,14 @@ def _write_json(path: str, obj: dict) -> None:
         raise FdiError(f"{path}: cannot write report: {exc.strerror}") from None
 
 
+def cmd_monitor(args: argparse.Namespace) -> int:
+    from ecu_fdi.shell.monitor import run_monitor
+
+    return run_monitor(args)
+
+
 def main(argv: list[str] | None = None) -> int:
-    handlers = {"replay": cmd_replay, "run": cmd_run, "learn": cmd_learn, "dtcs": cmd_dtcs}
+    handlers = {"replay": cmd_replay, "run": cmd_run, "learn": cmd_learn, "dtcs": cmd_dtcs, "monitor": cmd_monitor}
     args = build_parser().parse_args(argv)
     return guarded(handlers[args.command], args, "ecu-fdi")
 

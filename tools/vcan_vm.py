@@ -102,6 +102,7 @@ INSMOD_ORDER: tuple[str, ...] = (
     "9p",
     "can",
     "can-raw",
+    "can-isotp",  # the kernel ISO-TP socket under the UDS server (ecu_fdi/shell/uds.py)
     "can-dev",
     "vcan",
     "sch_tbf",  # a token-bucket qdisc on vcan0 makes a full TX queue (ENOBUFS) for the tests

@@ -26,6 +26,7 @@ def test_codes_are_unique_24_bit_numbers_and_texts():
         ("B1234-56", 0x923456),
         ("U0100-87", 0xC10087),
         ("U3000-48", 0xF00048),
+        ("U3000-44", 0xF00044),
     ],
 )
 def test_j2012_text_and_number(text, number):
@@ -83,6 +84,17 @@ def test_each_sensor_node_has_network_codes_for_timeout_and_invalid_data():
 def test_overrun_has_its_own_network_code():
     assert dtc.OVERRUN.code == "U3000-48"
     assert dtc.OVERRUN.kind is dtc.Kind.ECU
+
+
+def test_an_unreadable_dtc_memory_has_the_control_modules_data_memory_code():
+    d = dtc.MEMORY_LOST
+    assert (d.code, d.dtc) == ("U3000-44", 0xF00044) and d.dtc & 0xFF == dtc.FTB_DATA_MEMORY == 0x44
+    assert d.kind is dtc.Kind.ECU and d.subject == "ECU"
+    assert d.severity is dtc.Severity.MAINTENANCE_ONLY and not d.warning_indicator
+    assert d.text == "Control module: DTC memory unreadable, defaults used"
+    assert dtc.by_code("U3000-44") is d and d is not dtc.OVERRUN
+    # appended last: the Dem slots of the other rows did not move
+    assert dtc.DTC_TABLE[-1] is d and dtc.DTC_TABLE[-2] is dtc.BASELINE_DISCARDED
 
 
 def test_severity_and_lamp_follow_the_kind():

@@ -12,8 +12,9 @@ two bytes are the base code, the third the failure-type byte (FTB, J2012-DA):
 * bits 11-0: three hex digits. ``0x5A1092`` is ``C1A10-92``.
 
 Why these codes, failure-type bytes and severities (manufacturer chassis codes for the
-parts, U codes per sensor node, U3000-48 for a missed deadline; "check at next halt" with
-the lamp for a suspension fault): ``docs/contract.md#dtc-code-layout``.
+parts, U codes per sensor node, U3000-48 for a missed deadline, U3000-44 for a DTC memory
+that could not be read; "check at next halt" with the lamp for a suspension fault):
+``docs/contract.md#dtc-code-layout`` and ``docs/contract.md#the-dtc-table``.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ FTB_INVALID_DATA = 0x81  # invalid serial data received
 FTB_SUPERVISION_SW = 0x48  # supervision software failure
 FTB_PLAUSIBILITY = 0x64  # signal plausibility failure
 FTB_INCOMPATIBLE_CONFIG = 0x56  # invalid / incompatible configuration
+FTB_DATA_MEMORY = 0x44  # data memory failure
 
 
 class Severity(enum.IntEnum):
@@ -230,6 +232,20 @@ def _table() -> tuple[DtcDef, ...]:
             "until the car is learned again",
         )
     )
+    # last, so that the slots of the rows above stay where they were
+    rows.append(
+        DtcDef(
+            make_dtc("U", "3000", FTB_DATA_MEMORY),
+            Kind.ECU,
+            "ECU",
+            Severity.MAINTENANCE_ONLY,
+            False,
+            "Control module: DTC memory unreadable, defaults used",
+            "at start-up the DTC memory in non-volatile memory could not be read (corrupt, truncated, or of "
+            "another DTC table): every DTC starts from its default (status 0x50, no counters, no snapshots), "
+            "so the DTCs of earlier trips are lost",
+        )
+    )
     return tuple(rows)
 
 
@@ -240,9 +256,10 @@ _BY_CODE = {d.dtc: d for d in DTC_TABLE}
 _BY_COMPONENT = {d.subject: d for d in DTC_TABLE if d.kind is Kind.COMPONENT}
 _BY_NODE = {(d.subject, d.dtc & 0xFF): d for d in DTC_TABLE if d.kind is Kind.COMM}
 
-#: The not-isolable suspension DTC and the ECU overrun DTC.
+#: The not-isolable suspension DTC, the ECU overrun DTC and the ECU's unreadable DTC memory.
 NOT_ISOLABLE: DtcDef = next(d for d in DTC_TABLE if d.kind is Kind.NOT_ISOLABLE)
-OVERRUN: DtcDef = next(d for d in DTC_TABLE if d.kind is Kind.ECU)
+OVERRUN: DtcDef = next(d for d in DTC_TABLE if d.code == "U3000-48")
+MEMORY_LOST: DtcDef = next(d for d in DTC_TABLE if d.code == "U3000-44")
 #: The baseline DTCs: learning refused (implausible values), stored baseline discarded.
 BASELINE_IMPLAUSIBLE: DtcDef = next(d for d in DTC_TABLE if d.code == "C1A40-64")
 BASELINE_DISCARDED: DtcDef = next(d for d in DTC_TABLE if d.code == "C1A41-56")

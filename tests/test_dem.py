@@ -18,8 +18,8 @@ from ecu_fdi.contract.uds import (
     status_text,
 )
 from ecu_fdi.core.calibration import DemConfig
-from ecu_fdi.core.dem import Dem, Report, TestResult, ticks
-from ecu_fdi.core.dtc import DTC_TABLE, OVERRUN, component_dtc, node_dtc
+from ecu_fdi.core.dem import Dem, Report, Snapshot, TestResult, ticks
+from ecu_fdi.core.dtc import DTC_TABLE, OVERRUN, DtcError, Kind, component_dtc, node_dtc
 
 DT = 0.005
 # 10 ticks to fail, 20 to pass for the suspension class; 4 / 8 for comm
@@ -245,3 +245,357 @@ def test_a_new_failure_carries_no_stale_estimate():
         events += dem.process(failed, est={slot: float("nan")})
     rising = [e for e in events if e.status & 0x01 and not e.previous & 0x01]
     assert rising and rising[0].est_change != rising[0].est_change  # NaN
+
+
+# -- what a DTC keeps: counters, snapshots, ControlDTCSetting, persistence ------------------------
+
+KS1_SLOT = DTC_TABLE.index(component_dtc("Ks1"))
+
+
+def _snap(t, residual=1, estimate=-0.05, cycle=0):
+    return Snapshot(t, cycle, 12.5, 1400.0, residual, 0.5 * residual, 2.0, estimate)
+
+
+def _episode(dem, n_failed, n_passed=20, dtc=KS1):
+    """``n_failed`` failed reports then ``n_passed`` passed ones; the slots newly failed on the way."""
+    new = []
+    for _ in range(n_failed):
+        dem.step([Report(dtc, F)])
+        new += dem.new_failures
+    for _ in range(n_passed):
+        dem.step([Report(dtc, P)])
+        assert dem.new_failures == []
+    return new
+
+
+def test_occurrence_counts_qualified_failures_across_episodes_and_saturates():
+    rng = np.random.default_rng(11)
+    dem = Dem(CFG, DT)
+    expected = 0
+    for n_failed in rng.integers(1, 25, 60):
+        new = _episode(dem, int(n_failed))
+        qualified = n_failed >= 10  # F = 10 ticks; jump-up restarts each episode from 0
+        assert new == ([KS1_SLOT] if qualified else [])
+        expected += int(qualified)
+        assert dem.occurrence[KS1_SLOT] == expected
+    assert 0 < expected < 60
+    # a failure that stays qualified is one occurrence however long it lasts
+    feed(dem, KS1, F, 500)
+    assert dem.occurrence[KS1_SLOT] == expected + 1
+    feed(dem, KS1, P, 20)
+    for _ in range(300):
+        _episode(dem, 10)
+    assert dem.occurrence[KS1_SLOT] == 255
+    assert all(dem.occurrence[i] == 0 for i in range(dem.n) if i != KS1_SLOT)
+
+
+def test_fault_detection_counter_is_scaled_to_minus_128_plus_127():
+    dem = Dem(CFG, DT)  # suspension class: F = 10, P = 20
+    assert dem.fdc(KS1_SLOT) == 0
+    fdcs = []
+    for _ in range(10):
+        feed(dem, KS1, F, 1)
+        fdcs.append(dem.fdc(KS1_SLOT))
+    assert fdcs == [round(127 * c / 10) for c in range(1, 11)] and fdcs[-1] == 127
+    feed(dem, KS1, P, 10)  # jump-down to 0, then -1 .. -10
+    assert dem.fdc(KS1_SLOT) == -64
+    feed(dem, KS1, P, 10)
+    assert dem.fdc(KS1_SLOT) == -128
+    # the overrun's class fails on one report: 127 at once
+    feed(dem, OVERRUN.dtc, F, 1)
+    assert dem.fdc(dem.slot(OVERRUN.dtc)) == 127
+
+
+def test_max_fdc_is_the_largest_since_the_last_clear():
+    dem = Dem(CFG, DT)
+    feed(dem, KS1, F, 5)
+    assert dem.max_fdc[KS1_SLOT] == round(127 * 5 / 10) == 64
+    feed(dem, KS1, P, 20)  # down to -128: the maximum stays
+    assert dem.max_fdc[KS1_SLOT] == 64 and dem.fdc(KS1_SLOT) == -128
+    feed(dem, KS1, F, 3)
+    assert dem.max_fdc[KS1_SLOT] == 64
+    feed(dem, KS1, F, 7)  # qualified failed
+    assert dem.max_fdc[KS1_SLOT] == 127
+    dem.restart_operation_cycle()  # the counter restarts, the maximum is kept
+    assert dem.fdc(KS1_SLOT) == 0 and dem.max_fdc[KS1_SLOT] == 127
+    dem.clear()
+    assert dem.max_fdc[KS1_SLOT] == 0
+
+
+def test_cycles_since_failed_counts_the_cycles_ended_after_the_last_failing_one():
+    dem = Dem(CFG, DT)
+    assert dem.cycles_since_failed[KS1_SLOT] is None  # never failed
+    dem.restart_operation_cycle()
+    assert dem.cycles_since_failed[KS1_SLOT] is None
+    feed(dem, KS1, F, 10)
+    assert dem.cycles_since_failed[KS1_SLOT] == 0  # during the failing cycle
+    feed(dem, KS1, P, 20)
+    dem.end_operation_cycle()
+    assert dem.cycles_since_failed[KS1_SLOT] == 0  # at the end of the failing cycle
+    dem.start_operation_cycle()
+    for n in (1, 2):
+        feed(dem, KS1, P, 20)  # tested and passed
+        dem.restart_operation_cycle()
+        assert dem.cycles_since_failed[KS1_SLOT] == n
+    dem.restart_operation_cycle()  # not tested at all: a cycle ended all the same
+    assert dem.cycles_since_failed[KS1_SLOT] == 3
+    feed(dem, KS1, F, 10)  # fails again
+    assert dem.cycles_since_failed[KS1_SLOT] == 0
+    dem.restart_operation_cycle()
+    assert dem.cycles_since_failed[KS1_SLOT] == 0
+    for _ in range(300):
+        dem.restart_operation_cycle()
+    assert dem.cycles_since_failed[KS1_SLOT] == 255
+    dem.clear(KS1)
+    assert dem.cycles_since_failed[KS1_SLOT] is None
+
+
+def test_operation_cycle_counts_the_cycles_started():
+    dem = Dem(CFG, DT)
+    assert dem.operation_cycle == 0
+    dem.end_operation_cycle()
+    assert dem.operation_cycle == 0
+    dem.start_operation_cycle()
+    dem.restart_operation_cycle()
+    assert dem.operation_cycle == 2
+    dem.clear()
+    assert dem.operation_cycle == 2  # a clear is no new cycle
+
+
+def test_failed_cycles_aging_and_healing_are_public_and_count_as_before():
+    dem = Dem(dataclasses.replace(CFG, confirm_cycles=2), DT)
+    feed(dem, KS1, F, 10)
+    assert dem.failed_cycles[KS1_SLOT] == 1 and not dem.status(KS1) & CONFIRMED_DTC
+    dem.restart_operation_cycle()
+    feed(dem, KS1, F, 10)
+    assert dem.failed_cycles[KS1_SLOT] == 2 and dem.status(KS1) & CONFIRMED_DTC
+    feed(dem, KS1, P, 20)
+    dem.restart_operation_cycle()  # failed in it: nothing ages
+    assert (dem.aging[KS1_SLOT], dem.healing[KS1_SLOT]) == (0, 0)
+    feed(dem, KS1, P, 20)
+    dem.restart_operation_cycle()
+    assert (dem.failed_cycles[KS1_SLOT], dem.aging[KS1_SLOT], dem.healing[KS1_SLOT]) == (0, 1, 1)
+
+
+def test_confirmation_threshold_per_kind_defaults_to_the_calibration():
+    dem = Dem(CFG, DT)
+    assert dem.confirm_at == [CFG.confirm_cycles] * dem.n
+    dem = Dem(CFG, DT, confirm_cycles={Kind.COMM: 2})
+    (ev,) = feed(dem, LOST_BMU, F, 4)
+    assert not ev.status & CONFIRMED_DTC  # comm: two cycles
+    (ev,) = feed(dem, KS1, F, 10)
+    assert ev.status & CONFIRMED_DTC  # the others: the calibration's one cycle
+    dem.restart_operation_cycle()
+    feed(dem, LOST_BMU, P, 8)
+    (ev,) = feed(dem, LOST_BMU, F, 4)
+    assert ev.status & CONFIRMED_DTC
+    with pytest.raises(DtcError, match="expected a Kind mapped to an integer 1..255"):
+        Dem(CFG, DT, confirm_cycles={Kind.COMM: 0})
+
+
+def test_snapshot_1_is_the_first_failure_and_2_the_latest():
+    dem = Dem(CFG, DT)
+    assert dem.snapshots[KS1_SLOT] == {}
+    for t in (1.0, 2.0, 3.0):
+        assert _episode(dem, 10) == [KS1_SLOT]
+        dem.capture(KS1_SLOT, _snap(t))
+        assert dem.snapshots[KS1_SLOT][1] == _snap(1.0)
+        assert dem.snapshots[KS1_SLOT][2] == _snap(t)
+    assert dem.new_failures == []  # emptied by the next step
+    with pytest.raises(DtcError, match="expected a Snapshot, got dict"):
+        dem.capture(KS1_SLOT, {"t": 1.0})
+    # emptied by the next process() too
+    failed = np.zeros(dem.n, dtype=np.int8)
+    failed[KS1_SLOT] = F
+    for _ in range(10):
+        dem.process(failed)
+    assert dem.new_failures == [KS1_SLOT]
+    dem.process(failed)
+    assert dem.new_failures == []
+
+
+def test_clear_resets_status_counters_and_snapshots():
+    rng = np.random.default_rng(5)
+    dem = Dem(CFG, DT)
+    for tick in range(2000):
+        results = rng.integers(0, 3, dem.n).astype(np.int8)
+        dem.process(results)
+        for i in dem.new_failures:
+            dem.capture(i, _snap(tick * DT, cycle=dem.operation_cycle))
+        if tick % 500 == 499:
+            dem.restart_operation_cycle()
+    # with the random results every DTC may fail: make sure some did
+    assert sum(dem.occurrence) > 0 and any(dem.snapshots)
+    revision = dem.revision
+    dem.clear()
+    assert dem.revision > revision
+    assert dem.status_bytes.tolist() == [STATUS_AFTER_CLEAR] * dem.n
+    assert dem.occurrence == dem.max_fdc == dem.failed_cycles == dem.aging == dem.healing == [0] * dem.n
+    assert dem.cycles_since_failed == [None] * dem.n
+    assert dem.snapshots == [{}] * dem.n
+    assert dem.counter.tolist() == [0] * dem.n and dem.new_failures == []
+
+
+def test_recording_off_freezes_status_and_counters():
+    dem = Dem(CFG, DT)
+    feed(dem, KS1, F, 5)
+    before = (dem.status_bytes.tolist(), dem.counter.tolist(), dem.revision, dem.max_fdc[KS1_SLOT])
+    dem.set_recording(False)
+    assert feed(dem, KS1, F, 100) == [] and feed(dem, LOST_BMU, F, 100) == []
+    failed = np.full(dem.n, int(F), dtype=np.int8)
+    assert all(dem.process(failed) == () for _ in range(50))
+    assert dem.new_failures == []
+    assert (dem.status_bytes.tolist(), dem.counter.tolist(), dem.revision, dem.max_fdc[KS1_SLOT]) == before
+    # the cycles and a clear still apply while recording is off
+    dem.restart_operation_cycle()
+    assert dem.operation_cycle == 1
+    dem.set_recording(True)
+    # the same results, taken at once: no change of result is needed to wake the Dem up
+    events = []
+    for _ in range(10):
+        events += dem.process(failed)
+    assert KS1 in {e.dtc for e in events} and dem.status(KS1) & TEST_FAILED
+
+
+def test_revision_moves_with_the_persistent_state_only():
+    dem = Dem(CFG, DT)
+    assert dem.revision == 0
+    nothing = np.zeros(dem.n, dtype=np.int8)
+    dem.process(nothing)
+    feed(dem, KS1, NC, 10)
+    assert dem.revision == 0  # not completed: no-op ticks
+    passed = np.full(dem.n, int(P), dtype=np.int8)
+    for _ in range(5):
+        dem.process(passed)
+    assert dem.revision == 0  # a counter on its way down is not stored
+    revisions = []
+    for _ in range(300):
+        dem.process(passed)
+        revisions.append(dem.revision)
+    assert revisions[-1] > 0  # the statuses changed (0x50 -> 0x00)
+    assert revisions[-1] == revisions[-100]  # then settled: the idle ticks change nothing
+    r = dem.revision
+    feed(dem, KS1, F, 1)
+    assert dem.revision == r + 1  # the max FDC rose
+    feed(dem, KS1, F, 9)
+    assert dem.revision > r + 1 and dem.status(KS1) & TEST_FAILED
+    r = dem.revision
+    feed(dem, KS1, F, 50)  # saturated, settled
+    assert dem.revision == r
+    dem.capture(KS1_SLOT, _snap(1.0))
+    assert dem.revision == r + 1
+    dem.start_operation_cycle()
+    assert dem.revision > r + 1
+    r = dem.revision
+    dem.set_recording(False)
+    dem.set_recording(True)
+    assert dem.revision == r
+    dem.clear()
+    r = dem.revision
+    dem.clear()  # nothing left to change: still a new revision, a clear always asks for a write
+    assert dem.revision == r + 1
+
+
+def _busy_dem(seed):
+    """A Dem after a seeded random history of reports, cycles and snapshots."""
+    rng = np.random.default_rng(seed)
+    dem = Dem(CFG, DT)
+    results = np.zeros(dem.n, dtype=np.int8)
+    for tick in range(4000):
+        flip = rng.random(dem.n) < 0.03
+        results = np.where(flip, rng.integers(0, 3, dem.n), results).astype(np.int8)
+        dem.process(results)
+        for i in dem.new_failures:
+            estimate = float("nan") if i % 2 else float(rng.normal(0, 0.1))
+            dem.capture(i, Snapshot(tick * DT, dem.operation_cycle, float("nan"), 1400.0, i % 8, 1.0, 2.0, estimate))
+        if tick % 700 == 699:
+            dem.restart_operation_cycle()
+    dem.process(results)
+    return dem
+
+
+def test_record_round_trip_through_json_applies_the_power_up_rule():
+    import json
+
+    dem = _busy_dem(3)
+    record = dem.to_record()
+    text = json.dumps(record, allow_nan=False)  # strict JSON: NaN fields are null
+    assert json.dumps(dem.to_record(), allow_nan=False) == text  # deterministic
+    assert record["dtcs"] == [d.dtc for d in DTC_TABLE]
+    assert any(s & TEST_FAILED for s in record["status"]) and any(record["snapshots"])
+    fresh = Dem(CFG, DT)
+    fresh.restore(json.loads(text))
+    got = fresh.to_record()
+    # the power-up: testFailed and testFailedThisOperationCycle cleared, testNotCompletedThisOperationCycle set
+    keep = PENDING_DTC | CONFIRMED_DTC | TEST_FAILED_SINCE_LAST_CLEAR | TEST_NOT_COMPLETED_SINCE_LAST_CLEAR
+    keep |= WARNING_INDICATOR_REQUESTED
+    assert got["status"] == [(s & keep) | TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE for s in record["status"]]
+    assert not any(s & (TEST_FAILED | TEST_FAILED_THIS_OPERATION_CYCLE) for s in got["status"])
+    assert got["operation_cycle"] == record["operation_cycle"] + 1  # a new cycle starts at power-up
+    assert got["revision"] == record["revision"]
+    for key in ("occurrence", "max_fdc", "cycles_since_failed", "failed_cycles", "aging", "healing", "snapshots"):
+        assert got[key] == record[key], key
+    assert fresh.counter.tolist() == [0] * fresh.n and fresh.active() == []
+    assert fresh.snapshots[next(i for i, s in enumerate(dem.snapshots) if s)][1].t >= 0.0
+    # and it runs on: a fault still present fails again after its debounce time, one more occurrence
+    occurrence = fresh.occurrence[KS1_SLOT]
+    feed(fresh, KS1, F, 10)
+    assert fresh.status(KS1) & TEST_FAILED and fresh.occurrence[KS1_SLOT] == min(occurrence + 1, 255)
+
+
+def test_restore_refuses_another_table_and_malformed_records_and_changes_nothing():
+    import json
+
+    record = json.loads(json.dumps(_busy_dem(4).to_record(), allow_nan=False))
+    other = Dem(CFG, DT, DTC_TABLE[:-1])
+    with pytest.raises(DtcError, match=f"expected the {len(DTC_TABLE) - 1} DTCs of this table.*another DTC table"):
+        other.restore(record)
+    dem = Dem(CFG, DT)
+    with pytest.raises(DtcError, match="another DTC table"):
+        dem.restore({**record, "dtcs": list(reversed(record["dtcs"]))})
+    n = dem.n
+    bad = [
+        ([], "expected a dict"),
+        ({k: v for k, v in record.items() if k != "aging"}, "expected the keys"),
+        ({**record, "format": "ecu_fdi.dem/0"}, "expected format"),
+        ({**record, "status": record["status"][:-1]}, f"status: expected a list of {n} values"),
+        ({**record, "occurrence": [256] * n}, r"occurrence\[0\]: expected an integer 0..255, got 256"),
+        ({**record, "max_fdc": [True] * n}, r"max_fdc\[0\]: expected an integer -128..127"),
+        ({**record, "cycles_since_failed": ["x"] * n}, r"cycles_since_failed\[0\]"),
+        ({**record, "revision": -1}, "revision: expected an integer >= 0"),
+        ({**record, "snapshots": [{"3": {}}] * n}, "expected an object with the records '1' and/or '2'"),
+        ({**record, "snapshots": [{"1": {"t": 1.0}}] * n}, "expected an object with the fields t, cycle"),
+    ]
+    snap = {
+        "t": 1.0,
+        "cycle": 0,
+        "speed": None,
+        "mass": 1400.0,
+        "residual": 9,
+        "value": 1,
+        "threshold": 2,
+        "estimate": None,
+    }
+    bad.append(({**record, "snapshots": [{"1": snap}] * n}, r"residual: expected an integer 0..7, got 9"))
+    bad.append(
+        ({**record, "snapshots": [{"2": {**snap, "residual": 1, "t": None}}] * n}, "t: expected a finite number")
+    )
+    before = dem.to_record()
+    for rec, message in bad:
+        with pytest.raises(DtcError, match=message):
+            dem.restore(rec)
+        assert dem.to_record() == before
+    ok = {**snap, "residual": 1}
+    dem.restore({**record, "snapshots": [{"1": ok, "2": ok}] * n})
+    assert dem.snapshots[0][1].speed != dem.snapshots[0][1].speed  # null: NaN
+    assert dem.snapshots[0][1].value == 1.0 and isinstance(dem.snapshots[0][1].value, float)
+
+
+def test_restore_turns_recording_on_and_starts_the_counters_at_zero():
+    dem = _busy_dem(6)
+    record = dem.to_record()
+    dem.set_recording(False)
+    feed(dem, KS1, F, 3)
+    dem.restore(record)
+    assert dem.recording and dem.counter.tolist() == [0] * dem.n
+    assert dem.fdc(KS1_SLOT) == 0

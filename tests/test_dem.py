@@ -599,3 +599,35 @@ def test_restore_turns_recording_on_and_starts_the_counters_at_zero():
     dem.restore(record)
     assert dem.recording and dem.counter.tolist() == [0] * dem.n
     assert dem.fdc(KS1_SLOT) == 0
+
+
+# -- through Diagnostics and the core -------------------------------------------------------------
+
+
+def test_memory_lost_result_is_set_once_and_held():
+    from ecu_fdi.core.calibration import load_calibration
+    from ecu_fdi.core.diagnostics import Diagnostics
+    from ecu_fdi.core.dtc import MEMORY_LOST
+
+    diag = Diagnostics(load_calibration())
+    nodes = np.zeros(6, dtype=np.int8)
+
+    def tick():
+        return diag.step(np.zeros(7), np.zeros((7, 8)), np.zeros(7, dtype=bool), None, nodes, False)
+
+    for _ in range(10):
+        tick()
+    assert diag.dem.status(MEMORY_LOST.dtc) == 0x50  # not completed while the shell said nothing
+    diag.set_memory_result(TestResult.FAILED)
+    (ev,) = [e for e in tick().events if e.dtc == MEMORY_LOST.dtc]
+    assert ev.status & TEST_FAILED and not ev.status & WARNING_INDICATOR_REQUESTED
+    diag.reset()  # a power cycle of a trace: the start-up read is not repeated, the result holds
+    diag.dem.restart_operation_cycle()
+    tick()
+    assert diag.dem.status(MEMORY_LOST.dtc) & TEST_FAILED_THIS_OPERATION_CYCLE
+    diag.set_memory_result(TestResult.PASSED)
+    for _ in range(int(load_calibration().dem.ecu_pass_s / DT) + 1):
+        tick()
+    assert not diag.dem.status(MEMORY_LOST.dtc) & TEST_FAILED
+    with pytest.raises(ValueError, match="expected a TestResult"):
+        diag.set_memory_result(3)

@@ -22,6 +22,7 @@ from ecu_fdi.core.dtc import (
     BASELINE_DISCARDED,
     BASELINE_IMPLAUSIBLE,
     DTC_TABLE,
+    MEMORY_LOST,
     NOT_ISOLABLE,
     OVERRUN,
     component_dtc,
@@ -61,7 +62,10 @@ class Diagnostics:
       pass while it is OK (an enable condition holds them not completed until the node was
       OK once or ``comm_startup_s`` passed). A node that stops never makes a suspension DTC:
       its residuals become unusable, so their tests are not completed;
-    * overrun DTC: fails on an overrun tick, passes otherwise.
+    * overrun DTC: fails on an overrun tick, passes otherwise;
+    * baseline DTCs: the learning control's results (:meth:`set_baseline_results`);
+    * DTC memory DTC (U3000-44): the shell's result of reading the DTC memory at start-up
+      (:meth:`set_memory_result`), held until it reports another; not completed until then.
     """
 
     def __init__(self, cal: Calibration, fsm: np.ndarray = FSM) -> None:
@@ -76,7 +80,9 @@ class Diagnostics:
         self._overrun = idx[OVERRUN.dtc]
         self._implausible = idx[BASELINE_IMPLAUSIBLE.dtc]
         self._discarded = idx[BASELINE_DISCARDED.dtc]
-        self._baseline_dirty = False
+        self._memory = idx[MEMORY_LOST.dtc]
+        self._memory_result = _NC  # until the shell says how its start-up read went
+        self._outside_dirty = False  # a result set from outside (baseline, memory) changed since the last tick
         self._missing = np.array([idx[node_dtc(n, "missing").dtc] for n in SENSOR_NODES], dtype=np.intp)
         self._invalid = np.array([idx[node_dtc(n, "invalid").dtc] for n in SENSOR_NODES], dtype=np.intp)
         self._comp_rows = self.evaluator.comp_rows
@@ -95,6 +101,7 @@ class Diagnostics:
         self.tick = 0
         self._seen_ok = np.zeros(len(SENSOR_NODES), dtype=bool)
         self._results = np.zeros(self.dem.n, dtype=np.int8)
+        self._results[self._memory] = self._memory_result  # the start-up read is not repeated
         self._comm_key: tuple | None = None
         self._comp_key: tuple | None = None
         self._nis_cands: tuple[str, ...] | None = None
@@ -115,7 +122,24 @@ class Diagnostics:
         if res[self._implausible] != implausible or res[self._discarded] != discarded:
             res[self._implausible] = implausible
             res[self._discarded] = discarded
-            self._baseline_dirty = True
+            self._outside_dirty = True
+
+    def set_memory_result(self, result: int) -> None:
+        """The result of U3000-44 (DTC memory unreadable), from the shell at start-up.
+
+        FAILED when the stored DTC memory could not be read (or was refused) and the Dem
+        started from its defaults; PASSED when it was read and restored, or there was none
+        to read (a first start). It holds from the next tick until the shell reports
+        another result; a power cycle of a trace (``DiagnoserCore.power_cycle``) does not
+        read the memory again, so it keeps it.
+        """
+        value = int(result)
+        if value not in (_NC, _PASSED, _FAILED):
+            raise ValueError(f"DTC memory result: expected a TestResult (0, 1 or 2), got {result!r}")
+        self._memory_result = value
+        if self._results[self._memory] != value:
+            self._results[self._memory] = value
+            self._outside_dirty = True
 
     def step(
         self,
@@ -138,8 +162,8 @@ class Diagnostics:
             ev.version,
         )
         res = self._results
-        dirty = self._baseline_dirty  # did any monitor's result change since the last tick?
-        self._baseline_dirty = False
+        dirty = self._outside_dirty  # did any monitor's result change since the last tick?
+        self._outside_dirty = False
         est: dict[int, float] | None = None
         cands: dict[int, tuple[str, ...]] | None = None
         named = iso.component if iso.decided else None

@@ -1,6 +1,8 @@
 """Dem: counter debouncing (AUTOSAR) and the UDS status byte (ISO 14229-1 D.2)."""
 
 import dataclasses
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -631,3 +633,82 @@ def test_memory_lost_result_is_set_once_and_held():
     assert not diag.dem.status(MEMORY_LOST.dtc) & TEST_FAILED
     with pytest.raises(ValueError, match="expected a TestResult"):
         diag.set_memory_result(3)
+
+
+def test_a_real_damper_fault_captures_its_snapshot_through_the_ecu():
+    """The stored Bs2 +5 % trace (3-10 s) of the golden data, replayed through the Ecu."""
+    import gzip
+    import math
+
+    from ecu_fdi.contract.logio import read_trace
+    from ecu_fdi.contract.names import RESIDUALS
+    from ecu_fdi.core.ecu import Ecu, FrameTicker
+    from ecu_fdi.core.signature import FSM
+
+    path = Path(__file__).parent / "golden" / "inputs" / "bs2.log.gz"
+    ecu = Ecu()
+    ticker = FrameTicker(ecu)
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "bs2.log"
+        log.write_bytes(gzip.decompress(path.read_bytes()))
+        for frame in read_trace(log):
+            ticker.feed(frame)
+    ticker.finish()
+    dem = ecu.core.diagnostics.dem
+    bs2 = dem.slot(component_dtc("Bs2").dtc)
+    assert dem.occurrence[bs2] == 1 and dem.max_fdc[bs2] == 127
+    snap = dem.snapshots[bs2]
+    assert snap[1] == snap[2]  # one failure: both records hold it
+    s = snap[1]
+    column = [j + 1 for j in range(len(RESIDUALS)) if FSM[j, 5]]
+    assert s.residual in column and s.residual == 5  # Bs2's only residual
+    assert 3.0 < s.t < 10.0 and s.cycle == 0
+    assert math.isfinite(s.threshold) and s.threshold > 0 and math.isfinite(s.value)
+    assert math.isfinite(s.estimate) and 0.0 < s.estimate < 0.1  # +5 % injected
+    assert s.mass == ecu.cal.vehicle.m and math.isfinite(s.speed)
+    # every DTC that ever failed has its snapshot, and no other does
+    assert [bool(x) for x in dem.snapshots] == [n > 0 for n in dem.occurrence]
+
+
+def test_the_snapshot_residual_is_the_largest_statistic_of_the_dtc_signature():
+    from types import SimpleNamespace
+
+    from ecu_fdi.core.ecu import Ecu
+
+    core = Ecu().core
+    dem = core.diagnostics.dem
+    nan = float("nan")
+    values = np.full(20, nan)
+    values[8] = 13.0  # BodyVx
+    inp = SimpleNamespace(t=7.5, values=values, valid=np.ones(20, dtype=bool))
+    rs = SimpleNamespace(r=np.arange(1.0, 8.0) * 10)
+    stat = np.array([9.0, nan, nan, nan, 1.2, -3.0, 2.0])  # Res1 the largest of all; Res6 of Bs1's column
+    d = SimpleNamespace(stat=stat, thresholds=np.arange(1.0, 8.0), estimates=np.linspace(-0.4, 0.3, 8))
+    bs1, bmu = dem.slot(component_dtc("Bs1").dtc), dem.slot(LOST_BMU)
+    dem.new_failures = [bs1, bmu]
+    core._capture(inp, rs, d)
+    assert dem.snapshots[bs1][1] == Snapshot(7.5, 0, 13.0, core.cal.vehicle.m, 6, 60.0, 6.0, d.estimates[4])
+    s = dem.snapshots[bmu][1]
+    assert (s.residual, s.value, s.threshold, s.speed) == (1, 10.0, 1.0, 13.0) and s.estimate != s.estimate
+    # nothing completed: residual 0; an invalid speed channel: unknown
+    inp.valid[8] = False
+    d.stat = np.full(7, nan)
+    dem.new_failures = [bmu]
+    core._capture(inp, rs, d)
+    s = dem.snapshots[bmu][2]
+    assert s.residual == 0 and s.value != s.value and s.threshold != s.threshold and s.speed != s.speed
+
+
+def test_events_made_outside_a_tick_go_out_with_the_next_one():
+    from ecu_fdi.core.ecu import Ecu
+
+    ecu = Ecu()
+    dem = ecu.core.diagnostics.dem
+    feed(dem, OVERRUN.dtc, F, 1)
+    events = dem.clear(OVERRUN.dtc)  # e.g. a ClearDiagnosticInformation between two ticks
+    assert len(events) == 1
+    ecu.core.queue_events(events)
+    ecu.core.queue_events(())
+    out = ecu.tick(0.0025)
+    assert out.events[: len(events)] == events
+    assert ecu.tick(0.0075).events == ()

@@ -32,19 +32,28 @@ Besides, per tick (``docs/method.md#load-of-each-trip``, ``#baseline-learning``)
   clears the learning and adopts a learned baseline (:meth:`DiagnoserCore.adopt`); its
   state goes out in ``FDI_LearnStatus``, the load in ``FDI_Load``/``FDI_LoadInertia``, and
   a baseline adopted (to store) or cleared (to erase) in the ``TickOutput``.
+
+At a tick where the Dem qualified a DTC failed (``Dem.new_failures``, only ever at a tick
+with DTC events), the core captures its freeze frame (:meth:`DiagnoserCore._capture`,
+``docs/method.md#what-a-dtc-keeps``); the other ticks pay nothing for it.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from cantools.database.can import Database
 
+from ecu_fdi.contract.names import CHANNEL_INDEX, COMPONENTS
 from ecu_fdi.core.calibration import Calibration
-from ecu_fdi.core.diagnostics import Diagnostics
+from ecu_fdi.core.dem import Snapshot
+from ecu_fdi.core.diagnostics import Diagnostics, DiagResult
+from ecu_fdi.core.dtc import component_dtc
 from ecu_fdi.core.learnctl import COMMAND_MESSAGE, COMMAND_SIGNAL, BaselineControl
 from ecu_fdi.core.learning import BaselineLearner, LearnResult
 from ecu_fdi.core.load import LoadEstimate, LoadEstimator
-from ecu_fdi.core.residuals import ResidualGenerator
+from ecu_fdi.core.residuals import ResidualGenerator, ResidualSample
 from ecu_fdi.core.tick import TickInput, TickOutput
 from ecu_fdi.core.tx import LoadView, Transmitter
 
@@ -77,6 +86,10 @@ class DiagnoserCore:
         tx = self.tx
         self.control = control or BaselineControl(cal, db)
         self._load_states = tx.load_states
+        # freeze frames: the component of each component DTC's slot, the body's longitudinal speed channel
+        dem = self.diagnostics.dem
+        self._slot_component = {dem.slot(component_dtc(c).dtc): k for k, c in enumerate(COMPONENTS)}
+        self._speed_channel = CHANNEL_INDEX["BodyVx"]
 
     # -- parameter uncertainty and the load -------------------------------------------------
 
@@ -161,8 +174,15 @@ class DiagnoserCore:
         self.diagnostics.reset()
         if self.load is not None:
             self.load.reset()
-        self._pending = self.diagnostics.dem.restart_operation_cycle()
+        self._pending += self.diagnostics.dem.restart_operation_cycle()
         self.tick = 0
+
+    def queue_events(self, events: tuple) -> None:
+        """DTC status changes made outside a tick (a clear or an operation cycle ended by a
+        diagnostic request): they go out with the next tick's frames, before its own events,
+        as those of a power cycle do."""
+        if events:
+            self._pending = self._pending + tuple(events)
 
     def step(self, inp: TickInput) -> TickOutput:
         if inp.overrun:
@@ -184,6 +204,8 @@ class DiagnoserCore:
         if self._feed_z:
             self.evaluator.feed_body(rs.Z)
         d = self.diagnostics.step(rs.r, rs.S, usable, rs.scale, inp.node_status, inp.overrun)
+        if d.events and self.diagnostics.dem.new_failures:  # a new failure is a status change: an event
+            self._capture(inp, rs, d)
         learning = None
         if self.learner is not None:
             self.learner.step(rs)
@@ -247,6 +269,38 @@ class DiagnoserCore:
             self._overrun_unreported = False
         self.tick += 1
         return out
+
+    def _capture(self, inp: TickInput, rs: ResidualSample, d: DiagResult) -> None:
+        """The freeze frame of every DTC the Dem qualified failed at this tick (``Dem.capture``).
+
+        ``residual``: for a component DTC, the residual of its signature-matrix column with
+        the largest |normalised statistic| at this tick; for another DTC, the largest of all
+        residuals; 0 (value and threshold NaN) when none of them completed. ``estimate``:
+        the component's identified relative change at this tick (NaN if none, and for the
+        other DTCs).
+        """
+        dem = self.diagnostics.dem
+        k = self._speed_channel
+        speed = float(inp.values[k]) if inp.valid[k] else math.nan  # a stale sample is not the speed now
+        load = self.load
+        # the trip's estimated sprung mass once the load estimator is ready; until then (and
+        # without [load]) the calibration's vehicle mass, the one the residuals use meanwhile
+        mass = float(load.estimate.m) if load is not None and load.ready else float(self.cal.vehicle.m)
+        size = np.abs(d.stat)  # NaN where not completed
+        for slot in dem.new_failures:
+            comp = self._slot_component.get(slot)
+            if comp is None:
+                candidates, estimate = size, math.nan
+            else:
+                candidates, estimate = np.where(self.evaluator.comp_rows[comp], size, np.nan), float(d.estimates[comp])
+            if np.isnan(candidates).all():
+                residual, value, threshold = 0, math.nan, math.nan
+            else:
+                j = int(np.nanargmax(candidates))
+                residual, value, threshold = j + 1, float(rs.r[j]), float(d.thresholds[j])
+            dem.capture(
+                slot, Snapshot(float(inp.t), dem.operation_cycle, speed, mass, residual, value, threshold, estimate)
+            )
 
     def _load_view(self) -> LoadView:
         """FDI_Load / FDI_LoadInertia of this tick."""

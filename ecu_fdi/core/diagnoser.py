@@ -158,6 +158,16 @@ class DiagnoserCore:
         self._load_applied = False
         self._base_uncertainty()
 
+    def set_tolerance(self, theta: tuple[float, ...]) -> None:
+        """The operator's tolerance per component (UDS 0xFD20): the evaluation restarts on it,
+        with the parameter bounds it had (the calibration's, or the trip's load)."""
+        self.diagnostics.set_tolerance(theta)
+        self.evaluator = self.diagnostics.evaluator
+        if self._load_applied:
+            self._apply_load(self.load.estimate)
+        else:
+            self._base_uncertainty()
+
     def learning_progress(self) -> np.ndarray | None:
         """(11,) progress per learned parameter (``ecu_fdi.core.learning.PARAMS``), None if not learning."""
         return None if self.learner is None else self.learner.progress()
@@ -254,6 +264,7 @@ class DiagnoserCore:
             alarms=np.array(d.alarms),
             completed=np.array(d.completed),
             estimates=np.array(d.estimates),
+            stat=np.array(d.stat),
             events=events,
             frames=tuple(frames),
             load=load.estimate if load is not None else None,

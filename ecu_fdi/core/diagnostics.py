@@ -9,6 +9,7 @@ alarms to DTCs") gives the reasons.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -69,7 +70,8 @@ class Diagnostics:
     """
 
     def __init__(self, cal: Calibration, fsm: np.ndarray = FSM) -> None:
-        self.cal = cal
+        self.cal = self._base_cal = cal
+        self._tolerance: tuple[float, ...] | None = None  # the operator's theta_min (set_tolerance)
         self.evaluator = Evaluator(cal, fsm)
         self.isolator = Isolator(cal.evaluation, cal.ecu.dt, fsm)
         self.dem = Dem(cal.dem, cal.ecu.dt, DTC_TABLE)
@@ -109,12 +111,29 @@ class Diagnostics:
 
     def set_calibration(self, cal: Calibration) -> None:
         """Evaluate against ``cal`` from now on (an adopted baseline): a new evaluator and a
-        fresh isolation; the Dem and the other monitors keep their state."""
+        fresh isolation; the Dem and the other monitors keep their state. An operator's
+        tolerance (:meth:`set_tolerance`) stays in force over the new calibration."""
+        self._base_cal = cal
+        if self._tolerance is not None:
+            cal = dataclasses.replace(cal, evaluation=dataclasses.replace(cal.evaluation, theta_min=self._tolerance))
         self.cal = cal
         self.evaluator = Evaluator(cal, self.evaluator.fsm)
-        self.isolator.reset()
+        self.isolator = Isolator(cal.evaluation, cal.ecu.dt, self.evaluator.fsm)
         self._comp_key = None
         self._nis_cands = None
+
+    def tolerance(self) -> tuple[float, ...]:
+        """The relevance tolerance ``theta_min`` per component in force (Ks1..Bs4, relative)."""
+        return tuple(float(x) for x in self.cal.evaluation.theta_min)
+
+    def set_tolerance(self, theta: tuple[float, ...]) -> None:
+        """The operator's tolerance (UDS DID 0xFD20): ``theta_min`` per component from now on,
+        over this and every later calibration; the evaluation restarts on it."""
+        theta = tuple(float(x) for x in theta)
+        if len(theta) != N_COMP or not all(0.0 < x < 1.0 for x in theta):
+            raise ValueError(f"tolerance: expected {N_COMP} relative changes in (0, 1), got {theta}")
+        self._tolerance = theta
+        self.set_calibration(self._base_cal)
 
     def set_baseline_results(self, implausible: int, discarded: int) -> None:
         """This tick's results of the baseline DTCs (C1A40-64, C1A41-56), from the learning control."""

@@ -76,3 +76,4 @@ class TickOutput:
     learning: np.ndarray | None = None  # (11,) baseline learning progress while learning, else None
     store_baseline: Baseline | None = None  # a baseline adopted at this tick: the shell stores it durably
     erase_baseline: bool = False  # the learned baseline was cleared at this tick: the shell erases it
+    stat: np.ndarray | None = None  # (7,) normalised test statistics (> 1 significant), NaN if not completed

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 from ecu_fdi.contract.errors import FdiError
 from ecu_fdi.core.dcm import BASELINE_BLOCK, DEM_BLOCK, SETTINGS_BLOCK, Write
+from ecu_fdi.core.dem import TestResult
 from ecu_fdi.core.dtc import DtcError
 from ecu_fdi.shell.nvm import Nvm
 
@@ -191,7 +192,7 @@ def restore(ecu, nvm: Nvm) -> Restored:
             loaded = True
         except (DtcError, KeyError, TypeError, ValueError) as exc:
             problem = f"{DEM_BLOCK}: {exc}"
-    ecu.core.diagnostics.set_memory_result(problem is not None)
+    ecu.core.diagnostics.set_memory_result(int(TestResult.FAILED if problem is not None else TestResult.PASSED))
     tolerance, settings_problem = None, None
     s = nvm.read(SETTINGS_BLOCK)
     if s.problem is not None:

@@ -179,8 +179,8 @@ def uds_client(transport: str, channel: str, timeout: float, functional: bool = 
     txid = FUNCTIONAL_REQUEST_ID if functional else PHYSICAL_REQUEST_ID
     if functional:
         address = isotp.AsymmetricAddress(
-            tx_addr=isotp.Address(mode, txid=txid, rxid=RESPONSE_ID),
-            rx_addr=isotp.Address(mode, txid=PHYSICAL_REQUEST_ID, rxid=RESPONSE_ID),
+            tx_addr=isotp.Address(mode, txid=txid, tx_only=True),
+            rx_addr=isotp.Address(mode, rxid=RESPONSE_ID, rx_only=True),
         )
     else:
         address = isotp.Address(mode, txid=txid, rxid=RESPONSE_ID)
@@ -228,14 +228,41 @@ def _call(fn: Callable[[], object]) -> str:
 
 def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
     """Every request of the matrix, in order (the ECU's state carries from one to the next)."""
-    from udsoncan import Request
 
     from ecu_fdi.contract.uds import DIDS, ROUTINES, security_key
 
     rows: list[Row] = []
 
     def raw(client, payload: str) -> Callable[[], object]:
-        return lambda: client.send_request(Request.from_payload(bytes.fromhex(payload.replace(" ", ""))))
+        """A request udsoncan's service classes cannot build (a wrong length, an unknown SID):
+        sent on the client's own connection; the answer must be ``7F SID NRC`` (0x78 waited
+        out) or a positive answer that udsoncan's Response parser accepts."""
+        from udsoncan import Response
+        from udsoncan.exceptions import InvalidResponseException, NegativeResponseException, TimeoutException
+
+        data = bytes.fromhex(payload.replace(" ", ""))
+
+        def go():
+            conn = client.conn
+            conn.empty_rxqueue()
+            conn.send(data)
+            while True:
+                answer = conn.wait_frame(timeout=timeout, exception=False)
+                if answer is None:
+                    raise TimeoutException("no answer")
+                if answer[0] == 0x7F:
+                    if len(answer) != 3 or answer[1] != data[0]:
+                        raise InvalidResponseException(Response.from_payload(answer))
+                    if answer[2] == 0x78:
+                        continue
+                    resp = Response.from_payload(answer)
+                    resp.code = answer[2]
+                    raise NegativeResponseException(resp)
+                if answer[0] != (data[0] + 0x40) & 0xFF:
+                    raise InvalidResponseException(Response.from_payload(answer))
+                return Response.from_payload(answer)
+
+        return go
 
     with uds_client(transport, channel, timeout) as c:
 
@@ -506,7 +533,10 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             rows.append(Row(service, request, "def", "-", expected, _call(fn)))
 
         frow("functional 0x3E", "3E 00 @7DF", "positive", lambda: f.tester_present())
-        frow("functional 0x22", "22 F1 95 @7DF", "positive", lambda: f.read_data_by_identifier([0xF195]))
+        # single-frame answers: a multi-frame answer to a functional request needs the tester's
+        # flow control on the physical id 0x7E0 (ISO 15765-4), which a functional client does not send
+        frow("functional 0x22", "22 F1 86 @7DF", "positive", lambda: f.read_data_by_identifier([0xF186]))
+        frow("functional 0x19 01", "19 01 08 @7DF", "positive", lambda: f.get_number_of_dtc_by_status_mask(0x08))
         for req, what in (
             ("83", "0x11 suppressed"),
             ("10 02", "0x12 suppressed"),
@@ -520,6 +550,10 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
 
 def run(transport: str, timeout: float, channel: str | None = None) -> list[Row]:
     """Start the ECU, run the matrix, stop the ECU."""
+    import logging
+
+    for name in ("UdsClient", "isotp"):  # the matrix says it all (timeouts are rows)
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
     with tempfile.TemporaryDirectory() as tmp:
         with live_ecu(transport, Path(tmp), channel) as (_live, ch):
             return matrix(transport, ch, timeout)

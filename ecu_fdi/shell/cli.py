@@ -54,11 +54,19 @@ examples:
   ecu-fdi run --interface socketcan --channel vcan0
   ecu-fdi run --interface socketcan --channel can0 --duration 60
 
+  ecu-fdi run --interface socketcan --channel vcan0 --nvm nvm/   # and in another terminal:
+  fdi-tester --interface socketcan --channel vcan0 dtcs --snapshots
+
 Runs the core at the calibration's fixed rate (default 200 Hz) on a monotonic clock with
 absolute deadlines, counts overruns (reported in FDI_Status and as DTC U3000-48) and
 stops cleanly on SIGINT/SIGTERM. On socketcan, frames are timed by the kernel's receive
 stamps, the ones `candump -L` records: `ecu-fdi replay REC.log --time-scale X` of such a
 record runs the core on the same inputs (bit for bit, unless a tick overran).
+
+It answers UDS on ISO-TP (requests 0x7E0 physical, 0x7DF functional; answers 0x7E8):
+docs/uds.md is the contract (services, DIDs, routines, security). With --nvm DIR its DTC
+memory (statuses, counters, snapshots), learned baseline and settings survive a restart
+and a pulled fuse; without it the ECU remembers nothing across runs.
 """
 
 
@@ -90,9 +98,10 @@ def _nvm(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--nvm",
         metavar="DIR",
-        help="non-volatile memory directory: a baseline learned on the bus (FDI_LearnRequest) is stored there "
-        "and used from the next start (it takes precedence over --calibration's vehicle values); "
-        "without it the ECU keeps no memory across runs",
+        help="non-volatile memory directory (docs/uds.md#non-volatile-memory): the DTC memory (statuses, "
+        "counters, snapshots), a baseline learned on the bus (FDI_LearnRequest or UDS routine 0x0201; it takes "
+        "precedence over --calibration's vehicle values) and the operator's settings are stored there and "
+        "used from the next start; without it the ECU keeps no memory across runs",
     )
 
 
@@ -185,6 +194,19 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="frame time: the bus's receive timestamp (SocketCAN: the kernel's, as candump records it) "
         "or the arrival in this process; auto = bus on socketcan, arrival otherwise",
+    )
+    p.add_argument(
+        "--uds",
+        choices=("auto", "kernel", "python", "off"),
+        default="auto",
+        help="the UDS server's ISO-TP: kernel (the CAN_ISOTP socket, module can-isotp), python (can-isotp's "
+        "user-space stack, on any interface) or off; auto = kernel on socketcan (python if the module is "
+        "missing), python otherwise",
+    )
+    p.add_argument(
+        "--serial",
+        default="FDI-0000000000001",
+        help="ECU serial number, as DID 0xF18C answers it (16 ASCII characters; default: %(default)s)",
     )
     _nvm(p)
     _common(p)
@@ -286,6 +308,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - started
     if res.frames_in == 0:
         raise reader.error(f"no frames: {reader.no_frames()}")
+    if startup.nvm is not None:  # the drive ended: its operation cycle too, and the DTC memory is written
+        from ecu_fdi.core.dcm import DEM_BLOCK
+
+        dem = ecu.core.diagnostics.dem
+        dem.end_operation_cycle()
+        startup.nvm.write(DEM_BLOCK, dem.to_record())
     if args.out:
         with CandumpWriter(args.out) as w:
             for f in res.out_frames:
@@ -305,6 +333,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not args.quiet:
         if startup.discarded:
             print(f"baseline: {startup.discarded} (DTC C1A41-56)")
+        r = startup.restored
+        if r is not None and r.dem_problem:
+            print(f"DTC memory: {r.dem_problem}: starting empty (DTC U3000-44)")
         lines = res.dtcs.timeline_lines(every_change=args.verbose)
         print(f"DTC timeline ({len(lines)} changes):" if lines else "DTC timeline: no DTC failed")
         for line in lines:
@@ -345,8 +376,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise FdiError(f"--time-scale: expected a positive number, got {args.time_scale}")
     cal, db = _load(args)
     ecu, startup = make_ecu(cal, db, args.nvm)
-    if startup.discarded:
-        print(f"ecu-fdi: baseline: {startup.discarded} (DTC C1A41-56)", file=sys.stderr)
+    _say_startup(startup)
     stamps = args.timestamps if args.timestamps != "auto" else ("bus" if args.interface == "socketcan" else "arrival")
     bus = open_bus(args.interface, args.channel)
     try:
@@ -355,19 +385,45 @@ def cmd_run(args: argparse.Namespace) -> int:
         bus.shutdown()  # this command opened the bus, so it closes it (after the loop's Notifier stopped)
 
 
+def _say_startup(startup) -> None:
+    """What the start-up discarded or could not read, on stderr (each also has its DTC)."""
+    if startup.discarded:
+        print(f"ecu-fdi: baseline: {startup.discarded} (DTC C1A41-56)", file=sys.stderr)
+    r = startup.restored
+    if r is not None and r.dem_problem:
+        print(f"ecu-fdi: DTC memory: {r.dem_problem}: starting empty (DTC U3000-44)", file=sys.stderr)
+    if r is not None and r.settings_problem:
+        print(f"ecu-fdi: settings: {r.settings_problem}: ignored, the calibration's are used", file=sys.stderr)
+
+
 def _run_live(args: argparse.Namespace, cal, db, ecu, bus, stamps: str, startup) -> int:
+    from ecu_fdi.core.dcm import Identity
     from ecu_fdi.shell.live import LiveEcu
-    from ecu_fdi.shell.startup import persist
+    from ecu_fdi.shell.startup import make_ecu
+    from ecu_fdi.shell.uds import LiveServices
     from ecu_fdi.shell.verdict import DtcMonitor
 
-    live = LiveEcu(bus, ecu, time_scale=args.time_scale, stamps=stamps)
+    def rebuild():  # ECUReset: the ECU afresh from the calibration and what the NvM holds
+        new, st = make_ecu(cal, db, args.nvm)
+        _say_startup(st)
+        print("  ECU reset (UDS 0x11): restarted from its calibration and non-volatile memory", flush=True)
+        return new
+
+    services = LiveServices(
+        rebuild,
+        nvm=startup.nvm,
+        uds=args.uds,
+        interface=args.interface,
+        channel=args.channel,
+        identity=Identity(serial=args.serial),
+    )
+    live = LiveEcu(bus, ecu, time_scale=args.time_scale, stamps=stamps, services=[services])
     live.install_signal_handlers()
     dtcs = DtcMonitor(db)
 
     def watch(out):
-        if out.store_baseline is not None or out.erase_baseline:
-            persist(out, startup.nvm)  # rare (a learning adopted or cleared): the tick waits for the fsync
-            print(f"  baseline: {ecu.core.control.message}", flush=True)
+        if out.store_baseline is not None or out.erase_baseline:  # written by the NvM keeper's thread
+            print(f"  baseline: {live.ecu.core.control.message}", flush=True)
         for f in out.frames:
             n = len(dtcs.main_timeline)
             dtcs.on_frame(f)
@@ -375,11 +431,18 @@ def _run_live(args: argparse.Namespace, cal, db, ecu, bus, stamps: str, startup)
                 print("  " + dtcs.timeline_lines()[-1], flush=True)
 
     print(
-        f"ecu-fdi: running on {args.interface}:{args.channel} at {cal.ecu.rate_hz:g} Hz (Ctrl-C stops)",
+        f"ecu-fdi: running on {args.interface}:{args.channel} at {cal.ecu.rate_hz:g} Hz, UDS {args.uds} (Ctrl-C stops)",
         file=sys.stderr,
         flush=True,
     )
     live.run(duration_s=args.duration, on_tick=watch, start_on_traffic=args.start_on_traffic)
+    ecu = live.ecu  # the one running at the end (an ECUReset rebuilds it)
+    server = services.server
+    if server is not None:
+        print(
+            f"UDS: {server.answered} answers over {services.transport_kind}, {live.restarts} ECU resets",
+            file=sys.stderr,
+        )
     fr = ecu.receiver.report()
     print(
         f"ticks {live.ticks}, overruns {live.overruns} (late but caught up {live.late_ticks}, worst "

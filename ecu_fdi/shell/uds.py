@@ -296,6 +296,7 @@ class LiveServices:
     def start(self, live, notifier: can.Notifier) -> None:
         from ecu_fdi.shell.memory import MemoryKeeper
 
+        self._live = live
         if self.nvm is not None:
             self.keeper = MemoryKeeper(live.ecu, self.nvm)
         if self.uds != "off":
@@ -328,7 +329,11 @@ class LiveServices:
         live.replace(ecu)
 
     def stop(self) -> None:
+        """A clean stop is the end of the operation cycle (pending, aging and healing move on),
+        written with the rest; a SIGKILL or a pulled fuse leaves the cycle open, which ages
+        nothing: the next start opens a new one either way."""
         if self.server is not None:
             self.server.close()
         if self.keeper is not None:
+            self._live.ecu.core.diagnostics.dem.end_operation_cycle()
             self.keeper.close()

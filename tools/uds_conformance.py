@@ -498,7 +498,11 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             "unlocked",
             "positive",
             None,
-            positive_with(lambda: c.get_dtc_by_status_mask(0x08), lambda r: expect(not r.service_data.dtcs) and r),
+            # C1A21-92 is gone; the communication DTCs come back at once (the ECU hears no sensor here)
+            positive_with(
+                lambda: c.get_dtc_by_status_mask(0x08),
+                lambda r: expect(BS2_DTC not in [d.id for d in r.service_data.dtcs]) and r,
+            ),
         )
         row("0x11 hard reset", "11 01", "ext", "unlocked", "positive", lambda: c.ecu_reset(1))
         row(

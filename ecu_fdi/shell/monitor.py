@@ -23,6 +23,7 @@ holds). The ECU's own receive counts come from its FDI_BusStats.
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import threading
@@ -56,16 +57,6 @@ from ecu_fdi.contract.uds import (
 )
 from ecu_fdi.core.dtc import DtcError, by_code, dtc_to_str
 
-#: The ECU's messages the view decodes (DBC names).
-ECU_MESSAGES = (
-    "FDI_Status",
-    "FDI_DTC",
-    "FDI_Residual",
-    "FDI_BusStats",
-    "FDI_LearnStatus",
-    "FDI_Load",
-    "FDI_LoadInertia",
-)
 #: Status bits that make a DTC worth a row: it failed at some point since the clear.
 _SHOWN_BITS = (
     TEST_FAILED
@@ -164,7 +155,10 @@ class MonitorState:
         self._est_na = na[0] * est.scale + est.offset if na else None
         self._est_lsb = abs(est.scale)
         res = db.get_message_by_name("FDI_Residual")
-        self._res_units = {j: res.get_signal_by_name(f"Res{j}_Value").unit or "" for j in range(1, len(RESIDUALS) + 1)}
+        values = {j: res.get_signal_by_name(f"Res{j}_Value") for j in range(1, len(RESIDUALS) + 1)}
+        self._res_units = {j: sig.unit or "" for j, sig in values.items()}
+        #: decimals of each residual: those of its DBC resolution (1e-4 m/s, 0.5 N)
+        self._res_digits = {j: max(0, -math.floor(math.log10(abs(sig.scale)))) for j, sig in values.items()}
         # what the bus showed
         self.frames = 0
         self.t_first: float | None = None
@@ -356,7 +350,7 @@ class MonitorState:
             if r is None:
                 table.add_row(name, "-", "-", unit, "-", Text("no frame yet", style="dim"), "-", "-", "-")
                 continue
-            digits = 4 if unit == "m/s" else 1
+            digits = self._res_digits[j]
             ratio = abs(r.value) / r.threshold if r.threshold > 0 else None
             test = Text("no", style="yellow") if r.not_completed else Text("yes", style="green")
             if r.not_completed:
@@ -596,6 +590,22 @@ def _count(n: int) -> Text:
 
 # -- the loops -----------------------------------------------------------------------------
 
+_WATCH_HINT = "Ctrl-C ends the monitor"
+
+
+def _end_line(console: Console) -> None:
+    """End the last line of the view: rich does on a terminal, not on a file or a pipe (where
+    Live prints the view once, at its end)."""
+    if not console.is_terminal:
+        console.line()
+
+
+def _footed(view: RenderableType, hint: str) -> RenderableType:
+    """The view with a short last line: the terminal echoes ^C after it, and the redraw at
+    the end must find the cursor on the view's last line (after a full-width line the echo
+    would wrap, scroll, and leave the view's first line doubled above it)."""
+    return Group(view, Text(hint, style="dim"))
+
 
 def watch_bus(
     bus: can.BusABC,
@@ -624,7 +634,7 @@ def watch_bus(
     n = 0
     try:
         with Live(
-            state.render(0.0),
+            _footed(state.render(0.0), _WATCH_HINT),
             console=console,
             auto_refresh=False,
             redirect_stdout=False,
@@ -644,11 +654,12 @@ def watch_bus(
                     msg = bus.recv(0)
                 now = clock()
                 if now >= next_draw:
-                    live.update(state.render(now - start), refresh=True)
+                    live.update(_footed(state.render(now - start), _WATCH_HINT), refresh=True)
                     next_draw = max(next_draw + period, now)
-            live.update(state.render(clock() - start), refresh=True)
+            live.update(state.render(clock() - start), refresh=True)  # ended: no hint any more
+        _end_line(live.console)
     except can.CanError as exc:
-        raise BusError(f"reading the bus: {exc}") from None
+        raise BusError(f"reading {state.source or 'the bus'}: {exc}") from None
     finally:
         for sig, old in handlers.items():
             signal.signal(sig, old)
@@ -707,26 +718,27 @@ class PacedView:
         self.scale = time_scale
         self.period = 1.0 / refresh_hz
         self._clock, self._sleep = clock, sleep
+        self.t = 0.0
         self._live = Live(
-            self.state.render(0.0), console=console, auto_refresh=False, redirect_stdout=False, redirect_stderr=False
+            self._view(), console=console, auto_refresh=False, redirect_stdout=False, redirect_stderr=False
         )
         self._origin: float | None = None  # wall time of run time 0
         self._next = 0.0
-        self.t = 0.0
 
     def __enter__(self) -> PacedView:
         self._live.__enter__()
         return self
 
     def __exit__(self, *exc) -> None:
-        try:
-            if exc[0] is None:
-                self._live.update(self.state.render(self.t), refresh=True)
-        finally:
-            self._live.__exit__(*exc)
+        self._live.update(self.state.render(self.t))  # the last view, without the hint: Live.stop draws it
+        self._live.__exit__(*exc)
+        _end_line(self._live.console)
 
     def on_frame(self, frame: Frame) -> None:
         self.state.on_frame(frame)
+
+    def _view(self) -> RenderableType:
+        return _footed(self.state.render(self.t), "Ctrl-C stops the run")
 
     def at(self, t: float) -> None:
         now = self._clock()
@@ -739,5 +751,5 @@ class PacedView:
             now += ahead
         self.t = t
         if now >= self._next:
-            self._live.update(self.state.render(t), refresh=True)
+            self._live.update(self._view(), refresh=True)
             self._next = now + self.period

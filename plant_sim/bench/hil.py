@@ -31,12 +31,17 @@ examples:
   fdi-hil scenarios/paper_fig16.toml --report report.json --plot fig16.png
   fdi-hil truth.toml --trace drive.log                # judge a recorded drive against its truth file
   fdi-hil scenarios/paper_fig17.toml --noise none
+  fdi-hil scenarios/single/ks1.toml --monitor        # watch it live (ecu-fdi monitor's view), in real time
   fdi-hil scenarios/nominal.toml --seed 3
   fdi-hil scenarios/paper_fig16.toml --interface socketcan --channel vcan0 --log bus.log --reference
   fdi-hil scenarios/nominal.toml --interface socketcan --extra-traffic 'cangen vcan0 -g 5' --time-scale 2
 
 On a real bus the plant and the ECU are separate processes and `candump -L` records the
 bus (--log keeps the record); `ecu-fdi replay bus.log --time-scale X` replays it.
+
+--monitor shows the bench's bus live in the terminal, as `ecu-fdi monitor` shows a real
+one, and paces the in-process run to real time (--time-scale X: X times slower, 0.5 twice
+as fast); times and rates on the screen are simulated. Ctrl-C stops the run (exit 130).
 
 The report's "checks" compare each injected fault with the detections: the right
 component confirmed within --max-latency s of onset, testFailed cleared within
@@ -87,7 +92,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=1.0,
         metavar="X",
-        help="non-virtual interfaces: run X times slower than real time",
+        help="non-virtual interfaces, and the virtual one with --monitor: run X times slower than real time "
+        "(default 1)",
+    )
+    p.add_argument(
+        "--monitor",
+        action="store_true",
+        help="virtual interface: watch the run live in the terminal (the view of `ecu-fdi monitor`), paced to "
+        "real time or --time-scale",
     )
     p.add_argument(
         "--extra-traffic",
@@ -138,6 +150,21 @@ def main(argv: list[str] | None = None) -> int:
 
 
 @contextmanager
+def watched(args, name: str):
+    """With ``--monitor``: the monitor's view of the bench's bus, the run paced at ``--time-scale``;
+    yields the hooks of :func:`~plant_sim.bench.inprocess.run_plant` (none without it)."""
+    if not args.monitor:
+        yield {}
+        return
+    from ecu_fdi.contract.dbc import default_database
+    from ecu_fdi.shell.monitor import PacedView
+
+    pace = "real time" if args.time_scale == 1 else f"1 simulated s per {args.time_scale:g} s"
+    with PacedView(default_database(), time_scale=args.time_scale, source=f"fdi-hil {name}, {pace}") as view:
+        yield {"on_frame": view.on_frame, "at": view.at}
+
+
+@contextmanager
 def sim_progress(total_s: float, desc: str, quiet: bool):
     """A progress bar in simulated seconds on stderr (none with ``quiet``); yields its update."""
     if quiet:
@@ -170,6 +197,11 @@ def _main(args) -> int:
         raise FdiError(
             "--extra-traffic and --reference: expected a real bus (--interface socketcan ...), got the virtual one"
         )
+    if args.monitor and args.interface != "virtual":
+        raise FdiError(
+            "--monitor: expected the virtual interface (the bench in one process); on a real bus, watch it "
+            f"with 'ecu-fdi monitor --interface {args.interface} --channel {args.channel}'"
+        )
     if not args.ref_tolerance > 0:
         raise FdiError(f"--ref-tolerance: expected a positive number of seconds, got {args.ref_tolerance}")
     path = Path(args.scenario)
@@ -200,13 +232,13 @@ def _main(args) -> int:
         from plant_sim.bench.plant import TracePlayer
 
         plant = TracePlayer(args.trace)  # the reader says what is wrong with the trace
-        with sim_progress(duration, f"{name} (recorded)", True) as progress:
-            res = run_plant(plant, cal=cal, channel=args.channel, log=args.log, progress=progress)
+        with sim_progress(duration, f"{name} (recorded)", True) as progress, watched(args, name) as hooks:
+            res = run_plant(plant, cal=cal, channel=args.channel, log=args.log, progress=progress, **hooks)
         duration = plant.t
     elif args.interface == "virtual":
         from plant_sim.bench.inprocess import run_virtual
 
-        with sim_progress(duration, name, args.quiet) as progress:
+        with sim_progress(duration, name, args.quiet or args.monitor) as progress, watched(args, name) as hooks:
             res = run_virtual(
                 scenario,
                 cal=cal,
@@ -216,6 +248,7 @@ def _main(args) -> int:
                 bench_faults=args.bench_faults,
                 log=args.log,
                 progress=progress,
+                **hooks,
             )
     else:
         if args.bench_faults:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 
 from ecu_fdi.contract.bus import open_bus
 from ecu_fdi.contract.dbc import default_database
@@ -34,11 +35,23 @@ class HilResult:
 
 
 def run_virtual(
-    scenario, *, cal=None, db=None, noise=None, seed=None, channel="vcan0", bench_faults=False, log=None, progress=None
+    scenario,
+    *,
+    cal=None,
+    db=None,
+    noise=None,
+    seed=None,
+    channel="vcan0",
+    bench_faults=False,
+    log=None,
+    progress=None,
+    on_frame=None,
+    at=None,
 ) -> HilResult:
     """A scenario's plant, the ECU and the bench in one process on the virtual bus, in simulated
     time. ``bench_faults``: the scenario's faults are injected by the bench over the bus
-    (``HIL_FaultInject`` at the window edges) instead of inside the plant."""
+    (``HIL_FaultInject`` at the window edges) instead of inside the plant. ``on_frame``, ``at``:
+    see :func:`run_plant`."""
     from plant_sim.runner import PlantSession
 
     db = db if db is not None else default_database()
@@ -49,15 +62,29 @@ def run_virtual(
         edges.sort()
         scenario = dataclasses.replace(scenario, faults=())
     plant = PlantSession(scenario, db=db, noise=noise, seed=seed)
-    return run_plant(plant, cal=cal, db=db, channel=channel, fault_edges=edges, log=log, progress=progress)
+    return run_plant(
+        plant, cal=cal, db=db, channel=channel, fault_edges=edges, log=log, progress=progress, on_frame=on_frame, at=at
+    )
 
 
 def run_plant(
-    plant: Plant, *, cal=None, db=None, channel="vcan0", fault_edges=(), log=None, progress=None
+    plant: Plant,
+    *,
+    cal=None,
+    db=None,
+    channel="vcan0",
+    fault_edges=(),
+    log=None,
+    progress=None,
+    on_frame: Callable[[Frame], None] | None = None,
+    at: Callable[[float], None] | None = None,
 ) -> HilResult:
     """Any :class:`~plant_sim.bench.plant.Plant`, the ECU and the bench in one process on the
     virtual bus, in the plant's time. ``fault_edges``: (t, component index, change, active)
-    commands the bench sends as ``HIL_FaultInject`` frames when the plant reaches t."""
+    commands the bench sends as ``HIL_FaultInject`` frames when the plant reaches t.
+    ``on_frame`` sees every frame on the bus (what the bench receives, and what it sends);
+    ``at(t)`` is called once the frames of plant time t are through (a live view paces and
+    redraws there: ``fdi-hil --monitor``)."""
     db = db if db is not None else default_database()
     edges = sorted(fault_edges)
     ecu = Ecu(cal, db)
@@ -84,17 +111,24 @@ def run_plant(
                 fr = from_message(msg)
                 dtcs.on_frame(fr)
                 resmon.on_frame(fr)
+                if on_frame is not None:
+                    on_frame(fr)
                 if writer:
                     writer.write(stamped(fr, LOG_START))
             while edges and edges[0][0] <= plant.t:
                 _, idx, change, active = edges.pop(0)
                 data = bench_tx.encode({"FI_Component": idx + 1, "FI_Change": change, "FI_Active": int(active)})
-                bench_bus.send(to_message(Frame(plant.t, bench_tx.message.frame_id, data)))
+                cmd = Frame(plant.t, bench_tx.message.frame_id, data)
+                bench_bus.send(to_message(cmd))
+                if on_frame is not None:
+                    on_frame(cmd)
                 if writer:
-                    writer.write(stamped(Frame(plant.t, bench_tx.message.frame_id, data), LOG_START))
+                    writer.write(stamped(cmd, LOG_START))
             # Plant: bench commands (and the ECU's frames, which it ignores)
             while (msg := plant_bus.recv(0)) is not None:
                 plant.handle_frame(from_message(msg))
+            if at is not None:
+                at(plant.t)
             if progress is not None and plant.t - last_t >= 0.5:
                 progress(plant.t - last_t)
                 last_t = plant.t

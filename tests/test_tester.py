@@ -360,8 +360,8 @@ def test_the_kernel_iso_tp_sockets_on_vcan0(capsys, faulty_ecu):
             base = ["--interface", "socketcan", "--channel", "vcan0", transport, "--timeout", TIMEOUT]
             assert main([*base, "--json", "read", "0xF195"]) == 0, capsys.readouterr().err
             assert json.loads(capsys.readouterr().out)[0]["value"] == ecu_fdi.__version__
-            assert main([*base, "dtcs", "--snapshots"]) == 0, capsys.readouterr().err  # multi-frame answers
-            out = capsys.readouterr().out
-            assert out.split(BS2_DTC, 1)[1].count("snapshotResidual") == 2
+            assert main([*base, "--json", "dtcs", "--snapshots"]) == 0, capsys.readouterr().err  # multi-frame
+            dtc = {d["dtc"]: d for d in json.loads(capsys.readouterr().out)["dtcs"]}[BS2_DTC]
+            assert [r["record"] for r in dtc["snapshots"]] == [1, 2] and len(dtc["extended"]) == 5
             assert main([*base, "write-tolerance", "6%"]) == 0, capsys.readouterr().err  # a multi-frame request
             assert "Bs4  6.00 %" in capsys.readouterr().out

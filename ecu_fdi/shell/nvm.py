@@ -158,8 +158,10 @@ class Nvm:
         return NvmRead(None, None, None)
 
     def erase(self, name: str) -> None:
-        """Remove block ``name`` (both copies), durably."""
-        for path in self.paths(name):
+        """Remove block ``name`` (both copies), durably: copy b first. A write cut short between
+        its copies leaves copy a newer than copy b, and a read takes copy a: removed first, it
+        would let a second cut, between the removals, bring back the older record of copy b."""
+        for path in reversed(self.paths(name)):
             try:
                 path.unlink()
             except FileNotFoundError:

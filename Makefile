@@ -1,5 +1,5 @@
 # User commands: `make demo`, `make test` (ruff, then pytest), `make test-vcan`, `make bench`, `make fuzz`,
-# `make golden` and `make lint`. All create .venv on a fresh clone.
+# `make kill-test`, `make golden` and `make lint`. All create .venv on a fresh clone.
 # `make test-vcan` runs only the tests marked vcan, on a real SocketCAN vcan0: through
 # tools/with-vcan, natively where vcan0 exists (or can be created as root), else inside the
 # emulated kernel of tools/vcan_vm.py (prepare it once: python3 tools/vcan_vm.py prepare);
@@ -9,7 +9,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-vcan bench golden lint fuzz
+.PHONY: demo test test-vcan bench golden lint fuzz kill-test
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -43,3 +43,7 @@ golden: $(STAMP)
 # Mutated frames through the receive path and the core (10^6 by default; FUZZ_ARGS="--frames N --seed S").
 fuzz: $(STAMP)
 	$(BIN)/python tools/fuzz.py $(FUZZ_ARGS)
+
+# SIGKILL the ECU at 1,000 points of its NvM writes, then check what it restarts with (KILL_ARGS="--points N --seed S").
+kill-test: $(STAMP)
+	$(BIN)/python tools/nvm_kill.py $(KILL_ARGS)

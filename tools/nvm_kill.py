@@ -637,8 +637,9 @@ class Summary:
         rows = [("points tried", len(self.outcomes))]
         kinds = self.kinds()
         rows += [(f"  hook {s}", kinds[f"hook {s}"]) for s in WRITE_STEPS]
-        rows += [(f"  {k}", kinds[k]) for k in ("random (killed)", "random (ended before the kill)")]
+        rows += [("  random (killed)", kinds["random (killed)"])]
         rows += [("    of which in a write", kinds["random (killed in a write)"])]
+        rows += [("  random (ended before the kill)", kinds["random (ended before the kill)"])]
         rows += [
             ("DTCs lost", self.total("lost")),
             ("DTCs invented", self.total("invented")),

@@ -577,6 +577,7 @@ def test_restore_refuses_another_table_and_malformed_records_and_changes_nothing
         "value": 1,
         "threshold": 2,
         "estimate": None,
+        "stat": None,
     }
     bad.append(({**record, "snapshots": [{"1": snap}] * n}, r"residual: expected an integer 0..7, got 9"))
     bad.append(
@@ -687,7 +688,7 @@ def test_the_snapshot_residual_is_the_largest_statistic_of_the_dtc_signature():
     bs1, bmu = dem.slot(component_dtc("Bs1").dtc), dem.slot(LOST_BMU)
     dem.new_failures = [bs1, bmu]
     core._capture(inp, rs, d)
-    assert dem.snapshots[bs1][1] == Snapshot(7.5, 0, 13.0, core.cal.vehicle.m, 6, 60.0, 6.0, d.estimates[4])
+    assert dem.snapshots[bs1][1] == Snapshot(7.5, 0, 13.0, core.cal.vehicle.m, 6, 60.0, 6.0, d.estimates[4], -3.0)
     s = dem.snapshots[bmu][1]
     assert (s.residual, s.value, s.threshold, s.speed) == (1, 10.0, 1.0, 13.0) and s.estimate != s.estimate
     # nothing completed: residual 0; an invalid speed channel: unknown

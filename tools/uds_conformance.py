@@ -156,6 +156,13 @@ def live_ecu(transport: str, workdir: Path, channel: str | None = None) -> Itera
     thread = threading.Thread(target=run, name="ecu", daemon=True)
     thread.start()
     try:
+        import time
+
+        deadline = time.monotonic() + 60.0  # the server listens once the loop ticks (a slow guest: seconds)
+        while live.ticks == 0 and thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if errors:
+            raise errors[0]
         yield live, channel
     finally:
         live.stop()

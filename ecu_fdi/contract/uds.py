@@ -232,7 +232,11 @@ SNAPSHOT_DIDS: tuple[Did, ...] = (
     Did(0xFD80, "snapshotTime", (Field("t", "I", 0.001, "s"), Field("cycle", "H"))),
     Did(0xFD81, "snapshotSpeed", (Field("speed", "H", 0.01, "m/s", 0xFFFF),)),
     Did(0xFD82, "snapshotMass", (Field("mass", "H", 0.1, "kg", 0xFFFF),)),
-    Did(0xFD83, "snapshotResidual", (Field("residual", "B"), Field("value", "f"), Field("threshold", "f"))),
+    Did(
+        0xFD83,
+        "snapshotResidual",
+        (Field("residual", "B"), Field("value", "f"), Field("threshold", "f"), Field("stat", "f")),
+    ),
     Did(0xFD84, "snapshotEstimate", (Field("estimate", "h", 1e-4, "1", 0x7FFF),)),
 )
 SNAPSHOT_DID_BY_NUMBER = {d.did: d for d in SNAPSHOT_DIDS}

@@ -105,7 +105,7 @@ class Answer:
 class Identity:
     """The ECU's identification DIDs (0xF18C, 0xF195)."""
 
-    serial: str = "FDI-0000000000001"
+    serial: str = "FDI-000000000001"
     software_version: str = ""
 
 
@@ -298,7 +298,7 @@ class Dcm:
             (_u(s.t, 0.001, 0xFFFFFFFF), min(int(s.cycle), 0xFFFF)),
             (_u(s.speed, 0.01, 0xFFFE, 0xFFFF),),
             (_u(s.mass, 0.1, 0xFFFE, 0xFFFF),),
-            (int(s.residual), _f32(s.value), _f32(s.threshold)),
+            (int(s.residual), _f32(s.value), _f32(s.threshold), _f32(s.stat)),
             (_s(s.estimate, 1e-4),),
         )
         return b"".join(

@@ -100,7 +100,8 @@ class Snapshot:
     """A freeze frame: the conditions at the tick a DTC was qualified failed.
 
     ``residual`` is 1..7 (Res1..Res7) or 0 when no residual applies; ``value`` and
-    ``threshold`` are that residual's value and threshold at the tick (NaN with 0).
+    ``threshold`` are that residual's value and threshold at the tick (NaN with 0), and
+    ``stat`` its normalised test statistic (what crossed 1: the windowed test, not the value).
     ``speed`` is the body's longitudinal speed (m/s), ``mass`` the sprung mass the
     diagnosis assumed (kg), ``estimate`` the identified relative change of a component;
     NaN where unknown.
@@ -114,6 +115,7 @@ class Snapshot:
     value: float  # residual units
     threshold: float  # residual units
     estimate: float  # relative change, NaN if none
+    stat: float = math.nan  # that residual's normalised test statistic (> 1 significant), NaN if none
 
     def to_dict(self) -> dict[str, float | int | None]:
         """JSON-ready fields (NaN as None: JSON has no NaN)."""

@@ -305,13 +305,12 @@ class DiagnoserCore:
             else:
                 candidates, estimate = np.where(self.evaluator.comp_rows[comp], size, np.nan), float(d.estimates[comp])
             if np.isnan(candidates).all():
-                residual, value, threshold = 0, math.nan, math.nan
+                residual, value, threshold, stat = 0, math.nan, math.nan, math.nan
             else:
                 j = int(np.nanargmax(candidates))
-                residual, value, threshold = j + 1, float(rs.r[j]), float(d.thresholds[j])
-            dem.capture(
-                slot, Snapshot(float(inp.t), dem.operation_cycle, speed, mass, residual, value, threshold, estimate)
-            )
+                residual, value, threshold, stat = j + 1, float(rs.r[j]), float(d.thresholds[j]), float(d.stat[j])
+            snap = Snapshot(float(inp.t), dem.operation_cycle, speed, mass, residual, value, threshold, estimate, stat)
+            dem.capture(slot, snap)
 
     def _load_view(self) -> LoadView:
         """FDI_Load / FDI_LoadInertia of this tick."""

@@ -205,8 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--serial",
-        default="FDI-0000000000001",
-        help="ECU serial number, as DID 0xF18C answers it (16 ASCII characters; default: %(default)s)",
+        default="FDI-000000000001",
+        help="ECU serial number, as DID 0xF18C answers it (up to 16 ASCII characters; default: %(default)s)",
     )
     _nvm(p)
     _common(p)
@@ -374,6 +374,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if args.time_scale <= 0:
         raise FdiError(f"--time-scale: expected a positive number, got {args.time_scale}")
+    if not (args.serial.isascii() and args.serial.isprintable() and 0 < len(args.serial) <= 16):
+        raise FdiError(f"--serial: expected 1 to 16 printable ASCII characters (DID 0xF18C), got {args.serial!r}")
     cal, db = _load(args)
     ecu, startup = make_ecu(cal, db, args.nvm)
     _say_startup(startup)

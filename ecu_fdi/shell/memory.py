@@ -110,6 +110,9 @@ class NvmWriter:
                 except OSError as exc:  # a full or failing disk: said, not fatal to the tick thread
                     ok, problem = False, f"NvM block {w.block}: write failed: {exc.strerror or exc}"
                     self.failures.append(problem)
+                except (ValueError, TypeError) as exc:  # a record JSON cannot hold (a non-finite number)
+                    ok, problem = False, f"NvM block {w.block}: record not storable: {exc}"
+                    self.failures.append(problem)
             if job.on_done is not None:
                 job.on_done(ok, problem)
             with self._cond:

@@ -26,6 +26,7 @@ import collections
 import os
 import queue
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -200,6 +201,7 @@ class UdsServer:
         self.clock = clock
         self.reset_requested = False
         self.answered = 0
+        self.internal_errors = 0  # requests a handler failed on (answered generalReject 0x10)
         self.latencies: collections.deque[float] = collections.deque(maxlen=10_000)
         self._pending: dict[int, tuple[int, float]] = {}  # job id -> (SID, last 0x78 time)
         self._job = 0
@@ -214,7 +216,13 @@ class UdsServer:
         requests = self.transport.poll()
         for functional, payload in requests:
             t0 = self.clock()
-            answer = dcm.handle(payload, functional, out.t)
+            try:
+                answer = dcm.handle(payload, functional, out.t)
+            except Exception as exc:  # a defect of a handler: refused, counted, the ECU ticks on
+                self.internal_errors += 1
+                if self.internal_errors == 1:
+                    print(f"ecu-fdi: UDS: internal error on {payload.hex(' ')}: {exc!r} (0x10)", file=sys.stderr)
+                answer = Answer(bytes((0x7F, payload[0], 0x10)))
             self._dispatch(payload[0] if payload else 0, answer)
             self.latencies.append(self.clock() - t0)
             if answer.reset:

@@ -44,7 +44,7 @@ from pathlib import Path
 import pytest
 from cantools.database.can import Database
 
-from ecu_fdi.contract.dbc import cycle_time_s, default_database
+from ecu_fdi.contract.dbc import cycle_time_s, default_database, is_diagnostic
 from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, e2e_spec
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import SENSOR_NODES
@@ -353,7 +353,7 @@ def consumed_messages(db: Database) -> dict:
     return {
         m.frame_id: m
         for m in db.messages
-        if any("FDI_ECU" in s.receivers for s in m.signals) and "FDI_ECU" not in m.senders
+        if any("FDI_ECU" in s.receivers for s in m.signals) and "FDI_ECU" not in m.senders and not is_diagnostic(db, m)
     }
 
 

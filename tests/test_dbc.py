@@ -9,7 +9,7 @@ import sys
 import cantools
 import pytest
 
-from ecu_fdi.contract.dbc import DEFAULT_DBC, ECU_NODE, cycle_time_s, load_database, message_attribute
+from ecu_fdi.contract.dbc import DEFAULT_DBC, ECU_NODE, cycle_time_s, is_diagnostic, load_database, message_attribute
 from ecu_fdi.contract.e2e import e2e_spec
 from ecu_fdi.contract.errors import ContractError
 from ecu_fdi.contract.frame import Frame
@@ -52,8 +52,19 @@ def test_sensor_frames_have_cycle_time_and_e2e(msg):
 
 
 def test_e2e_data_ids_are_unique():
-    ids = [message_attribute(DB, m, "E2E_DataID") for m in DB.messages]
+    # every message but the UDS ones, which ISO-TP carries (no counter, no CRC of ours)
+    ids = [message_attribute(DB, m, "E2E_DataID") for m in DB.messages if not is_diagnostic(DB, m)]
     assert len(ids) == len(set(ids)) and all(ids)
+
+
+def test_the_uds_messages_are_the_diagnostic_servers_addresses():
+    from ecu_fdi.contract.uds import FUNCTIONAL_REQUEST_ID, PHYSICAL_REQUEST_ID, RESPONSE_ID
+
+    diag = {m.frame_id: m for m in DB.messages if is_diagnostic(DB, m)}
+    assert set(diag) == {FUNCTIONAL_REQUEST_ID, PHYSICAL_REQUEST_ID, RESPONSE_ID}
+    assert diag[RESPONSE_ID].senders == [ECU_NODE]
+    assert all(m.senders == ["TESTER"] for i, m in diag.items() if i != RESPONSE_ID)
+    assert all(m.length == 8 and not m.is_extended_frame for m in diag.values())
 
 
 def test_every_consumed_channel_is_sent_to_the_ecu():
@@ -188,6 +199,9 @@ def test_send_types_are_the_vector_standard_ones():
         "HIL_FaultInject",
         "FDI_LearnRequest",
         "FDI_DTC",
+        "UDS_FunctionalRequest",  # on request: ISO-TP
+        "UDS_PhysicalRequest",
+        "UDS_Response",
     }
 
 

@@ -56,7 +56,7 @@ import can
 import pytest
 import vcan_gate
 
-from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.contract.dbc import default_database, is_diagnostic
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.logio import CandumpWriter, read_trace
 from ecu_fdi.contract.names import SENSOR_NODES
@@ -73,7 +73,7 @@ DT = CAL.ecu.dt
 SCALE = 20.0
 SCENARIO = FILES / "vcan_hil.toml"
 PROBE_ID = 0x7F0  # not in the DBC: marks the start and end of a recording
-ECU_IDS = frozenset(m.frame_id for m in DB.messages if "FDI_ECU" in m.senders)
+ECU_IDS = frozenset(m.frame_id for m in DB.messages if "FDI_ECU" in m.senders and not is_diagnostic(DB, m))
 DBC_IDS = frozenset(m.frame_id for m in DB.messages)
 PLANT_IDS = frozenset(m.frame_id for m in DB.messages if set(m.senders) & set(SENSOR_NODES))
 CONSUMED = bf.consumed_messages(DB)

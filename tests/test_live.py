@@ -28,7 +28,7 @@ import can
 import pytest
 from can.interfaces.virtual import VirtualBus
 
-from ecu_fdi.contract.dbc import ECU_NODE, default_database
+from ecu_fdi.contract.dbc import ECU_NODE, default_database, is_diagnostic
 from ecu_fdi.contract.frame import Frame, from_message, to_message
 from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.core.dtc import OVERRUN
@@ -43,7 +43,9 @@ CAL = load_calibration()
 DT = CAL.ecu.dt
 STATUS = DB.get_message_by_name("FDI_Status")
 CONSUMED = frozenset(
-    m.frame_id for m in DB.messages if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
+    m.frame_id
+    for m in DB.messages
+    if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders and not is_diagnostic(DB, m)
 )
 _channels = itertools.count()
 

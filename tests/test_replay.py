@@ -26,7 +26,7 @@ import bus_faults as bf
 import can
 import pytest
 
-from ecu_fdi.contract.dbc import ECU_NODE, default_database
+from ecu_fdi.contract.dbc import ECU_NODE, default_database, is_diagnostic
 from ecu_fdi.contract.e2e import E2EStatus, check, counter_of, e2e_spec
 from ecu_fdi.contract.logio import read_candump
 from ecu_fdi.core.calibration import load_calibration
@@ -44,9 +44,11 @@ SCENARIO = load_scenario(FAULT)
 INJECTED = SCENARIO.faults[0]
 
 CONSUMED = frozenset(
-    m.frame_id for m in DB.messages if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
+    m.frame_id
+    for m in DB.messages
+    if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders and not is_diagnostic(DB, m)
 )
-ECU_OUTPUT = {m.frame_id: m for m in DB.messages if ECU_NODE in m.senders}
+ECU_OUTPUT = {m.frame_id: m for m in DB.messages if ECU_NODE in m.senders and not is_diagnostic(DB, m)}
 REJECT_KEYS = {"crc", "counter", "timeout", "range", "dlc"}
 DETECTION_KEYS = {"component", "candidates", "dtc", "detected_s", "cleared_s", "estimated_change"}
 

@@ -34,7 +34,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from ecu_fdi.contract.dbc import ECU_NODE, default_database
+from ecu_fdi.contract.dbc import ECU_NODE, default_database, is_diagnostic
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import CHANNEL_INDEX, SENSOR_NODES
 from ecu_fdi.core.calibration import load_calibration
@@ -50,7 +50,9 @@ OVERRUN_CODE = OVERRUN.code
 
 #: Messages the ECU consumes, from the DBC: it receives a signal and is not a sender.
 CONSUMED = frozenset(
-    m.frame_id for m in DB.messages if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders
+    m.frame_id
+    for m in DB.messages
+    if any(ECU_NODE in s.receivers for s in m.signals) and ECU_NODE not in m.senders and not is_diagnostic(DB, m)
 )
 #: ...of which those with a deadline (cyclic: the sensors'); a command (FDI_LearnRequest) has none
 MONITORED = frozenset(i for i in CONSUMED if DB.get_message_by_frame_id(i).cycle_time)

@@ -47,7 +47,7 @@ import can
 import pytest
 import vcan_gate
 
-from ecu_fdi.contract.dbc import cycle_time_s, default_database
+from ecu_fdi.contract.dbc import cycle_time_s, default_database, is_diagnostic
 from ecu_fdi.contract.logio import read_trace
 from ecu_fdi.contract.names import SENSOR_NODES
 from ecu_fdi.core.calibration import load_calibration
@@ -62,7 +62,7 @@ DT = CAL.ecu.dt
 SCALE = 20.0
 STOP, CONT, KILL_ECU, KILL_PLANT, END = 0.8, 1.2, 2.5, 7.3, 7.7  # aimed at; the session records the real times
 FAULT = (4.5, 5.5)  # tests/files/vcan_faults.toml
-ECU_IDS = frozenset(m.frame_id for m in DB.messages if "FDI_ECU" in m.senders)
+ECU_IDS = frozenset(m.frame_id for m in DB.messages if "FDI_ECU" in m.senders and not is_diagnostic(DB, m))
 STATUS = DB.get_message_by_name("FDI_Status")
 STATS = DB.get_message_by_name("FDI_BusStats")
 RESIDUAL = DB.get_message_by_name("FDI_Residual")
@@ -277,7 +277,7 @@ def ticks_between_status(frames) -> list[int]:
 @pytest.mark.vcan
 def test_a_receive_burst_overflows_the_socket_buffer_the_ecu_flags_the_gap_and_recovers(session):
     s, at = session, session.at
-    plant_ids = {m.frame_id for m in DB.messages if "FDI_ECU" not in m.senders and "HIL_BENCH" not in m.senders}
+    plant_ids = {m.frame_id for m in DB.messages if set(m.senders) & set(SENSOR_NODES)}
     sent_in_stall = sum(1 for f in s.frames if f.arbitration_id in plant_ids and at["stop"] < f.timestamp < at["cont"])
     # far more than the ECU's receive buffer holds (a CAN frame costs some 100s of bytes of skb)
     assert sent_in_stall * 100 > s.rcvbuf, (sent_in_stall, s.rcvbuf)

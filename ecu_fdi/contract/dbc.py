@@ -51,6 +51,12 @@ def message_attribute(db: Database, message: Message, name: str) -> int | float 
     return None
 
 
+def is_diagnostic(db: Database, message: Message) -> bool:
+    """A UDS request or response (``DiagRequest`` / ``DiagResponse`` = Yes): ISO-TP frames of
+    the diagnostic server (``docs/uds.md``), not signals of the receive path."""
+    return any(message_attribute(db, message, name) in (1, "Yes") for name in ("DiagRequest", "DiagResponse"))
+
+
 def cycle_time_s(message: Message) -> float | None:
     """The DBC ``GenMsgCycleTime`` in seconds, or None for event-driven frames."""
     ms = message.cycle_time

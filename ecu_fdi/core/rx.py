@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from cantools.database.can import Database, Message, Signal
 
-from ecu_fdi.contract.dbc import ECU_NODE, cycle_time_s, raw_limits
+from ecu_fdi.contract.dbc import ECU_NODE, cycle_time_s, is_diagnostic, raw_limits
 from ecu_fdi.contract.e2e import (
     COUNTER_MODULO,
     COUNTER_SIGNAL,
@@ -187,8 +187,8 @@ class Receiver:
             self._known.add(key)
             if node in message.senders:
                 self._own.add(key)
-            if node not in _receivers(message) or node in message.senders:
-                continue  # not for this node, or its own output
+            if node not in _receivers(message) or node in message.senders or is_diagnostic(db, message):
+                continue  # not for this node, its own output, or UDS (the diagnostic server's ISO-TP)
             where = f"DBC message {message.name} (0x{message.frame_id:X})"
             spec = e2e_spec(db, message)
             if spec is None:

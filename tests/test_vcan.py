@@ -254,6 +254,7 @@ def test_load_order_puts_every_dependency_first():
         "9p": ["9pnet", "fscache", "netfs"],
         "can": [],
         "can-raw": ["can"],
+        "can-isotp": ["can"],
         "can-dev": [],
         "vcan": ["can-dev"],
         "sch_tbf": [],

@@ -64,18 +64,20 @@ class PythonIsoTp:
             "blocking_send": False,
             "max_frame_size": 4095,
         }
-        self._physical = isotp.NotifierBasedCanStack(
-            bus,
-            notifier,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=PHYSICAL_REQUEST_ID, txid=RESPONSE_ID),
-            params=params,
-        )
-        self._functional = isotp.NotifierBasedCanStack(
-            bus,
-            notifier,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=FUNCTIONAL_REQUEST_ID, txid=RESPONSE_ID),
-            params=params,
-        )
+        class _Stack(isotp.NotifierBasedCanStack):
+            """The stack, fed only its own request id: the sensors' 1,600 frames/s never reach its thread."""
+
+            def __init__(self, rxid: int) -> None:
+                self._rxid = rxid
+                address = isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=rxid, txid=RESPONSE_ID)
+                super().__init__(bus, notifier, address=address, params=params)
+
+            def _on_message_received(self, msg: can.Message) -> None:
+                if msg.arbitration_id == self._rxid and not msg.is_extended_id:
+                    super()._on_message_received(msg)
+
+        self._physical = _Stack(PHYSICAL_REQUEST_ID)
+        self._functional = _Stack(FUNCTIONAL_REQUEST_ID)
         self._physical.start()
         self._functional.start()
         self._lock = threading.Lock()  # the writer thread sends final answers too

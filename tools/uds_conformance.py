@@ -76,42 +76,12 @@ def faulty_ecu(workdir: Path):
 
 
 def client_config(timeout: float):
-    """udsoncan's configuration, strict, with a fixed-length codec per DID of the contract."""
-    import udsoncan
-    from udsoncan.configs import default_client_config
+    """udsoncan's configuration: strict, a fixed-length codec per DID of the contract (the one
+    ``fdi-tester`` uses), with the client's own P2 instead of the server's announced timing."""
+    from ecu_fdi.shell.tester import client_config as tester_config
 
-    from ecu_fdi.contract.uds import DIDS, SNAPSHOT_DIDS, security_key
-
-    class Raw(udsoncan.DidCodec):
-        def __init__(self, n: int) -> None:
-            self.n = n
-
-        def encode(self, value: bytes) -> bytes:
-            return bytes(value)
-
-        def decode(self, payload: bytes) -> bytes:
-            return bytes(payload)
-
-        def __len__(self) -> int:
-            return self.n
-
-    cfg = dict(default_client_config)
-    cfg.update(
-        exception_on_negative_response=True,
-        exception_on_invalid_response=True,
-        exception_on_unexpected_response=True,
-        tolerate_zero_padding=False,
-        ignore_all_zero_dtc=False,
-        standard_version=2013,
-        use_server_timing=False,
-        p2_timeout=timeout,
-        p2_star_timeout=max(timeout, 10.0),
-        request_timeout=max(4 * timeout, 20.0),
-        data_identifiers={d.did: Raw(d.length) for d in (*DIDS, *SNAPSHOT_DIDS)},
-        extended_data_size=1,
-        dtc_snapshot_did_size=2,
-        security_algo=lambda level, seed, params=None: security_key(bytes(seed)),
-    )
+    cfg = tester_config(timeout)
+    cfg["request_timeout"] = max(cfg["request_timeout"], 20.0)
     return cfg
 
 
@@ -563,7 +533,7 @@ def run(transport: str, timeout: float, channel: str | None = None) -> list[Row]
     """Start the ECU, run the matrix, stop the ECU."""
     import logging
 
-    for name in ("UdsClient", "isotp"):  # the matrix says it all (timeouts are rows)
+    for name in ("UdsClient", "UdsClient[fdi-tester]", "isotp"):  # the matrix says it all (timeouts are rows)
         logging.getLogger(name).setLevel(logging.CRITICAL + 1)
     with tempfile.TemporaryDirectory() as tmp:
         with live_ecu(transport, Path(tmp), channel) as (_live, ch):

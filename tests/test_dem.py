@@ -687,8 +687,9 @@ def test_the_snapshot_residual_is_the_largest_statistic_of_the_dtc_signature():
     d = SimpleNamespace(stat=stat, thresholds=np.arange(1.0, 8.0), estimates=np.linspace(-0.4, 0.3, 8))
     bs1, bmu = dem.slot(component_dtc("Bs1").dtc), dem.slot(LOST_BMU)
     dem.new_failures = [bs1, bmu]
+    dem.est[bs1] = -0.25  # the estimate the DTC carries (not the evaluator's raw one of this tick)
     core._capture(inp, rs, d)
-    assert dem.snapshots[bs1][1] == Snapshot(7.5, 0, 13.0, core.cal.vehicle.m, 6, 60.0, 6.0, d.estimates[4], -3.0)
+    assert dem.snapshots[bs1][1] == Snapshot(7.5, 0, 13.0, core.cal.vehicle.m, 6, 60.0, 6.0, -0.25, -3.0)
     s = dem.snapshots[bmu][1]
     assert (s.residual, s.value, s.threshold, s.speed) == (1, 10.0, 1.0, 13.0) and s.estimate != s.estimate
     # nothing completed: residual 0; an invalid speed channel: unknown
@@ -713,3 +714,21 @@ def test_events_made_outside_a_tick_go_out_with_the_next_one():
     out = ecu.tick(0.0025)
     assert out.events[: len(events)] == events
     assert ecu.tick(0.0075).events == ()
+
+
+def test_a_snapshot_frozen_before_the_identification_gets_its_first_estimate_only():
+    dem = Dem(CFG, DT)
+    nan = float("nan")
+    dem.capture(KS1_SLOT, _snap(1.0, estimate=nan))  # the failing tick: no estimate yet (FDI_DTC says n/a)
+    rev = dem.revision
+    results = np.zeros(dem.n, dtype=np.int64)
+    dem.process(results, est={KS1_SLOT: -0.08})
+    first = dem.snapshots[KS1_SLOT]
+    assert first[1].estimate == -0.08 and first[2].estimate == -0.08 and first[1].t == 1.0
+    assert dem.revision > rev  # to be written
+    dem.process(results, est={KS1_SLOT: -0.11})  # later estimates are the DTC's, not the freeze frame's
+    assert dem.snapshots[KS1_SLOT][1].estimate == -0.08
+    # a second failure with a known estimate keeps record 1 and freezes record 2 as it is
+    dem.capture(KS1_SLOT, _snap(9.0, estimate=-0.12))
+    dem.process(results, est={KS1_SLOT: -0.2})
+    assert dem.snapshots[KS1_SLOT][1].estimate == -0.08 and dem.snapshots[KS1_SLOT][2].estimate == -0.12

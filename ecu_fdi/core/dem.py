@@ -31,6 +31,7 @@ and ``docs/method.md#what-a-dtc-keeps``; the bits on the bus:
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from collections.abc import Iterable, Mapping
@@ -236,6 +237,7 @@ class Dem:
         self.aging = [0] * n  # consecutive completed-and-passed cycles while confirmed
         self.healing = [0] * n  # consecutive completed-and-passed cycles while the lamp is requested
         self.snapshots: list[dict[int, Snapshot]] = [{} for _ in table]
+        self._awaiting_est: set[int] = set()  # slots whose latest snapshot waits for its first estimate
         self.new_failures: list[int] = []  # slots qualified failed by the latest process() / step()
         self.operation_cycle = 0  # operation cycles started (0: the one of the construction)
         self.recording = True  # ControlDTCSetting: False ignores every report
@@ -317,6 +319,8 @@ class Dem:
                 if v == v and self._component[i]:
                     self.est[i] = v
                     self._fresh_est.add(i)
+                    if i in self._awaiting_est:
+                        self._fill_estimate(i, v)
         if candidates:
             for i, c in candidates.items():
                 self.candidates[i] = c
@@ -343,6 +347,8 @@ class Dem:
         if est_change == est_change and self._component[i]:  # not NaN: a new estimate
             self.est[i] = est_change
             fresh = True
+            if i in self._awaiting_est:
+                self._fill_estimate(i, est_change)
         if candidates is not None:
             self.candidates[i] = candidates
         if result == _NC:
@@ -409,6 +415,21 @@ class Dem:
         records = self.snapshots[i]
         records.setdefault(FIRST, snapshot)
         records[LATEST] = snapshot
+        if snapshot.estimate != snapshot.estimate and self._component[i]:
+            self._awaiting_est.add(i)  # the identification is still running: its first estimate completes it
+        self.revision += 1
+
+    def _fill_estimate(self, i: int, v: float) -> None:
+        """The first identified change of a failure goes into the snapshots captured at it
+        (they were frozen with the estimate n/a: a freeze frame names the size once known)."""
+        self._awaiting_est.discard(i)
+        records = self.snapshots[i]
+        latest = records.get(LATEST)
+        if latest is None:
+            return
+        for r, snap in records.items():
+            if snap is latest:
+                records[r] = dataclasses.replace(snap, estimate=float(v))
         self.revision += 1
 
     # -- ControlDTCSetting -------------------------------------------------------------
@@ -506,6 +527,7 @@ class Dem:
             if ev is not None:
                 events.append(ev)
         self.new_failures = [i for i in self.new_failures if i not in slots]
+        self._awaiting_est.difference_update(slots)
         return tuple(events)
 
     # -- persistence -------------------------------------------------------------------
@@ -630,5 +652,6 @@ class Dem:
         self.candidates[:] = [() for _ in self.table]
         self._fresh_est = set()
         self.new_failures = []
+        self._awaiting_est = set()
         self.recording = True
         self.idle = False

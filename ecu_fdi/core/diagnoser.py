@@ -287,8 +287,8 @@ class DiagnoserCore:
         ``residual``: for a component DTC, the residual of its signature-matrix column with
         the largest |normalised statistic| at this tick; for another DTC, the largest of all
         residuals; 0 (value and threshold NaN) when none of them completed. ``estimate``:
-        the component's identified relative change at this tick (NaN if none, and for the
-        other DTCs).
+        the component's identified change as its DTC carries it at this tick (``Dem.est``,
+        what FDI_DTC sends: NaN while the identification still runs, and for the other DTCs).
         """
         dem = self.diagnostics.dem
         k = self._speed_channel
@@ -303,7 +303,9 @@ class DiagnoserCore:
             if comp is None:
                 candidates, estimate = size, math.nan
             else:
-                candidates, estimate = np.where(self.evaluator.comp_rows[comp], size, np.nan), float(d.estimates[comp])
+                # the estimate the DTC carries at this tick (FDI_DTC): NaN while the identification
+                # still runs; the raw estimate of the failing tick may be the onset transient's
+                candidates, estimate = np.where(self.evaluator.comp_rows[comp], size, np.nan), float(dem.est[slot])
             if np.isnan(candidates).all():
                 residual, value, threshold, stat = 0, math.nan, math.nan, math.nan
             else:

@@ -56,11 +56,17 @@ class ResidualDef:
     parameters: tuple[str, ...]  # nominal parameters in the relation (components and body)
     channels: tuple[str, ...]  # measured channels read (DBC names)
     derivative_channels: tuple[str, ...]  # channels whose time derivative it needs
+    derivative_only: tuple[str, ...] = ()  # channels it uses only through their time derivative
 
     @property
     def components(self) -> tuple[str, ...]:
         """Suspension components (Ks_i, Bs_i) among the parameters."""
         return tuple(p for p in self.parameters if p in COMPONENTS)
+
+    @property
+    def value_channels(self) -> tuple[str, ...]:
+        """Channels whose value enters (not only their derivative): a constant offset on them shows."""
+        return tuple(ch for ch in self.channels if ch not in self.derivative_only)
 
 
 def _unique(items) -> tuple[str, ...]:
@@ -78,6 +84,7 @@ def _spring_def(i: int) -> ResidualDef:
         parameters=(f"Ks{i + 1}", *CORNER_GEOMETRY[i]),
         channels=(f"SpringForce_{c}", f"WheelSpeedZ_{c}", *CORNER_SPEED_CHANNELS),
         derivative_channels=(f"SpringForce_{c}",),
+        derivative_only=(f"SpringForce_{c}",),  # (1/Ks_i) dFs_i/dt: the force's value never enters
     )
 
 

@@ -378,3 +378,13 @@ def test_dtc_setting_off_freezes_the_memory(server):
 def test_reset_answers_then_asks_for_a_restart(server):
     a = ask(server, "11 01")
     assert a.response == b"\x51\x01" and a.reset
+
+
+def test_identified_changes_carry_the_dtcs_estimates(server):
+    got = DID_BY_NUMBER[0xFD11].decode(ask(server, "22 FD 11").response[3:])
+    dem = server.dem
+    bs2 = float(dem.est[dem.slot(BS2)])
+    assert got["Bs2"] == pytest.approx(bs2, abs=1e-4) and 0.0 < got["Bs2"] < 0.1  # +5 % injected
+    assert all(v is None for k, v in got.items() if k != "Bs2"), got  # never failed: n/a
+    answer(server, "14 FF FF FF")
+    assert all(v is None for v in DID_BY_NUMBER[0xFD11].decode(ask(server, "22 FD 11").response[3:]).values())

@@ -214,6 +214,7 @@ DIDS: tuple[Did, ...] = (
         (Field("state", "B"), Field("overall", "B", 1.0, "%"), *(Field(p, "B", 1.0, "%") for p in _LEARN_PARAMS)),
     ),
     Did(0xFD10, "residualStatistics", _residual_fields()),
+    Did(0xFD11, "identifiedChanges", tuple(Field(c, "h", 1e-4, "1", 0x7FFF) for c in _COMPONENTS)),
     Did(0xFD20, "operatorTolerance", tuple(Field(c, "H", 1e-4, "1") for c in _COMPONENTS), writable=True),
 )
 DID_BY_NUMBER = {d.did: d for d in DIDS}

@@ -56,6 +56,7 @@ from ecu_fdi.contract.uds import (
     security_key,
 )
 from ecu_fdi.core.baseline import calibration_id
+from ecu_fdi.core.dtc import component_dtc
 
 #: NRCs a functionally addressed request never gets (ISO 14229-1, 7.5)
 _FUNCTIONAL_QUIET = frozenset({0x11, 0x12, 0x31, 0x7E, 0x7F})
@@ -392,6 +393,14 @@ class Dcm:
                 stat = out.stat[i] if getattr(out, "stat", None) is not None else math.nan
                 flags = (1 if out.completed[i] else 0) | (2 if out.alarms[i] else 0)
                 raw += [float(out.residuals[i]), float(out.thresholds[i]), float(stat), flags]
+            return struct.pack(did.format, *raw)
+        if n == 0xFD11:
+            dem = self.dem
+            raw = []
+            for c in COMPONENTS:
+                i = dem.index[component_dtc(c).dtc]
+                known = dem.occurrence[i] > 0 and dem.est[i] == dem.est[i]  # identified since the last clear
+                raw.append(_s(float(dem.est[i]), 1e-4) if known else 0x7FFF)
             return struct.pack(did.format, *raw)
         if n == 0xFD20:
             theta = core.diagnostics.tolerance()

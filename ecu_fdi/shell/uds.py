@@ -64,6 +64,7 @@ class PythonIsoTp:
             "blocking_send": False,
             "max_frame_size": 4095,
         }
+
         class _Stack(isotp.NotifierBasedCanStack):
             """The stack, fed only its own request id: the sensors' 1,600 frames/s never reach its thread."""
 

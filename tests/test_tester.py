@@ -353,9 +353,10 @@ def test_a_durable_clear_waits_through_the_response_pending_answers(capsys, faul
 
 @pytest.mark.vcan
 def test_the_kernel_iso_tp_sockets_on_vcan0(capsys, faulty_ecu):
-    # the server's kernel transport, read by the tester's kernel socket and by its pure stack
+    # the server's kernel transport, read by the tester's pure stack on socketcan (its kernel
+    # socket reads the same server in tests/test_workshop_vcan.py, and udsoncan's in the conformance suite)
     with serving(faulty_ecu, interface="socketcan", channel="vcan0", uds="kernel"):
-        for transport in ("--kernel-isotp", "--python-isotp"):
+        for transport in ("--python-isotp",):
             capsys.readouterr()
             base = ["--interface", "socketcan", "--channel", "vcan0", transport, "--timeout", TIMEOUT]
             assert main([*base, "--json", "read", "0xF195"]) == 0, capsys.readouterr().err

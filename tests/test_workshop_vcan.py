@@ -2,7 +2,7 @@
 
 ``ecu-fdi run`` (the ECU, with its UDS server on the kernel's ISO-TP sockets and an NvM
 folder), ``plant-sim run`` (a faulty scenario: Ks1 -10 % for a second), then ``fdi-tester
-dtcs --snapshots`` reads what the ECU diagnosed; the ECU is stopped and started again and
+dtcs --snapshots`` (its kernel ISO-TP socket) reads what the ECU diagnosed; the ECU is stopped and started again and
 ``fdi-tester`` finds the same confirmed DTC in its memory. ``vcan`` tests: natively where
 vcan0 exists, else in the emulated kernel (Python there is ~8x slower: hence the time
 scale, as in ``test_hil_vcan.py``). The printed outputs are the README's example.
@@ -20,7 +20,7 @@ import pytest
 import vcan_gate
 
 ROOT = Path(__file__).resolve().parent.parent
-SCENARIO = ROOT / "tests" / "files" / "vcan_hil.toml"  # Ks1 -10 % during 1.5-2.5 s of 4 s
+SCENARIO = ROOT / "tests" / "files" / "vcan_workshop.toml"  # Ks1 -10 % during 1.0-2.0 s of 2.5 s
 SCALE = 20.0
 BIN = Path(sys.executable).parent
 
@@ -89,7 +89,7 @@ def test_fdi_tester_reads_the_dtcs_a_faulty_scenario_raised_and_they_survive_a_r
         print("$ fdi-tester dtcs --snapshots\n" + shown.stdout + shown.stderr)
         assert shown.returncode == 0, shown.stderr
         assert "C1A10-92" in shown.stdout  # Ks1, the spring of the scenario's fault
-        as_json = _tester("--json", "dtcs", "--snapshots")
+        as_json = _tester("--json", "dtcs", "--snapshots")  # the same, for exact checks
         assert as_json.returncode == 0, as_json.stderr
         dtcs = {d["dtc"]: d for d in json.loads(as_json.stdout)["dtcs"]}
         ks1 = dtcs["C1A10-92"]

@@ -218,6 +218,10 @@ class VcanGate:
         for report in self._reports_for(item):
             ihook.pytest_runtest_logreport(report=report)
         ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
+        # The host set up none of this item's fixtures, but host items before it in its module
+        # may have set up the module's: tear down what the next item does not need, as pytest's
+        # own protocol does after every item (else the next module's setup finds them still up).
+        item.session._setupstate.teardown_exact(nextitem)
         return True
 
     def pytest_terminal_summary(self, terminalreporter) -> None:

@@ -14,9 +14,9 @@ real ISO-TP transport:
     SocketCAN ``vcan0`` with the kernel's ISO-TP sockets on both sides (needs vcan0 and
     the ``can-isotp`` module: natively, or in the emulated kernel via ``tools/with-vcan``).
 
-The ECU has first diagnosed a real fault. The stored input trace of a damper fault (Bs2,
-``tests/golden/inputs/bs2.log.gz``) is replayed through it, so its memory holds a
-confirmed C1A21-92 with snapshots. Its NvM is a temporary folder, so clears and written
+The ECU has first diagnosed a real fault: the first 5 s of the stored input trace of a
+damper fault (Bs2, ``tests/golden/inputs/bs2.log.gz``) are replayed through it, so its
+memory holds a confirmed C1A21-92 with snapshots. Its NvM is a temporary folder, so clears and written
 DIDs go the durable way (0x78 first). The matrix printed at the end lists each request,
 the answer the standard expects and the answer that came. The exit status is 0 only when
 all of them match. ``tests/test_uds_conformance.py`` runs it on both transports.
@@ -41,6 +41,7 @@ if str(ROOT) not in sys.path:
 
 BS2_INPUT = ROOT / "tests" / "golden" / "inputs" / "bs2.log.gz"
 BS2_DTC = 0x5A2192  # C1A21-92
+REPLAY_S = 5.0  # of the trace's 12 s: the fault starts at 3 s and C1A21-92 is confirmed at 3.8 s
 
 
 @dataclass
@@ -68,8 +69,11 @@ def faulty_ecu(workdir: Path):
     log.write_bytes(gzip.decompress(BS2_INPUT.read_bytes()))
     ecu = Ecu()
     ticker = FrameTicker(ecu)
-    for frame in read_trace(log):
+    reader = read_trace(log)
+    for frame in reader:
         ticker.feed(frame)
+        if ticker.t_last_frame is not None and ticker.t_last_frame >= REPLAY_S:
+            break  # confirmed at 3.8 s: the rest of the drive adds nothing here (and costs minutes on a slow guest)
     ticker.finish()
     ecu.power_cycle()
     return ecu

@@ -14,8 +14,9 @@ A stored baseline that does not match (another calibration id or software versio
 that cannot be read, and a learned calibration of another software version, are
 *discarded*, never silently: LS_Baseline = DISCARDED and DTC C1A41-56 fails, and the
 diagnosis runs on the calibration's values. A baseline the ECU adopts while running is
-written to ``--nvm`` at once (``TickOutput.store_baseline``, :func:`persist`); a cleared
-one is erased there.
+written to ``--nvm`` at once (``TickOutput.store_baseline``: the live ECU's NvM keeper
+thread, ``ecu_fdi.shell.memory``; replay through :func:`persist`); a cleared one is erased
+there.
 
 With ``--nvm``, :func:`make_ecu` also loads the DTC memory (statuses, counters, snapshots)
 and the operator's settings into the new ECU (``ecu_fdi.shell.memory.restore``): a DTC

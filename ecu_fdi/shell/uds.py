@@ -182,9 +182,10 @@ def open_transport(mode: str, interface: str, channel: str, bus: can.BusABC, not
     if mode == "kernel" or (mode == "auto" and interface == "socketcan"):
         try:
             return KernelIsoTp(channel)
-        except UdsError:
+        except UdsError as exc:
             if mode == "kernel":
                 raise
+            print(f"ecu-fdi: UDS: {exc}; using can-isotp's user-space stack instead", file=sys.stderr)
     if mode in ("auto", "python"):
         return PythonIsoTp(bus, notifier)
     raise UdsError(f"--uds: expected auto, kernel, python or off, got {mode!r}")

@@ -210,6 +210,7 @@ class UdsServer:
         self._pending: dict[int, tuple[int, float]] = {}  # job id -> (SID, last 0x78 time)
         self._job = 0
         self._lock = threading.Lock()
+        self._backlog: list[tuple[bool, bytes]] = []  # requests that came behind an ECUReset
 
     def after_tick(self, out) -> None:
         """Answer the requests that arrived before this tick (in the tick thread)."""
@@ -217,8 +218,9 @@ class UdsServer:
         dcm.after_tick(out)
         if self._pending:
             self._repeat_pending()
-        requests = self.transport.poll()
-        for functional, payload in requests:
+        requests = self._backlog + self.transport.poll()
+        self._backlog = []
+        for k, (functional, payload) in enumerate(requests):
             t0 = self.clock()
             try:
                 answer = dcm.handle(payload, functional, out.t)
@@ -231,7 +233,8 @@ class UdsServer:
             self.latencies.append(self.clock() - t0)
             if answer.reset:
                 self.reset_requested = True
-                break  # the rest waits for the restarted ECU
+                self._backlog = requests[k + 1 :]  # the rest is for the restarted ECU, at its first tick
+                break
 
     def _dispatch(self, sid: int, answer: Answer) -> None:
         if answer.response is None:

@@ -12,7 +12,7 @@ Exception tree (catch :class:`FdiError` for all of them)::
      +-- ContractError      the DBC does not follow the layout the code relies on
      +-- TraceError         a trace file cannot be read (bad line, unknown or corrupt format)
      +-- BusError           a CAN interface cannot be opened or used
-     +-- DtcError           a DTC number or text that is not in the table (core.dtc)
+     +-- DtcError           a DTC number or text that is malformed or not in the table
      +-- EvaluationError    evaluator inputs of the wrong shape (core.evaluation)
      +-- ReportError        a campaign report cannot be written (plant_sim.bench.campaign)
      +-- SchedulerError     a Dask scheduler cannot be reached or used (plant_sim.bench.campaign)

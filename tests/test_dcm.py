@@ -10,16 +10,14 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import gzip
 import math
 import random
 import struct
-from pathlib import Path
 
 import pytest
+from replayed import replay_input
 
 from ecu_fdi import __version__
-from ecu_fdi.contract.logio import read_trace
 from ecu_fdi.contract.uds import (
     CONFIRMED_DTC,
     DID_BY_NUMBER,
@@ -31,36 +29,22 @@ from ecu_fdi.contract.uds import (
 )
 from ecu_fdi.core.dcm import BASELINE_BLOCK, DEM_BLOCK, SETTINGS_BLOCK, Dcm, Identity
 from ecu_fdi.core.dtc import component_dtc
-from ecu_fdi.core.ecu import Ecu, FrameTicker
 
-INPUTS = Path(__file__).parent / "golden" / "inputs"
 BS2 = component_dtc("Bs2").dtc
 
 
-def _replayed(name: str, tmp: Path) -> Ecu:
-    log = tmp / name.removesuffix(".gz")
-    log.write_bytes(gzip.decompress((INPUTS / name).read_bytes()))
-    ecu = Ecu()
-    ticker = FrameTicker(ecu)
-    last = None
-    for frame in read_trace(log):
-        for out in ticker.feed(frame):
-            last = out
-    ticker.ecu.last_output = ticker.finish() or last
-    return ecu
-
-
 @pytest.fixture(scope="module")
-def faulty(tmp_path_factory) -> Ecu:
-    return _replayed("bs2.log.gz", tmp_path_factory.mktemp("bs2"))
+def faulty():
+    ecu, last = replay_input("bs2.log.gz")
+    return ecu, last
 
 
 @pytest.fixture
 def server(faulty):
-    ecu = copy.deepcopy(faulty)
+    ecu, last = copy.deepcopy(faulty)
     rng = random.Random(7)
     dcm = Dcm(ecu, Identity(serial="TEST-SERIAL-0001"), seed=lambda: rng.randbytes(4))
-    dcm.after_tick(ecu.last_output)
+    dcm.after_tick(last)
     return dcm
 
 
@@ -83,7 +67,7 @@ def unlock(dcm: Dcm, t: float = 100.0) -> None:
 
 
 def test_the_replayed_fault_is_confirmed(faulty):
-    dem = faulty.core.diagnostics.dem
+    dem = faulty[0].core.diagnostics.dem
     assert dem.status(BS2) & CONFIRMED_DTC
     assert dem.snapshots[dem.slot(BS2)], "a confirmed DTC has its first-failure snapshot"
 

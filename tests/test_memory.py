@@ -3,13 +3,12 @@ the NvM writer's order and coalescing, and an unreadable memory said with U3000-
 
 from __future__ import annotations
 
-import gzip
 import json
 import threading
-from pathlib import Path
+
+from replayed import replay_input
 
 from ecu_fdi.contract.dbc import default_database
-from ecu_fdi.contract.logio import read_trace
 from ecu_fdi.contract.uds import (
     CONFIRMED_DTC,
     PENDING_DTC,
@@ -20,22 +19,15 @@ from ecu_fdi.contract.uds import (
 from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.core.dcm import DEM_BLOCK, Write
 from ecu_fdi.core.dtc import MEMORY_LOST, component_dtc
-from ecu_fdi.core.ecu import FrameTicker
 from ecu_fdi.shell.memory import MemoryKeeper, NvmWriter
 from ecu_fdi.shell.nvm import Nvm
 from ecu_fdi.shell.startup import make_ecu
 
-INPUTS = Path(__file__).parent / "golden" / "inputs"
 BS2 = component_dtc("Bs2").dtc
 
 
-def _drive(ecu, keeper, tmp: Path) -> None:
-    log = tmp / "bs2.log"
-    log.write_bytes(gzip.decompress((INPUTS / "bs2.log.gz").read_bytes()))
-    ticker = FrameTicker(ecu)
-    for frame in read_trace(log):
-        for out in ticker.feed(frame):
-            keeper.after_tick(out)
+def _drive(ecu, keeper) -> None:
+    replay_input("bs2.log.gz", ecu, on_tick=keeper.after_tick)
 
 
 def test_the_dtc_memory_survives_a_restart(tmp_path):
@@ -43,7 +35,7 @@ def test_the_dtc_memory_survives_a_restart(tmp_path):
     ecu, st = make_ecu(cal, db, tmp_path / "nvm")
     assert st.restored is not None and not st.restored.dem_loaded and st.restored.dem_problem is None
     keeper = MemoryKeeper(ecu, st.nvm)
-    _drive(ecu, keeper, tmp_path)
+    _drive(ecu, keeper)
     keeper.close()
     dem = ecu.core.diagnostics.dem
     before = dem.status(BS2)
@@ -92,7 +84,7 @@ def test_copy_b_is_used_when_copy_a_is_broken(tmp_path):
     cal, db = load_calibration(), default_database()
     ecu, st = make_ecu(cal, db, tmp_path)
     keeper = MemoryKeeper(ecu, st.nvm)
-    _drive(ecu, keeper, tmp_path)
+    _drive(ecu, keeper)
     keeper.close()
     a, _b = st.nvm.paths(DEM_BLOCK)
     a.write_text(a.read_text()[:40])  # torn

@@ -16,24 +16,22 @@ import math
 import threading
 import time
 import uuid
-from pathlib import Path
 
 import can
 import pytest
+from replayed import replay_input
 
 import ecu_fdi
-from ecu_fdi.contract.logio import read_candump
 from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.contract.uds import DIDS, ROUTINES
 from ecu_fdi.core.dtc import DTC_TABLE, dtc_to_str
-from ecu_fdi.core.ecu import Ecu, FrameTicker
+from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.core.signature import FSM
 from ecu_fdi.shell.live import LiveEcu
 from ecu_fdi.shell.nvm import Nvm
 from ecu_fdi.shell.tester import UsageError, dtc_text, main, parse_dtc
 from ecu_fdi.shell.uds import LiveServices
 
-FAULTY_DRIVE = Path(__file__).resolve().parent / "golden" / "inputs" / "bs2.log.gz"
 BS2_DTC = "C1A21-92"
 #: Generous: the tests judge what the ECU answers, not how fast (a loaded CI machine).
 TIMEOUT = "3"
@@ -41,11 +39,7 @@ TIMEOUT = "3"
 
 @pytest.fixture(scope="module")
 def faulty_core():
-    ecu = Ecu()
-    ticker = FrameTicker(ecu)
-    for frame in read_candump(FAULTY_DRIVE):
-        ticker.feed(frame)
-    ticker.finish()
+    ecu, _ = replay_input("bs2.log.gz")
     ecu.power_cycle()
     return ecu
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import gzip
 import sys
 import tempfile
 import threading
@@ -60,17 +59,14 @@ class Row:
         return self.expected == self.got
 
 
-def faulty_ecu(workdir: Path):
+def faulty_ecu():
     """An ECU that has diagnosed the stored Bs2 fault, then power-cycled (memory kept)."""
     from ecu_fdi.contract.logio import read_trace
     from ecu_fdi.core.ecu import Ecu, FrameTicker
 
-    log = workdir / "bs2.log"
-    log.write_bytes(gzip.decompress(BS2_INPUT.read_bytes()))
     ecu = Ecu()
     ticker = FrameTicker(ecu)
-    reader = read_trace(log)
-    for frame in reader:
+    for frame in read_trace(BS2_INPUT):  # read_trace reads the .gz itself
         ticker.feed(frame)
         if ticker.t_last_frame is not None and ticker.t_last_frame >= REPLAY_S:
             break  # confirmed at 3.8 s: the rest of the drive adds nothing here (and costs minutes on a slow guest)
@@ -101,7 +97,7 @@ def live_ecu(transport: str, workdir: Path, channel: str | None = None) -> Itera
     from ecu_fdi.shell.startup import make_ecu
     from ecu_fdi.shell.uds import LiveServices
 
-    ecu = faulty_ecu(workdir)
+    ecu = faulty_ecu()
     nvm = Nvm(workdir / "nvm")
     if transport == "kernel":
         channel = channel or "vcan0"
@@ -190,8 +186,9 @@ def _nrc_text(code: int) -> str:
     return f"NRC 0x{code:02X} {nrc_name(code)}"
 
 
-def _call(fn: Callable[[], object]) -> str:
-    """Run one client call; its outcome as the matrix writes it."""
+def _call(fn: Callable[[], object], ok: Callable[[object], bool] | None = None) -> str:
+    """Run one client call; its outcome as the matrix writes it (``ok``: what a positive
+    answer must also hold)."""
     from udsoncan.exceptions import NegativeResponseException, TimeoutException
 
     try:
@@ -200,10 +197,10 @@ def _call(fn: Callable[[], object]) -> str:
         return _nrc_text(exc.response.code)
     except TimeoutException:
         return "no answer"
-    except AssertionError:
-        return "positive, wrong content"
     if r is None:
         return "no answer"  # a suppressed positive answer
+    if ok is not None and not ok(r):
+        return "positive, wrong content"
     return "positive"
 
 
@@ -247,21 +244,8 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
 
     with uds_client(transport, channel, timeout) as c:
 
-        def row(service, request, session, security, expected, fn, check=None):
-            got = _call(fn) if check is None else check()
-            rows.append(Row(service, request, session, security, expected, got))
-
-        def positive_with(fn, ok):
-            def check():
-                out = _call(lambda: ok(fn()))
-                return out
-
-            return check
-
-        def expect(cond):
-            if not cond:
-                raise AssertionError("answer content")
-            return True
+        def row(service, request, session, security, expected, fn, ok=None):
+            rows.append(Row(service, request, session, security, expected, _call(fn, ok)))
 
         # -- default session ----------------------------------------------------------------
         row("0x10 DiagnosticSessionControl", "10 01", "def", "-", "positive", lambda: c.change_session(1))
@@ -271,13 +255,8 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             "def",
             "-",
             "positive",
-            None,
-            positive_with(
-                lambda: c.change_session(1),
-                lambda r: (
-                    expect(r.service_data.p2_server_max == 0.05 and r.service_data.p2_star_server_max == 5.0) and r
-                ),
-            ),
+            lambda: c.change_session(1),
+            ok=lambda r: r.service_data.p2_server_max == 0.05 and r.service_data.p2_star_server_max == 5.0,
         )
         row("0x3E TesterPresent", "3E 00", "def", "-", "positive", lambda: c.tester_present())
 
@@ -309,10 +288,8 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             "def",
             "-",
             "positive",
-            None,
-            positive_with(
-                lambda: c.get_number_of_dtc_by_status_mask(0x08), lambda r: expect(r.service_data.dtc_count >= 1) and r
-            ),
+            lambda: c.get_number_of_dtc_by_status_mask(0x08),
+            ok=lambda r: r.service_data.dtc_count >= 1,
         )
         row(
             "0x19 02 DTCs by mask",
@@ -320,11 +297,8 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             "def",
             "-",
             "positive",
-            None,
-            positive_with(
-                lambda: c.get_dtc_by_status_mask(0x08),
-                lambda r: expect(BS2_DTC in [d.id for d in r.service_data.dtcs]) and r,
-            ),
+            lambda: c.get_dtc_by_status_mask(0x08),
+            ok=lambda r: BS2_DTC in [d.id for d in r.service_data.dtcs],
         )
         row(
             "0x19 04 snapshots",
@@ -332,11 +306,8 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             "def",
             "-",
             "positive",
-            None,
-            positive_with(
-                lambda: c.get_dtc_snapshot_by_dtc_number(BS2_DTC, record_number=0xFF),
-                lambda r: expect(len(r.service_data.dtcs[0].snapshots) == 2 * 5) and r,
-            ),
+            lambda: c.get_dtc_snapshot_by_dtc_number(BS2_DTC, record_number=0xFF),
+            ok=lambda r: len(r.service_data.dtcs[0].snapshots) == 2 * 5,
         )
         row(
             "0x19 04 one record",
@@ -352,11 +323,8 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             "def",
             "-",
             "positive",
-            None,
-            positive_with(
-                lambda: c.get_dtc_extended_data_by_dtc_number(BS2_DTC, 0xFF, data_size=1),
-                lambda r: expect(len(r.service_data.dtcs[0].extended_data) == 5) and r,
-            ),
+            lambda: c.get_dtc_extended_data_by_dtc_number(BS2_DTC, 0xFF, data_size=1),
+            ok=lambda r: len(r.service_data.dtcs[0].extended_data) == 5,
         )
         row(
             "0x19 06 one record",
@@ -441,7 +409,7 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
                 c.tester_present()
                 time.sleep(1.0)
 
-        row("0x27 seed and key", "27 01 / 27 02", "ext", "unlocked", "positive", None, unlock_after_delay)
+        rows.append(Row("0x27 seed and key", "27 01 / 27 02", "ext", "unlocked", "positive", unlock_after_delay()))
         for req, nrc, what in (
             ("2E FD 20 00", 0x13, "0x2E: length"),
             ("2E F1 95" + "20" * 16, 0x31, "DID not writable"),
@@ -478,12 +446,9 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             "ext",
             "unlocked",
             "positive",
-            None,
             # C1A21-92 is gone; the communication DTCs come back at once (the ECU hears no sensor here)
-            positive_with(
-                lambda: c.get_dtc_by_status_mask(0x08),
-                lambda r: expect(BS2_DTC not in [d.id for d in r.service_data.dtcs]) and r,
-            ),
+            lambda: c.get_dtc_by_status_mask(0x08),
+            ok=lambda r: BS2_DTC not in [d.id for d in r.service_data.dtcs],
         )
         row("0x11 hard reset", "11 01", "ext", "unlocked", "positive", lambda: c.ecu_reset(1))
         row(
@@ -492,11 +457,8 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             "def",
             "-",
             "positive",
-            None,
-            positive_with(
-                lambda: c.read_data_by_identifier([0xF186]),
-                lambda r: expect(r.service_data.values[0xF186] == b"\x01") and r,
-            ),
+            lambda: c.read_data_by_identifier([0xF186]),
+            ok=lambda r: r.service_data.values[0xF186] == b"\x01",
         )
         row(
             "0x22 after the reset: the tolerance survived",
@@ -504,11 +466,8 @@ def matrix(transport: str, channel: str, timeout: float) -> list[Row]:
             "def",
             "-",
             "positive",
-            None,
-            positive_with(
-                lambda: c.read_data_by_identifier([0xFD20]),
-                lambda r: expect(r.service_data.values[0xFD20] == bytes.fromhex("01F4" * 8)) and r,
-            ),
+            lambda: c.read_data_by_identifier([0xFD20]),
+            ok=lambda r: r.service_data.values[0xFD20] == bytes.fromhex("01F4" * 8),
         )
 
     # -- functional addressing -------------------------------------------------------------

@@ -23,3 +23,7 @@ class TraceError(FdiError):
 
 class BusError(FdiError):
     """A CAN bus cannot be opened or used."""
+
+
+class DtcError(FdiError):
+    """A DTC text or number that is malformed or not in the table."""

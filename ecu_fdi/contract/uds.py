@@ -7,8 +7,11 @@ server's tables as data: addresses, services, DIDs, routines, snapshot and exten
 records, the security key.
 """
 
+import re
 import struct
 from dataclasses import dataclass
+
+from ecu_fdi.contract.errors import DtcError
 
 TEST_FAILED = 0x01
 TEST_FAILED_THIS_OPERATION_CYCLE = 0x02
@@ -24,6 +27,35 @@ STATUS_AFTER_CLEAR = TEST_NOT_COMPLETED_SINCE_LAST_CLEAR | TEST_NOT_COMPLETED_TH
 
 #: Short names of the bits, bit 0 first (``status_text``).
 BIT_NAMES = ("TF", "TFTOC", "PDTC", "CDTC", "TNCSLC", "TFSLC", "TNCTOC", "WIR")
+
+
+#: The DTC code layout (SAE J2012 / ISO 15031-6, ``docs/contract.md#dtc-code-layout``): bits 15-14
+#: of the 2-byte base are the letter, bits 13-12 the first digit, bits 11-0 three hex digits;
+#: the third byte is the failure-type byte.
+_LETTERS = "PCBU"
+_DTC_RE = re.compile(r"^([PCBU])([0-3])([0-9A-F]{3})-([0-9A-F]{2})$")
+
+
+def dtc_to_str(dtc: int) -> str:
+    """SAE J2012 text of a 3-byte DTC: ``0x5A1092 -> "C1A10-92"``."""
+    if not isinstance(dtc, int) or not 0 <= dtc <= 0xFFFFFF:
+        raise DtcError(f"DTC: expected an integer 0..0xFFFFFF, got {dtc!r}")
+    base = dtc >> 8
+    # letter from bits 15-14, first digit from bits 13-12, then three hex digits
+    return f"{_LETTERS[base >> 14]}{(base >> 12) & 0x3}{base & 0xFFF:03X}-{dtc & 0xFF:02X}"
+
+
+def str_to_dtc(text: str) -> int:
+    """Inverse of :func:`dtc_to_str`: ``"C1A10-92" -> 0x5A1092`` (case-insensitive)."""
+    m = _DTC_RE.match(text.strip().upper()) if isinstance(text, str) else None
+    if m is None:
+        raise DtcError(
+            f"DTC text: expected a letter PCBU, a digit 0-3, three hex digits, '-' and the failure-type byte "
+            f"(e.g. 'C1A10-92'), got {text!r}"
+        )
+    letter, first, rest, ftb = m.groups()
+    base = (_LETTERS.index(letter) << 14) | (int(first) << 12) | int(rest, 16)
+    return (base << 8) | int(ftb, 16)
 
 
 def status_text(status: int) -> str:

@@ -144,7 +144,6 @@ class Dcm:
         self.identity = identity
         self._seed_source = seed
         self.last = None  # the last TickOutput (residual statistics)
-        self.requests = 0
         self._power_up()
 
     def _power_up(self) -> None:
@@ -182,7 +181,6 @@ class Dcm:
 
     def handle(self, request: bytes, functional: bool, t: float) -> Answer:
         """Answer one request (the checks and the suppression of the module docstring)."""
-        self.requests += 1
         self._last_request_t = t
         if not request:
             return Answer(None)  # an empty ISO-TP message carries no SID: nothing to answer
@@ -350,11 +348,8 @@ class Dcm:
             cal = control.cal
             v = cal.vehicle
             values = (*v.Ks, *v.Bs)
-            if cal.baseline is not None and control.source == "LEARNED":
-                sig = [self._baseline_sigma(cal, c) for c in COMPONENTS]
-            else:
-                u = cal.uncertainty
-                sig = [*u.Ks, *u.Bs]
+            u = cal.uncertainty  # a learned baseline's sigmas, or the calibration's production spread
+            sig = (*u.Ks, *u.Bs)
             raw = [BASELINE_SOURCES.index(control.source)]
             for x, s in zip(values, sig, strict=True):
                 raw += [_u(x, 0.01, 0xFFFFFFFF), _u(s, 1e-5, 0xFFFF)]
@@ -375,14 +370,9 @@ class Dcm:
                 _u(e.m_sigma, 0.01, 0xFFFE, 0xFFFF),
             )
         if n == 0xFD03:
-            p = core.learning_progress()
-            if p is None:
-                p = control._progress
-            p = np.clip(np.nan_to_num(np.asarray(p, dtype=float)), 0.0, 1.0)
-            overall = float(np.min(p)) if len(p) else 0.0
-            return struct.pack(
-                did.format, LEARN_STATES.index(control.state), round(100 * overall), *(round(100 * x) for x in p)
-            )
+            p = self._progress()
+            percent = (round(100 * x) for x in p)
+            return struct.pack(did.format, LEARN_STATES.index(control.state), round(100 * float(np.min(p))), *percent)
         if n == 0xFD10:
             out = self.last
             raw = []
@@ -390,7 +380,7 @@ class Dcm:
                 if out is None:
                     raw += [math.nan, math.nan, math.nan, 0]
                     continue
-                stat = out.stat[i] if getattr(out, "stat", None) is not None else math.nan
+                stat = out.stat[i] if out.stat is not None else math.nan
                 flags = (1 if out.completed[i] else 0) | (2 if out.alarms[i] else 0)
                 raw += [float(out.residuals[i]), float(out.thresholds[i]), float(stat), flags]
             return struct.pack(did.format, *raw)
@@ -407,11 +397,11 @@ class Dcm:
             return struct.pack(did.format, *(_u(x, 1e-4, 0xFFFF) for x in theta))
         raise Nrc(0x31)  # a DID of the table without an encoder: a defect, answered as not offered
 
-    @staticmethod
-    def _baseline_sigma(cal, component: str) -> float:
-        i = int(component[2]) - 1
-        u = cal.uncertainty
-        return (u.Ks if component.startswith("K") else u.Bs)[i]
+    def _progress(self) -> np.ndarray:
+        """(11,) learning progress in 0..1: the learner's while learning, else the last learning's."""
+        p = self.core.learning_progress()
+        p = self.core.control.progress if p is None else p
+        return np.clip(np.nan_to_num(np.asarray(p, dtype=float)), 0.0, 1.0)
 
     # -- 0x27 SecurityAccess ------------------------------------------------------------------
 
@@ -506,9 +496,7 @@ class Dcm:
             # results
             if control.state == "IDLE" and core.learner is None and control.result is None:
                 raise Nrc(0x24)
-            p = core.learning_progress()
-            p = control._progress if p is None else p
-            overall = round(100 * float(np.clip(np.min(p), 0.0, 1.0))) if len(p) else 0
+            overall = round(100 * float(np.min(self._progress())))
             return Answer(head + bytes((LEARN_STATES.index(control.state), overall)))
         if rid == 0x0202:
             control.command(core, _LEARN_CLEAR)

@@ -20,13 +20,13 @@ that could not be read; "check at next halt" with the lamp for a suspension faul
 from __future__ import annotations
 
 import enum
-import re
 from dataclasses import dataclass
 
-from ecu_fdi.contract.errors import FdiError
+# the code layout (dtc_to_str, str_to_dtc) and DtcError are the bus contract's, for a tester reads
+# them too; they are imported here for the table and for the modules that import them from here
+from ecu_fdi.contract.errors import DtcError
 from ecu_fdi.contract.names import COMPONENTS, CORNERS, SENSOR_NODES
-
-_LETTERS = "PCBU"
+from ecu_fdi.contract.uds import dtc_to_str, str_to_dtc
 
 FTB_PERFORMANCE = 0x92  # performance or incorrect operation
 FTB_MISSING_MESSAGE = 0x87  # missing message (timeout)
@@ -76,38 +76,9 @@ class DtcDef:
         return dtc_to_str(self.dtc)
 
 
-class DtcError(FdiError):
-    """A DTC text or number that is malformed or not in the table."""
-
-
 def make_dtc(letter: str, digits: str, ftb: int) -> int:
     """Compose a DTC from its J2012 parts: ``make_dtc("C", "1A10", 0x92) == 0x5A1092``."""
     return str_to_dtc(f"{letter}{digits}-{ftb:02X}")
-
-
-def dtc_to_str(dtc: int) -> str:
-    """SAE J2012 text of a 3-byte DTC: ``0x5A1092 -> "C1A10-92"``."""
-    if not isinstance(dtc, int) or not 0 <= dtc <= 0xFFFFFF:
-        raise DtcError(f"DTC: expected an integer 0..0xFFFFFF, got {dtc!r}")
-    base = dtc >> 8
-    # letter from bits 15-14, first digit from bits 13-12, then three hex digits
-    return f"{_LETTERS[base >> 14]}{(base >> 12) & 0x3}{base & 0xFFF:03X}-{dtc & 0xFF:02X}"
-
-
-_DTC_RE = re.compile(r"^([PCBU])([0-3])([0-9A-F]{3})-([0-9A-F]{2})$")
-
-
-def str_to_dtc(text: str) -> int:
-    """Inverse of :func:`dtc_to_str`: ``"C1A10-92" -> 0x5A1092`` (case-insensitive)."""
-    m = _DTC_RE.match(text.strip().upper()) if isinstance(text, str) else None
-    if m is None:
-        raise DtcError(
-            f"DTC text: expected a letter PCBU, a digit 0-3, three hex digits, '-' and the failure-type byte "
-            f"(e.g. 'C1A10-92'), got {text!r}"
-        )
-    letter, first, rest, ftb = m.groups()
-    base = (_LETTERS.index(letter) << 14) | (int(first) << 12) | int(rest, 16)
-    return (base << 8) | int(ftb, 16)
 
 
 _CORNER_TEXT = {"FL": "front left", "FR": "front right", "RL": "rear left", "RR": "rear right"}

@@ -140,6 +140,11 @@ class BaselineControl:
         self.implausible_result = int(TestResult.PASSED)
         self.discarded_result = int(TestResult.PASSED)
 
+    @property
+    def progress(self) -> np.ndarray:
+        """(11,) progress per parameter of the last finished learning (0 before any)."""
+        return self._progress
+
     # -- what the bus is told --------------------------------------------------------
 
     def view(self, progress: np.ndarray | None) -> LearnView:

@@ -23,6 +23,7 @@ new ECU.
 from __future__ import annotations
 
 import collections
+import sys
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -75,10 +76,6 @@ class NvmWriter:
         with self._cond:
             return bool(self._jobs) and self._jobs[-1].background
 
-    def idle(self) -> bool:
-        with self._cond:
-            return not self._jobs and not self._busy
-
     def flush(self, timeout: float | None = None) -> bool:
         """Wait until every submitted write is durable (False: timed out)."""
         with self._cond:
@@ -113,6 +110,8 @@ class NvmWriter:
                 except (ValueError, TypeError) as exc:  # a record JSON cannot hold (a non-finite number)
                     ok, problem = False, f"NvM block {w.block}: record not storable: {exc}"
                     self.failures.append(problem)
+            if not ok and len(self.failures) == 1:  # said once: a failing disk fails every write
+                print(f"ecu-fdi: {problem}", file=sys.stderr, flush=True)
             if job.on_done is not None:
                 job.on_done(ok, problem)
             with self._cond:

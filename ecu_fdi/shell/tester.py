@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 from ecu_fdi.contract.bus import open_bus
 from ecu_fdi.contract.cli import EXIT_ERROR, EXIT_FAILED, EXIT_OK, add_version, guarded
-from ecu_fdi.contract.errors import BusError, FdiError
+from ecu_fdi.contract.errors import BusError, DtcError, FdiError
 from ecu_fdi.contract.uds import (
     ALL_DTCS,
     BASELINE_SOURCES,
@@ -65,9 +65,11 @@ from ecu_fdi.contract.uds import (
     TOLERANCE_RANGE,
     Did,
     Field,
+    dtc_to_str,
     nrc_name,
     security_key,
     status_text,
+    str_to_dtc,
 )
 
 PROG = "fdi-tester"
@@ -126,24 +128,20 @@ class NoAnswer(FdiError):
 
 # -- DTC text (SAE J2012, docs/contract.md "DTC code layout") ------------------------------------
 
-_LETTERS = "PCBU"
-_DTC_TEXT = re.compile(r"^([PCBU])([0-3])([0-9A-F]{3})-([0-9A-F]{2})$")
 _DTC_HEX = re.compile(r"^(0X)?([0-9A-F]{1,6})$")
 
-
-def dtc_text(dtc: int) -> str:
-    """``0x5A2192 -> "C1A21-92"``: letter (bits 15-14 of the base), digit (13-12), three hex digits, FTB."""
-    base = dtc >> 8
-    return f"{_LETTERS[base >> 14]}{(base >> 12) & 0x3}{base & 0xFFF:03X}-{dtc & 0xFF:02X}"
+#: ``0x5A2192 -> "C1A21-92"`` (the contract's J2012 layout)
+dtc_text = dtc_to_str
 
 
 def parse_dtc(text: str) -> int:
     """A DTC from its J2012 text (``C1A21-92``) or its 3-byte number in hex (``0x5A2192``)."""
     t = text.strip().upper()
-    m = _DTC_TEXT.match(t)
-    if m:
-        letter, first, rest, ftb = m.groups()
-        return (((_LETTERS.index(letter) << 14) | (int(first) << 12) | int(rest, 16)) << 8) | int(ftb, 16)
+    if "-" in t:
+        try:
+            return str_to_dtc(t)
+        except DtcError:
+            pass  # the message below names both forms
     m = _DTC_HEX.match(t)
     if m and (m.group(1) or len(m.group(2)) == 6):
         return int(m.group(2), 16)

@@ -97,6 +97,12 @@ class PythonIsoTp:
         with self._lock:
             self._physical.send(payload)
 
+    def flush(self, timeout: float = 1.0) -> None:
+        """Return once the answers handed over so far are out (or after ``timeout``)."""
+        deadline = time.monotonic() + timeout
+        while self._physical.transmitting() and time.monotonic() < deadline:
+            time.sleep(0.001)
+
     def close(self) -> None:
         self._physical.stop()
         self._functional.stop()
@@ -155,6 +161,7 @@ class KernelIsoTp:
         while True:
             payload = self._out.get()
             if payload is None:
+                self._out.task_done()
                 return
             deadline = time.monotonic() + 1.0
             while True:
@@ -169,6 +176,11 @@ class KernelIsoTp:
                 except OSError:
                     self.send_errors += 1
                     break
+            self._out.task_done()
+
+    def flush(self) -> None:
+        """Return once every answer handed over so far is out (each send gives up after 1 s)."""
+        self._out.join()
 
     def close(self) -> None:
         self._out.put(None)
@@ -331,7 +343,7 @@ class LiveServices:
 
     def _reset(self, live) -> None:
         """ECUReset: let the answer leave, make the memory durable, rebuild, serve the new ECU."""
-        time.sleep(0.02)  # the transport's thread sends the answer (51 01) before the restart
+        self.server.transport.flush()  # the answer (51 01) leaves before the restart
         if self.keeper is not None:
             self.keeper.close()
         ecu = self.rebuild()

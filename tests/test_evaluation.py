@@ -81,6 +81,11 @@ def with_eval(cal, **changes):
     return dataclasses.replace(cal, evaluation=dataclasses.replace(cal.evaluation, **changes))
 
 
+def without_sequential(cal):
+    """``cal`` with the windowed tests alone (no evidence over minutes)."""
+    return dataclasses.replace(cal, sequential=dataclasses.replace(cal.sequential, enabled=False))
+
+
 # The noise calibration the lead would do: corr_ticks fitted on a healthy noisy run (its own seed).
 _t, _r, _S, _u = scenario(40.0, seed=1000)
 FIT = fit_noise(_r[_u[:, 0]], _S[_u[:, 0]], _u[_u[:, 0]], BASE)
@@ -195,9 +200,15 @@ def test_dampers_are_identified_jointly():
 
 
 def test_double_damper_fault_reports_a_candidate_set_never_one_component():
+    """The windows see one signature no single damper has: a candidate set, never one damper.
+    The sequential tests weigh each damper's own evidence: they may name both changed dampers,
+    each with its own DTC, but never a healthy one (and never one of the two alone)."""
     t, r, S, u = scenario(6.0, [("Bs1", -0.06, 1.5, 6.0), ("Bs2", 0.06, 1.5, 6.0)], seed=41)
     out = run(CAL, t, r, S, u)
     assert all(iso.component is None for iso in out["iso"])
+    named = failed_dtcs(out) & C_DTCS
+    assert named in (set(), {component_dtc("Bs1").dtc, component_dtc("Bs2").dtc})
+    out = run(without_sequential(CAL), t, r, S, u)
     assert not failed_dtcs(out) & C_DTCS
     ambiguous = [iso for iso in out["iso"] if iso.ambiguous]
     assert ambiguous and {"Bs1", "Bs2"} <= set(ambiguous[-1].candidates)

@@ -16,6 +16,7 @@ table            dataclass               used by
 ``[evaluation]`` :class:`EvalConfig`     evaluation (tests, thresholds, identification)
 ``[dem]``        :class:`DemConfig`      dem (debouncing, DTC status handling)
 ``[uncertainty]`` :class:`UncertaintyConfig` evaluation (parameter uncertainty in the thresholds)
+``[sequential]`` :class:`SequentialConfig` sequential (evidence over minutes: CUSUM bank, excitation)
 ``[load]``       :class:`LoadConfig`     load (each trip's payload), diagnoser
 ``[learning]``   :class:`LearningConfig` learning (per-car baseline: targets, plausibility)
 ``[baseline]``   :class:`BaselineInfo`   written by the learning; parsed and validated only
@@ -351,6 +352,9 @@ class DemConfig:
     jump_down: bool = True  # a passed report on a positive counter restarts it from 0 (fast healing)
     jump_up: bool = True  # a failed report on a negative counter restarts it from 0 (fast confirmation)
     confirm_cycles: int = 1  # operation cycles with a failure before confirmedDTC
+    # ...when only the sequential tests (evidence over minutes) fail a component: pending in the
+    # cycle it first fails, confirmed in the next cycle it fails again
+    sequential_confirm_cycles: int = 2
     aging_cycles: int = 40  # passed operation cycles before a confirmed DTC ages out
     healing_cycles: int = 3  # passed operation cycles before the warning indicator goes off
     comm_startup_s: float = 0.5  # comm tests start when a node was once OK or after this long (a node never heard of)
@@ -368,8 +372,58 @@ class DemConfig:
             require(
                 0.0 <= getattr(self, name) <= 600.0, f"{where}.{name}", f"expected 0..600 s, got {getattr(self, name)}"
             )
-        for name in ("confirm_cycles", "aging_cycles", "healing_cycles"):
+        for name in ("confirm_cycles", "sequential_confirm_cycles", "aging_cycles", "healing_cycles"):
             require(1 <= getattr(self, name) <= 255, f"{where}.{name}", f"expected 1..255, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, slots=True)
+class SequentialConfig:
+    """The sequential tests: evidence over minutes, beside the windows (owned by ecu_fdi.core.sequential).
+
+    Per component a bank of CUSUMs on the whitened block log-likelihood ratios of a change
+    ``theta`` in ``+-theta_min * grid``; a component is decided when one of its hypotheses
+    crosses the detection threshold ``ln(n_hyp * ARL0)`` (``arl0_h`` in decision blocks) and
+    beats every other component's hypotheses by the isolation threshold. A component's test is
+    completed once the drive has given the information to decide a change of ``theta_min``.
+    ``docs/method.md#sequential-tests``.
+    """
+
+    enabled: bool = True
+    # the smallest change each component's sequential test is built for (Ks1..Ks4, Bs1..Bs4, relative)
+    theta_min: tuple[float, float, float, float, float, float, float, float] = (0.05,) * 4 + (0.08,) * 4
+    grid: tuple[float, ...] = (1.0, 2.0, 4.0, 8.0)  # the hypotheses: theta_min times these, both signs
+    explain_grid: tuple[float, ...] = (0.25, 0.5, 0.75, 1.5, 3.0, 6.0)  # competitors only (never decide)
+    arl0_h: float = 1000.0  # designed mean time between false decisions of the whole bank, hours
+    isolation_llr: float = 9.2  # log-likelihood margin over every other component (ln 1e4)
+    uncertainty_z: float = 1.5  # the bias of a learned part the tests allow for: this many of its 1-sigma
+    release_ratio: float = 0.5  # a decided component stays failed while its CUSUM is above this share of the threshold
+    horizon_s: float = 600.0  # how far back the estimate of a decided change may reach (its change point)
+    id_prior: float = 0.3  # prior 1-sigma of the estimate (as the identification's)
+
+    def validate(self, where: str) -> None:
+        require(
+            len(self.theta_min) == 8 and all(0.0 < t < 0.5 for t in self.theta_min),
+            f"{where}.theta_min",
+            f"expected 8 relative changes in 0..0.5, got {self.theta_min}",
+        )
+        require(
+            1 <= len(self.grid) <= 8 and all(g >= 1.0 for g in self.grid) and list(self.grid) == sorted(set(self.grid)),
+            f"{where}.grid",
+            f"expected 1..8 increasing factors >= 1, got {self.grid}",
+        )
+        require(
+            len(self.explain_grid) <= 16 and all(0.0 < g <= 16.0 for g in self.explain_grid),
+            f"{where}.explain_grid",
+            f"expected up to 16 factors in 0..16, got {self.explain_grid}",
+        )
+        require(0.01 <= self.arl0_h <= 1e7, f"{where}.arl0_h", f"expected 0.01..1e7 hours, got {self.arl0_h}")
+        for name, lo, hi in (("isolation_llr", 0.0, 100.0), ("uncertainty_z", 0.0, 10.0)):
+            v = getattr(self, name)
+            require(lo <= v <= hi, f"{where}.{name}", f"expected {lo:g}..{hi:g}, got {v}")
+        r = self.release_ratio
+        require(0.0 < r <= 1.0, f"{where}.release_ratio", f"expected 0 < r <= 1, got {r}")
+        require(10.0 <= self.horizon_s <= 3600.0, f"{where}.horizon_s", f"expected 10..3600 s, got {self.horizon_s}")
+        require(0.0 < self.id_prior <= 10.0, f"{where}.id_prior", f"expected 0 < prior <= 10, got {self.id_prior}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -525,6 +579,7 @@ class Calibration:
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     dem: DemConfig = field(default_factory=DemConfig)
     uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
+    sequential: SequentialConfig = field(default_factory=SequentialConfig)
     load: LoadConfig = field(default_factory=LoadConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     baseline: BaselineInfo | None = None

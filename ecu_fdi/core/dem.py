@@ -221,6 +221,9 @@ class Dem:
         self.fail_at = np.array([classes[d.kind].fail for d in table], dtype=np.int64)  # F
         self.pass_at = np.array([-classes[d.kind].pass_ for d in table], dtype=np.int64)  # -P
         self.confirm_at = [confirm.get(d.kind, cfg.confirm_cycles) for d in table]
+        # a component failed by the sequential tests alone confirms by its own cycle count
+        self.slow_confirm_at = [max(c, cfg.sequential_confirm_cycles) for c in self.confirm_at]
+        self.slow_only = [False] * len(table)  # the slot's failure is the sequential tests' alone
         self._wir = [d.warning_indicator for d in table]
         self._component = [d.kind is Kind.COMPONENT for d in table]
         self.counter = np.zeros(n, dtype=np.int64)
@@ -302,10 +305,14 @@ class Dem:
         results: np.ndarray,
         est: Mapping[int, float] | None = None,
         candidates: Mapping[int, tuple[str, ...]] | None = None,
+        slow: Iterable[int] | None = None,
     ) -> tuple[DtcEvent, ...]:
         """One tick for every slot: ``results`` (n,) TestResult values in table order.
 
         ``est`` and ``candidates`` map slots to this tick's estimate and candidate set.
+        ``slow``: the slots failed by the sequential tests alone this tick (None: no change
+        to what the last call said); such a failure confirms after
+        ``cfg.sequential_confirm_cycles`` failed operation cycles instead of ``confirm_cycles``.
         With ``recording`` off the call changes nothing (estimates and candidates included).
         """
         self._fresh_est = set()
@@ -314,6 +321,8 @@ class Dem:
         if not self.recording:
             self.idle = True  # set_recording(True) wakes the Dem up again
             return ()
+        if slow is not None:
+            self._set_slow(set(slow))
         if est:
             for i, v in est.items():
                 if v == v and self._component[i]:
@@ -335,6 +344,13 @@ class Dem:
             if ev is not None:
                 events.append(ev)
         return tuple(events)
+
+    def _set_slow(self, slow: set[int]) -> None:
+        for i in range(self.n):
+            flag = i in slow
+            if flag != self.slow_only[i]:
+                self.slow_only[i] = flag
+                self.settled[i] = -1  # the confirmation threshold changed: the next failed report counts again
 
     def report(
         self, i: int, result: int, est_change: float = math.nan, candidates: tuple[str, ...] | None = None
@@ -378,7 +394,7 @@ class Dem:
             status = (before | _FAILED_SET) & ~_NOT_COMPLETED
             if not before & TEST_FAILED_THIS_OPERATION_CYCLE:  # first qualified failure of this cycle
                 self.failed_cycles[i] = min(self.failed_cycles[i] + 1, COUNTER_MAX)
-            if self.failed_cycles[i] >= self.confirm_at[i]:
+            if self.failed_cycles[i] >= (self.slow_confirm_at[i] if self.slow_only[i] else self.confirm_at[i]):
                 status |= CONFIRMED_DTC
                 if self._wir[i]:
                     status |= WARNING_INDICATOR_REQUESTED

@@ -55,7 +55,7 @@ from ecu_fdi.core.learning import BaselineLearner, LearnResult
 from ecu_fdi.core.load import LoadEstimate, LoadEstimator
 from ecu_fdi.core.residuals import ResidualGenerator, ResidualSample
 from ecu_fdi.core.tick import TickInput, TickOutput
-from ecu_fdi.core.tx import LoadView, Transmitter
+from ecu_fdi.core.tx import EvidenceView, LoadView, Transmitter
 
 
 class DiagnoserCore:
@@ -98,7 +98,7 @@ class DiagnoserCore:
         u = self.cal.uncertainty
         dc, db = u.z * np.array(u.components), u.z * np.array(u.body)
         if dc.any() or db.any() or self.evaluator._unc_comp or self.evaluator._unc_body:
-            self.evaluator.set_uncertainty(dc, db)
+            self.evaluator.set_uncertainty(dc, db, z=u.z)
         self._feed_z = bool(db.any())
 
     def _apply_load(self, est: LoadEstimate) -> None:
@@ -113,7 +113,7 @@ class DiagnoserCore:
                 np.hypot(u.Iyy * base.Iyy, est.Iyy_sigma) / est.Iyy,
             ]
         )
-        self.evaluator.set_uncertainty(u.z * np.array(u.components), u.z * rel)
+        self.evaluator.set_uncertainty(u.z * np.array(u.components), u.z * rel, z=u.z)
         self._feed_z = True
         self._load_applied = True
 
@@ -255,6 +255,7 @@ class DiagnoserCore:
             # the views are built only at the ticks their frames go out (every 100 ms)
             learn=control.view(learning) if self.tx.learn_due(self.tick) else None,
             load=self._load_view() if self.tx.load_due(self.tick) else None,
+            evidence=self._evidence_view(d) if self.tx.evidence_due(self.tick) else None,
         )
         out = TickOutput(
             tick=self.tick,
@@ -313,6 +314,16 @@ class DiagnoserCore:
                 residual, value, threshold, stat = j + 1, float(rs.r[j]), float(d.thresholds[j]), float(d.stat[j])
             snap = Snapshot(float(inp.t), dem.operation_cycle, speed, mass, residual, value, threshold, estimate, stat)
             dem.capture(slot, snap)
+
+    def _evidence_view(self, d: DiagResult) -> EvidenceView:
+        """FDI_Evidence of this tick: which test names each part, the sequential tests' progress."""
+        iso = d.isolation
+        named = iso.component if iso.decided else None
+        window = tuple(c == named for c in COMPONENTS)
+        seq = self.evaluator.seq
+        if seq is None:
+            return EvidenceView(window, (False,) * len(COMPONENTS), (math.nan,) * len(COMPONENTS))
+        return EvidenceView(window, tuple(bool(x) for x in seq.failed), tuple(float(p) for p in seq.progress))
 
     def _load_view(self) -> LoadView:
         """FDI_Load / FDI_LoadInertia of this tick."""

@@ -186,13 +186,18 @@ class Diagnostics:
         est: dict[int, float] | None = None
         cands: dict[int, tuple[str, ...]] | None = None
         named = iso.component if iso.decided else None
+        seq = ev.seq
+        slow = None
         # component DTCs (recomputed only when the evaluation or the isolation changed)
         key = (ev.version, named)
         if key != self._comp_key:
             self._comp_key = key
             dirty = True
             passing = ev.component_completed & ~(self._comp_rows & ev.alarms).any(axis=1)
+            if seq is not None:  # a part passes only once the drive could have shown a change of theta_min
+                passing &= seq.completed & ~seq.failed
             res[self._comp_slot] = np.where(passing, _PASSED, _NC)
+            est, cands = {}, {}
             if named is not None:
                 k = COMPONENTS.index(named)
                 slot = int(self._comp_slot[k])
@@ -201,7 +206,17 @@ class Diagnostics:
                 # transient (id_settle_s); before that the DTC carries "not available".
                 g = self._comp_group[k]
                 settled = self.evaluator.id_age[g] >= self.evaluator.id_settle
-                est, cands = {slot: iso.est_change if settled else math.nan}, {slot: self._comp_single[k]}
+                est[slot] = iso.est_change if settled else math.nan
+                cands[slot] = self._comp_single[k]
+            if seq is not None:
+                slow = []  # the sequential tests' decisions (docs/method.md#sequential-tests)
+                for k in np.flatnonzero(seq.failed):
+                    slot = int(self._comp_slot[k])
+                    if res[slot] != _FAILED:
+                        res[slot] = _FAILED
+                        est[slot] = float(seq.est[k])
+                        cands[slot] = self._comp_single[k]
+                        slow.append(slot)
         # not isolable
         if iso.ambiguous:
             value = _FAILED
@@ -233,7 +248,7 @@ class Diagnostics:
             res[self._overrun] = value
             dirty = True
         # the Dem only runs when a result changed or its counters are still moving
-        events = self.dem.process(res, est, cands) if dirty or not self.dem.idle else ()
+        events = self.dem.process(res, est, cands, slow) if dirty or not self.dem.idle else ()
         self.tick += 1
         return DiagResult(ev.alarms, ev.completed, ev.thresholds, ev.stat, ev.estimates, ev.est_sigma, iso, events)
 

@@ -22,6 +22,7 @@ from scipy.stats import chi2, norm
 from ecu_fdi.contract.errors import FdiError
 from ecu_fdi.contract.names import COMPONENTS, RESIDUALS
 from ecu_fdi.core.calibration import Calibration
+from ecu_fdi.core.sequential import SequentialTests
 from ecu_fdi.core.signature import FSM
 
 N_RES, N_COMP = len(RESIDUALS), len(COMPONENTS)
@@ -51,6 +52,7 @@ class EvalResult:
         None  # (8,) the sigma the identification reaches over id_window_max_s at this excitation
     )
     version: int = 0  # changes whenever any field other than the thresholds changes (cheap change detection)
+    seq: SequentialTests | None = None  # the sequential tests (evidence over minutes), None when disabled
 
 
 def _huber_consistency(k: float) -> float:
@@ -158,11 +160,20 @@ class Evaluator:
         self.dslot = np.zeros((N_RES, 2))  # delta of each row's slot components
         self.body_rows = np.zeros(N_RES, dtype=bool)
         self.body_rows[self.damper_rows] = True  # the rows Z reaches
+        # the sequential tests (ecu_fdi.core.sequential) fed from the same blocks
+        scfg = cal.sequential
+        self.seq = (
+            SequentialTests(scfg, dt * self.B, self.comp_pairs, N_RES * 2, self.damper_comp, N_COMP)
+            if scfg.enabled
+            else None
+        )
         self.reset()
 
-    def set_uncertainty(self, delta_components, delta_body) -> None:
+    def set_uncertainty(self, delta_components, delta_body, z: float | None = None) -> None:
         """Bounds of the relative parameter errors: ``delta_components`` (8,) Ks1..Bs4,
-        ``delta_body`` (3,) m, Ixx, Iyy. Takes effect at the next block; all zero switches it off."""
+        ``delta_body`` (3,) m, Ixx, Iyy. Takes effect at the next block; all zero switches it off.
+        ``z``: the bounds are ``z`` sigma; the sequential tests then get the 1-sigma (they
+        allow for their own ``uncertainty_z``). Without it they allow for the bounds themselves."""
         dc = np.asarray(delta_components, dtype=float)
         db = np.asarray(delta_body, dtype=float)
         if dc.shape != (N_COMP,) or db.shape != (N_BODY,):
@@ -178,6 +189,8 @@ class Evaluator:
         self.thr_coef[self._vr, self._vc] = (self.tmin_slot + self.dslot + self.cfg.band_z * self._sd)[
             self._vr, self._vs
         ]
+        if self.seq is not None:
+            self.seq.set_uncertainty(dc / z, db / z) if z is not None else self.seq.set_bounds(dc, db)
 
     def feed_body(self, Z: np.ndarray) -> None:
         """This tick's body-parameter sensitivities Z (7, 3), before :meth:`step` (needed while
@@ -241,6 +254,8 @@ class Evaluator:
         self.est_sig = np.full(N_COMP, np.nan)
         self.sig_reach = np.full(N_COMP, np.nan)
         self.id_ready = np.zeros(N_COMP, dtype=bool)
+        if self.seq is not None:
+            self.seq.reset()
         self._freeze()
 
     def _freeze(self) -> None:
@@ -297,7 +312,7 @@ class Evaluator:
             alarm, completed, stat, comp_completed = self._masked
             thresholds = np.where(u, thresholds, self.thr0)  # no regressor without inputs: the noise band
         return EvalResult(
-            alarm, completed, thresholds, stat, est, est_sig, id_ready, comp_completed, reach, self.version
+            alarm, completed, thresholds, stat, est, est_sig, id_ready, comp_completed, reach, self.version, self.seq
         )
 
     def _block(self, with_scale: bool) -> None:
@@ -487,7 +502,26 @@ class Evaluator:
         self.comp_completed = resolved[self.comp_pairs].all(axis=1)
 
         self._identify(alarm, d2, llr, fire[0], u, w, X, R, gnu)
+        if self.seq is not None:
+            self._sequential(f, fz, u, w, R, gnu)
         self._freeze()
+
+    def _sequential(self, f, fz, u, w, R, gnu) -> None:
+        """This block's whitened information and scores into the sequential tests."""
+        # a row counts once its noise level is known (the filters' start-up is behind it)
+        inv = np.where(self.n_sig >= self.n_warm, 1.0 / gnu, 0.0)
+        I_slot = np.stack([f[0] * inv, f[2] * inv], axis=1)  # (7, 2)
+        U_slot = np.stack([f[3] * inv, f[4] * inv], axis=1)
+        dr = self.damper_rows
+        D = self.Sb[self._damper_block]  # (B, 3, 4)
+        ud = u[:, dr]
+        if not ud.all():
+            D = np.where(ud[..., None], D, 0.0)
+        WD = (w[:, dr] * inv[dr])[..., None] * D
+        A_d = np.einsum("bjk,bjl->kl", WD, D)
+        b_d = np.einsum("bjk,bj->k", WD, R[:, dr])
+        c_body = fz[: 2 * N_BODY].reshape(2, N_BODY, N_RES) * inv if self._unc_body else None
+        self.seq.update(I_slot, U_slot, A_d, b_d, c_body)
 
     def _identify(self, alarm, d2, llr, fire_short, u, w, X, R, gnu) -> None:
         """Least squares of the implicated changes since the test started failing (growing, capped).

@@ -12,6 +12,9 @@ meaning of the signals is code.
 * ``FDI_BusStats`` every DBC cycle (100 ms): frames received with unknown ids, with DBC
   ids the ECU does not consume, consumed frames rejected, frames the shell failed to
   send; counts since power-up, saturating.
+* ``FDI_Evidence`` every DBC cycle (100 ms): per component, whether the windows name it,
+  whether the sequential tests decide it, and the sequential test's progress (which test
+  decided a DTC, and how much the drive has shown so far).
 
 Values outside a signal's DBC range are saturated to the range (a monitor value, not a
 measurement), so encoding never fails at run time. A signal whose value table declares a
@@ -48,6 +51,15 @@ class LearnView(NamedTuple):
     baseline: int
     progress: tuple[float, ...]  # Ks1..Ks4, Bs1..Bs4
     body_progress: float
+
+
+class EvidenceView(NamedTuple):
+    """What FDI_Evidence says, per component Ks1..Bs4: the windows name it, the sequential
+    tests decide it, and the sequential test's progress (information over what it needs, >= 0)."""
+
+    window: tuple[bool, ...]
+    sequential: tuple[bool, ...]
+    progress: tuple[float, ...]
 
 
 class LoadView(NamedTuple):
@@ -176,9 +188,19 @@ class Transmitter:
         self._clip_learn = _Saturator(self._learn)
         self._clip_load = _Saturator(self._load)
         self._clip_inertia = _Saturator(self._inertia)
+        self._evidence = Protector(db, "FDI_Evidence")
         self._ids = {
             p: p.message.frame_id
-            for p in (self._status, self._dtc, self._res, self._stats, self._learn, self._load, self._inertia)
+            for p in (
+                self._status,
+                self._dtc,
+                self._res,
+                self._stats,
+                self._learn,
+                self._load,
+                self._inertia,
+                self._evidence,
+            )
         }
         self.est_not_available = est_not_available(db)
         #: EcuState values (the DBC's value table) for ``step(ecu_state=...)``
@@ -191,6 +213,7 @@ class Transmitter:
         self._learn_every = self._ticks(db.get_message_by_name("FDI_LearnStatus"))
         self._load_every = self._ticks(db.get_message_by_name("FDI_Load"))
         self._inertia_every = self._ticks(db.get_message_by_name("FDI_LoadInertia"))
+        self._evidence_every = self._ticks(db.get_message_by_name("FDI_Evidence"))
         #: LS_State, LS_Baseline and LoadState values by name (the DBC's value tables)
         self.learn_states = value_table(db, "FDI_LearnStatus", "LS_State")
         self.baseline_sources = value_table(db, "FDI_LearnStatus", "LS_Baseline")
@@ -205,6 +228,10 @@ class Transmitter:
     def learn_due(self, tick: int) -> bool:
         """True if FDI_LearnStatus goes out at ``tick`` (the caller builds its view only then)."""
         return tick % self._learn_every == 0
+
+    def evidence_due(self, tick: int) -> bool:
+        """True if FDI_Evidence goes out at ``tick``."""
+        return tick % self._evidence_every == 0
 
     def load_due(self, tick: int) -> bool:
         """True if FDI_Load or FDI_LoadInertia goes out at ``tick``."""
@@ -251,6 +278,7 @@ class Transmitter:
         tx_failed: int = 0,
         learn: LearnView | None = None,
         load: LoadView | None = None,
+        evidence: EvidenceView | None = None,
     ) -> list[Frame]:
         """The frames of this tick. ``active`` lists (dtc, status, est_change, candidates) with testFailed set."""
         frames: list[Frame] = []
@@ -316,6 +344,14 @@ class Transmitter:
         if load is not None and tick % self._inertia_every == 0:
             sig = {"LoadIxx": load.Ixx, "LoadIyy": load.Iyy, "LoadIzz": load.Izz}
             frames.append(self._frame(self._inertia, t, self._clip_inertia(sig)))
+        if evidence is not None and tick % self._evidence_every == 0:
+            sig = {}
+            for name, w, q, p in zip(COMPONENTS, evidence.window, evidence.sequential, evidence.progress, strict=True):
+                sig[f"Win_Named_{name}"] = float(bool(w))
+                sig[f"Seq_Decided_{name}"] = float(bool(q))
+                # 10 % steps, rounded down (never shows "completed" early), saturating at 150 %
+                sig[f"Seq_Progress_{name}"] = 0.0 if p != p else 10.0 * math.floor(min(max(p, 0.0), 1.5) * 10.0 + 1e-9)
+            frames.append(self._frame(self._evidence, t, sig))
         return frames
 
 

@@ -7,6 +7,9 @@ An *episode* of a DTC opens when its status has testFailed and confirmedDTC set
 (``detected_s`` = that frame's time, i.e. when the DTC became confirmed, or when
 testFailed rose again on an already confirmed DTC) and closes when testFailed falls
 (``cleared_s``). ``estimated_change`` is the last estimate carried while open.
+*Failed episodes* (``detections(failed=True)``) open at testFailed whether the DTC is
+confirmed or not: a test's decision, as the sequential tests' first-cycle failure, which is
+pending until the next cycle confirms it (``confirmed_s`` when it is seen confirmed).
 ``component`` is the single candidate of the frame's DTC_Candidates mask, or None when
 the mask lists several (an ambiguous detection); communication and ECU DTCs (U codes)
 and the baseline's own DTCs (C1A40-64 learning refused, C1A41-56 stored baseline
@@ -54,6 +57,7 @@ class Episode:
     candidates: set[str] = field(default_factory=set)
     cleared_s: float | None = None
     estimated_change: float | None = None
+    confirmed_s: float | None = None  # failed episodes only: when confirmedDTC was first seen set
 
 
 class DtcMonitor:
@@ -71,6 +75,10 @@ class DtcMonitor:
         self._status: dict[int, int] = {}
         self._open: dict[int, Episode] = {}
         self.episodes: list[Episode] = []
+        # the same, opened at testFailed whether confirmed or not (a test's decision: a DTC
+        # that is only pending, as one the sequential tests failed in its first cycle)
+        self._open_failed: dict[int, Episode] = {}
+        self.failed_episodes: list[Episode] = []
 
     def on_frame(self, frame: Frame) -> DtcRecord | None:
         if frame.arbitration_id != self._msg.frame_id or frame.is_extended_id:
@@ -97,8 +105,23 @@ class DtcMonitor:
             self._status[rec.dtc] = rec.status
             if (prev or 0) & _MAIN_BITS != rec.status & _MAIN_BITS:
                 self.main_timeline.append(rec)
-        ep = self._open.get(rec.dtc)
         failed = bool(rec.status & TEST_FAILED)
+        fe = self._open_failed.get(rec.dtc)
+        if fe is None and failed:
+            fe = Episode(rec.dtc, rec.t)
+            self._open_failed[rec.dtc] = fe
+            self.failed_episodes.append(fe)
+        if fe is not None:
+            if failed:
+                fe.candidates.update(rec.candidates)
+                if rec.est_change is not None:
+                    fe.estimated_change = rec.est_change
+                if fe.confirmed_s is None and rec.status & CONFIRMED_DTC:
+                    fe.confirmed_s = rec.t
+            else:
+                fe.cleared_s = rec.t
+                del self._open_failed[rec.dtc]
+        ep = self._open.get(rec.dtc)
         if ep is None and failed and rec.status & CONFIRMED_DTC:
             ep = Episode(rec.dtc, rec.t)
             self._open[rec.dtc] = ep
@@ -113,10 +136,12 @@ class DtcMonitor:
             ep.cleared_s = rec.t
             del self._open[rec.dtc]
 
-    def detections(self) -> list[dict]:
-        """Suspension-fault episodes (C codes) in the report's JSON form."""
+    def detections(self, failed: bool = False) -> list[dict]:
+        """Suspension-fault episodes (C codes) in the report's JSON form. ``failed``: the
+        episodes opened at testFailed, confirmed or not (with ``confirmed_s``), instead of
+        those opened at confirmedDTC."""
         out = []
-        for ep in self.episodes:
+        for ep in self.failed_episodes if failed else self.episodes:
             if not is_suspension_fault(ep.dtc):
                 continue
             text = dtc_to_str(ep.dtc)
@@ -131,6 +156,8 @@ class DtcMonitor:
                     "estimated_change": None if ep.estimated_change is None else round(ep.estimated_change, 6),
                 }
             )
+            if failed:
+                out[-1]["confirmed_s"] = None if ep.confirmed_s is None else round(ep.confirmed_s, 6)
         return out
 
     def other_dtcs(self) -> list[dict]:

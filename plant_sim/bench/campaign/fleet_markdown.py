@@ -24,6 +24,55 @@ def _met(row: dict) -> str:
     return "**met**" if row["met"] else "**not met**"
 
 
+def limit_lines(lim: dict) -> list[str]:
+    """The targets of "to the limit" and the efficiency per component (:mod:`~.limit_summary`)."""
+    L = ["## To the limit: the tests' decisions and the bound", ""]
+    L += _table(
+        ["figure", "target", "value", "", "note"],
+        [[t["figure"], t["target"], t["value"], _met(t), t["note"]] for t in lim["targets"]],
+    )
+    L += [
+        "",
+        "Decisions: a suspension DTC's testFailed (confirmed or pending), roads B-D. A damper the "
+        "sequential tests found alone is pending in its trip and confirmed the next trip it fails again. "
+        "Efficiency: the decision's detection delay over Lorden's bound from the trip's own information "
+        "(docs/campaigns.md#the-bound).",
+        "",
+    ]
+    rows = []
+    for e in lim["efficiency"]:
+        q, b, d = e["efficiency"], e["bound_s"], e["delay_s"]
+        rows.append(
+            [
+                e["component"],
+                str(e["runs"]),
+                str(e["bound_not_reached"]),
+                str(e["with_efficiency"]),
+                _f(q["median"], ".2f"),
+                _f(q["p95"], ".2f"),
+                _f(e["isolation_efficiency"]["median"], ".2f"),
+                _f(b["median"], ".3f"),
+                _f(d["median"], ".3f"),
+            ]
+        )
+    L += _table(
+        [
+            "component",
+            "runs",
+            "bound not reached",
+            "detected",
+            "efficiency median",
+            "p95",
+            "isolation efficiency median",
+            "bound median s",
+            "delay median s",
+        ],
+        rows,
+    )
+    L.append("")
+    return L
+
+
 def render_fleet(spec: FleetSpec, s: dict, timing: dict | None, plots: list[str], skipped: str | None) -> str:
     fl, lrn, ld, a = s["fleet"], s["learning"], s["load"], s["road_a"]
     L: list[str] = [f"# Fleet report: {fl['name']}", ""]
@@ -65,6 +114,9 @@ def render_fleet(spec: FleetSpec, s: dict, timing: dict | None, plots: list[str]
         "says whether the 95 % Wilson lower bound clears the target too. No data is not met.",
         "",
     ]
+
+    if "limit" in s:
+        L += limit_lines(s["limit"])
 
     L += ["## Learned baseline per car", ""]
     comps = ("Ks1", "Ks2", "Ks3", "Ks4", "Bs1", "Bs2", "Bs3", "Bs4")

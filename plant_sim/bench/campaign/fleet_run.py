@@ -40,13 +40,23 @@ from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.core.tick import TickOutput
 from ecu_fdi.shell.replay import replay
 from plant_sim.bench.campaign.fleet import CarDraw, FleetSpec, TripRun, draw_car, draw_trip
-from plant_sim.bench.campaign.run import _frames, calibration_with_factor, score
+from plant_sim.bench.campaign.run import _frames, calibration_with_factor, info_probe, judge, score
 from plant_sim.bench.plant import Plant
 from plant_sim.runner import PlantSession
 
 LOAD_MESSAGE = "FDI_Load"
 LOAD_INERTIA_MESSAGE = "FDI_LoadInertia"
 LOAD_ESTIMATED = 1  # FDI_Load.LoadState: 0 ESTIMATING, 1 ESTIMATED, 2 OFF
+
+
+def _both(first, second):
+    """One ``on_tick`` hook calling two."""
+
+    def on_tick(out: TickOutput) -> None:
+        first(out)
+        second(out)
+
+    return on_tick
 
 
 def make_plant(draw: CarDraw | TripRun, db) -> Plant:
@@ -231,14 +241,10 @@ def execute_trip(spec: FleetSpec, index: int, cal: Calibration | None, factors: 
             for factor in factors:
                 ecu = Ecu(calibration_with_factor(cal, factor), db)
                 probe = LoadProbe(db)
-                res = replay(frames, ecu, on_tick=probe.on_tick, keep_frames=False, monitor_residuals=False)
-                outcome = score(
-                    res.dtcs.detections(),
-                    res.dtcs.other_dtcs(),
-                    params,
-                    params["duration_s"],
-                    ecu.cal.evaluation.theta_min,
-                )
+                info = info_probe(ecu, params)
+                on_tick = probe.on_tick if info is None else _both(probe.on_tick, info.on_tick)
+                res = replay(frames, ecu, on_tick=on_tick, keep_frames=False, monitor_residuals=False)
+                outcome = judge(res, ecu, params, params["duration_s"], info)
                 outcome["ticks"] = res.ticks
                 outcome["frames_in"] = res.frames_in
                 outcome["load"] = load_error(probe, params["load_truth"])

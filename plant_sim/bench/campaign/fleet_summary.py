@@ -32,6 +32,8 @@ report has too, as ``body``):
   manoeuvre kind its drive has (``cruise``: none).
 * ``targets``: the issue's table, each with its value and ``met`` (True / False; no data is
   not met): see :func:`targets`.
+* ``limit``: the tests' decisions (dampers within 60 s and 5 min, the damper estimate) and the
+  efficiency against Lorden's bound per component (:mod:`~.limit_summary`).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ import numpy as np
 
 from ecu_fdi.contract.names import COMPONENTS
 from plant_sim.bench.campaign.fleet import FleetSpec
+from plant_sim.bench.campaign.limit_summary import limit_summary
 from plant_sim.bench.campaign.summary import _fa_rate, _groups, _quantiles, _rate, summarise
 
 #: |change| bin edges per family (relative to the car as built)
@@ -406,4 +409,5 @@ def summarise_fleet(
         "body": body,
     }
     s["targets"] = targets(s, ok, ok_bd)
+    s["limit"] = limit_summary(ok_bd)
     return s

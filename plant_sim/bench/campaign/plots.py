@@ -136,3 +136,44 @@ def plot_roc(plt, s: dict, path: Path) -> None:
         ax.legend(fontsize=8)
     fig.tight_layout()
     _save(plt, fig, path)
+
+
+def plot_bound(plt, name: str, faulty: list[dict], path: Path) -> None:
+    """Per component: each run's detection delay (the tests' decision) against its Lorden bound
+    (``outcome["bound"]``, :mod:`~plant_sim.bench.campaign.bound`), log-log, with the lines
+    delay = bound (optimal) and delay = 2 bound (the target)."""
+    from ecu_fdi.contract.names import COMPONENTS
+
+    fig, axes = _grid(plt, len(COMPONENTS), sharex=False)
+    for ax, c in zip(axes, COMPONENTS):
+        runs = [r for r in faulty if r["params"]["component"] == c and "bound" in r["outcome"]]
+        pts = [
+            (r["outcome"]["bound"]["bound_s"], r["outcome"]["decision"]["delay_s"])
+            for r in runs
+            if r["outcome"]["bound"]["bound_s"] and r["outcome"]["decision"]["delay_s"]
+        ]
+        missed = [  # the data allowed a detection, the ECU made none
+            r["outcome"]["bound"]["bound_s"]
+            for r in runs
+            if r["outcome"]["bound"]["bound_s"] and not r["outcome"]["decision"]["delay_s"]
+        ]
+        if pts:
+            ax.scatter([b for b, _ in pts], [d for _, d in pts], s=14, alpha=0.7, label="detected")
+        if missed:
+            ax.scatter(missed, [max(missed) * 3.0] * len(missed), marker="x", s=14, color="tab:red", label="missed")
+        lo = min([b for b, _ in pts] + [d for _, d in pts] + missed + [1e-2])
+        hi = max([b for b, _ in pts] + [d for _, d in pts] + missed + [1.0]) * 4.0
+        x = np.array([lo, hi])
+        ax.plot(x, x, color="k", lw=0.8, label="= bound")
+        ax.plot(x, 2.0 * x, color="tab:red", lw=0.6, ls=":", label="2 x bound")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(f"{c} ({len(pts)} detected / {len(runs)})", fontsize=10)
+        ax.grid(True, lw=0.3)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=6, loc="upper left")
+    fig.supxlabel("Lorden bound from the run's information [s after onset]")
+    fig.supylabel("ECU detection delay [s]")
+    fig.suptitle(f"{name}: detection delay against the bound", fontsize=11)
+    fig.tight_layout()
+    _save(plt, fig, path)

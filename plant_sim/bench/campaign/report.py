@@ -96,6 +96,10 @@ def _figures(out_dir: Path, summary: dict, faulty: list[dict], factors) -> tuple
     plots.plot_detection_vs_size(plt, summary, faulty, out_dir / "detection_vs_size.png")
     plots.plot_delays(plt, summary, faulty, out_dir / "delay.png")
     drawn = ["confusion.png", "detection_vs_size.png", "delay.png"]
+    if any("bound" in r["outcome"] for r in faulty):
+        name = summary["campaign"]["name"]
+        plots.plot_bound(plt, name, faulty, out_dir / "bound.png")
+        drawn.append("bound.png")
     if factors is not None and len(factors) > 1:
         plots.plot_roc(plt, summary, out_dir / "roc.png")
         drawn.append("roc.png")

@@ -41,6 +41,7 @@ from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.shell.replay import replay
+from plant_sim.bench.campaign.bound import InfoProbe
 from plant_sim.bench.campaign.spec import CampaignSpec, RunDraw, draw_run
 from plant_sim.bench.plant import Plant
 from plant_sim.runner import PlantSession
@@ -55,51 +56,76 @@ def calibration_with_factor(cal: Calibration, factor: float) -> Calibration:
     return dataclasses.replace(cal, evaluation=evaluation)
 
 
+_EMPTY = {
+    "detected": False,
+    "delay_s": None,
+    "isolated": False,
+    "isolation_delay_s": None,
+    "reported": None,
+    "estimated_change": None,
+    "est_error": None,
+}
+
+
+def _judge(out: dict, detections: list[dict], params: dict) -> None:
+    """Detection, isolation and estimate of a faulty run from its episodes in the fault's window."""
+    component, onset, end = params["component"], params["onset_s"], params["end_s"]
+    window = [d for d in detections if onset <= d["detected_s"] <= end]
+    if not window:
+        return
+    out["detected"] = True
+    out["delay_s"] = window[0]["detected_s"] - onset
+    named = [d for d in window if d["component"] is not None]
+    right = [d for d in named if d["component"] == component]
+    wrong = [d for d in named if d["component"] != component]
+    if right and not wrong:
+        out["isolated"] = True
+        out["isolation_delay_s"] = right[0]["detected_s"] - onset
+        out["reported"] = component
+        last = right[-1]  # the ECU's latest word on this fault
+        out["estimated_change"] = last["estimated_change"]
+        if last["estimated_change"] is not None:
+            out["est_error"] = last["estimated_change"] - params["change_vs_calibration"]
+    elif named:
+        out["reported"] = (wrong or right)[0]["component"]
+    else:
+        out["reported"] = "ambiguous"
+
+
 def score(
     detections: list[dict],
     other_dtcs: list[dict],
     params: dict,
     duration_s: float,
     theta_min: Sequence[float] | None = None,
+    failed: list[dict] | None = None,
 ) -> dict:
     """The outcome of one ECU pass over a run (see the module docstring). ``theta_min``: the
-    ECU's tolerance per component (Ks1..Bs4), for the false alarms' ``beyond_tolerance``."""
+    ECU's tolerance per component (Ks1..Bs4), for the false alarms' ``beyond_tolerance``.
+    ``failed``: the failed episodes (``DtcMonitor.detections(failed=True)``), judged the same
+    way into ``outcome["decision"]`` (the tests' decisions, confirmed or pending)."""
     component = params["component"]
-    out: dict = {
-        "detected": False,
-        "delay_s": None,
-        "isolated": False,
-        "isolation_delay_s": None,
-        "reported": None,
-        "estimated_change": None,
-        "est_error": None,
-    }
+    out: dict = dict(_EMPTY)
     if component is None:
         exposure_end = duration_s
-        window: list[dict] = []
     else:
-        onset, end = params["onset_s"], params["end_s"]
-        exposure_end = onset
-        window = [d for d in detections if onset <= d["detected_s"] <= end]
-        if window:
-            out["detected"] = True
-            out["delay_s"] = window[0]["detected_s"] - onset
-            named = [d for d in window if d["component"] is not None]
-            right = [d for d in named if d["component"] == component]
-            wrong = [d for d in named if d["component"] != component]
-            if right and not wrong:
-                out["isolated"] = True
-                out["isolation_delay_s"] = right[0]["detected_s"] - onset
-                out["reported"] = component
-                last = right[-1]  # the ECU's latest word on this fault
-                out["estimated_change"] = last["estimated_change"]
-                if last["estimated_change"] is not None:
-                    out["est_error"] = last["estimated_change"] - params["change_vs_calibration"]
-            elif named:
-                out["reported"] = (wrong or right)[0]["component"]
-            else:
-                out["reported"] = "ambiguous"
+        exposure_end = params["onset_s"]
+        _judge(out, detections, params)
     out["exposure_s"] = exposure_end
+    if failed is not None:
+        # the tests' decisions (testFailed, confirmed or not): a DTC the sequential tests failed
+        # is pending in its first cycle and confirmed only in the next one it fails again
+        decision = dict(_EMPTY)
+        if component is not None:
+            _judge(decision, failed, params)
+            right = [d for d in failed if d["component"] == component and d["detected_s"] >= params["onset_s"]]
+            decision["confirmed_s"] = next((d["confirmed_s"] for d in right if d["confirmed_s"] is not None), None)
+        decision["false_alarms"] = [
+            {"t": d["detected_s"], "dtc": d["dtc"], "candidates": d["candidates"]}
+            for d in failed
+            if d["detected_s"] < exposure_end
+        ]
+        out["decision"] = decision
     deviation = params.get("deviation_vs_calibration") or {}
     tolerance = dict(zip(COMPONENTS, theta_min, strict=True)) if theta_min is not None else {}
     out["false_alarms"] = []
@@ -178,11 +204,42 @@ def _execute(spec: CampaignSpec, index: int, factors: tuple[float, ...], record:
 def _ecu_pass(spec: CampaignSpec, draw: RunDraw, frames, factor: float, db, monitor_residuals: bool):
     """One ECU, at threshold factor ``factor``, over the run's frames: (replay result, outcome)."""
     ecu = Ecu(calibration_with_factor(spec.cal, factor), db)
-    res = replay(frames, ecu, keep_frames=False, monitor_residuals=monitor_residuals)
-    outcome = score(
-        res.dtcs.detections(), res.dtcs.other_dtcs(), draw.params, spec.duration_s, ecu.cal.evaluation.theta_min
+    probe = info_probe(ecu, draw.params)
+    res = replay(
+        frames,
+        ecu,
+        on_tick=None if probe is None else probe.on_tick,
+        keep_frames=False,
+        monitor_residuals=monitor_residuals,
     )
+    outcome = judge(res, ecu, draw.params, spec.duration_s, probe)
     return res, outcome
+
+
+def info_probe(ecu: Ecu, params: dict) -> InfoProbe | None:
+    """The bound's probe of a faulty run (None for a healthy one)."""
+    if params["component"] is None:
+        return None
+    return InfoProbe(ecu, params["component"], params["change_vs_calibration"], params["onset_s"])
+
+
+def judge(res, ecu: Ecu, params: dict, duration_s: float, probe: InfoProbe | None) -> dict:
+    """The outcome of one ECU pass (:func:`score`), with the tests' decisions and the bound."""
+    outcome = score(
+        res.dtcs.detections(),
+        res.dtcs.other_dtcs(),
+        params,
+        duration_s,
+        ecu.cal.evaluation.theta_min,
+        failed=res.dtcs.detections(failed=True),
+    )
+    if probe is not None:
+        decision = outcome["decision"]
+        outcome["bound"] = probe.result(decision["delay_s"])
+        iso = decision["isolation_delay_s"]
+        b = outcome["bound"]["bound_s"]
+        outcome["bound"]["isolation_efficiency"] = iso / b if iso is not None and b else None
+    return outcome
 
 
 def make_plant(draw: RunDraw, db) -> Plant:

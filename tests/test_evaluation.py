@@ -201,13 +201,13 @@ def test_dampers_are_identified_jointly():
 
 def test_double_damper_fault_reports_a_candidate_set_never_one_component():
     """The windows see one signature no single damper has: a candidate set, never one damper.
-    The sequential tests weigh each damper's own evidence: they may name both changed dampers,
-    each with its own DTC, but never a healthy one (and never one of the two alone)."""
+    The sequential tests weigh each damper's own evidence (a single-fault bank): they may name
+    a changed damper, each with its own DTC, but never a healthy one."""
     t, r, S, u = scenario(6.0, [("Bs1", -0.06, 1.5, 6.0), ("Bs2", 0.06, 1.5, 6.0)], seed=41)
     out = run(CAL, t, r, S, u)
     assert all(iso.component is None for iso in out["iso"])
     named = failed_dtcs(out) & C_DTCS
-    assert named in (set(), {component_dtc("Bs1").dtc, component_dtc("Bs2").dtc})
+    assert named <= {component_dtc("Bs1").dtc, component_dtc("Bs2").dtc}
     out = run(without_sequential(CAL), t, r, S, u)
     assert not failed_dtcs(out) & C_DTCS
     ambiguous = [iso for iso in out["iso"] if iso.ambiguous]

@@ -166,12 +166,11 @@ def test_a_failure_of_the_sequential_tests_alone_is_pending_then_confirmed_the_n
 
 def _drive(fault: str | None, change: float = 0.0, duration: float = 60.0):
     pytest.importorskip("plant_sim")
+    from ecu_fdi.shell.replay import replay
     from plant_sim.bench.campaign.bound import InfoProbe
     from plant_sim.bench.campaign.run import _frames
     from plant_sim.runner import PlantSession
     from plant_sim.scenario import scenario_from_table
-
-    from ecu_fdi.shell.replay import replay
 
     road = ", ".join(f'{{ kind = "iso8608", class = "C", seed = {s} }}' for s in (101, 202, 101, 202))
     text = f"""
@@ -223,3 +222,49 @@ def test_healthy_class_c_driving_decides_nothing():
     assert not seq.failed.any() and seq.stat.max() < 0.5
     assert res.dtcs.detections(failed=True) == []
     assert seq.completed[:4].all()  # the springs' tests complete within the minute
+
+
+# -- evidence across operation cycles ---------------------------------------------------------------
+
+
+def test_evidence_outlives_the_operation_cycle_and_a_decided_part_must_fail_again():
+    th = np.zeros(8)
+    th[6] = -0.10  # Bs3
+    first = bank()
+    need = feed(bank(), np.random.default_rng(21), th, 3000)["Bs3"]  # blocks a fresh bank takes
+    feed(first, np.random.default_rng(21), th, need // 2)  # the first trip ends halfway
+    assert not first.failed.any()
+    record = first.to_record()
+    import json
+
+    record = json.loads(json.dumps(record))  # through NvM: JSON
+    second = bank()
+    second.restore(record)
+    carried = feed(second, np.random.default_rng(22), th, 3000)["Bs3"]
+    fresh = feed(bank(), np.random.default_rng(22), th, 3000)["Bs3"]
+    assert carried < fresh  # the second trip decides sooner: the first one's evidence counts
+    # a part decided in the last cycle starts the next one capped below its threshold: new evidence first
+    third = bank()
+    third.restore(second.to_record())
+    assert third.S.max() <= third.h_det - third.h_iso + 1e-9 and not third.failed.any()
+    # a record of other hypotheses is refused (another calibration: the evidence starts afresh)
+    other = bank(theta_min=(0.05,) * 4 + (0.10,) * 4)
+    with pytest.raises(ValueError, match="other hypotheses"):
+        other.restore(record)
+    with pytest.raises(ValueError, match="expected a record"):
+        other.restore({"S": []})
+
+
+def test_a_power_cycle_carries_the_evidence_and_a_clear_forgets_it():
+    ecu = Ecu(CAL, default_database())
+    seq = ecu.core.diagnostics.evaluator.seq
+    seq.S[:] = 3.0
+    ecu.core.power_cycle()
+    assert ecu.core.diagnostics.evaluator.seq.S == pytest.approx(np.full(seq.S.shape, 3.0))
+    from ecu_fdi.core.dcm import EVIDENCE_BLOCK, Dcm, Identity
+
+    dcm = Dcm(ecu, Identity(), seed=lambda: b"\x01\x02\x03\x04")
+    ans = dcm.handle(bytes.fromhex("14FFFFFF"), False, 0.0)
+    assert ans.response == b"\x54"
+    assert any(w.block == EVIDENCE_BLOCK and w.record is None for w in ans.writes)
+    assert not ecu.core.diagnostics.evaluator.seq.S.any()

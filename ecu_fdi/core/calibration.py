@@ -398,6 +398,8 @@ class SequentialConfig:
     uncertainty_z: float = 1.5  # the bias of a learned part the tests allow for: this many of its 1-sigma
     release_ratio: float = 0.5  # a decided component stays failed while its CUSUM is above this share of the threshold
     horizon_s: float = 600.0  # how far back the estimate of a decided change may reach (its change point)
+    hold_s: float = 1.0  # a released component gathers evidence again after this long (the end's transient)
+    persist_s: float = 0.5  # a decision must hold this long (an onset transient can favour a wrong part briefly)
     id_prior: float = 0.3  # prior 1-sigma of the estimate (as the identification's)
 
     def validate(self, where: str) -> None:
@@ -422,6 +424,9 @@ class SequentialConfig:
             require(lo <= v <= hi, f"{where}.{name}", f"expected {lo:g}..{hi:g}, got {v}")
         r = self.release_ratio
         require(0.0 < r <= 1.0, f"{where}.release_ratio", f"expected 0 < r <= 1, got {r}")
+        for name in ("hold_s", "persist_s"):
+            v = getattr(self, name)
+            require(0.0 <= v <= 60.0, f"{where}.{name}", f"expected 0..60 s, got {v}")
         require(10.0 <= self.horizon_s <= 3600.0, f"{where}.horizon_s", f"expected 10..3600 s, got {self.horizon_s}")
         require(0.0 < self.id_prior <= 10.0, f"{where}.id_prior", f"expected 0 < prior <= 10, got {self.id_prior}")
 

@@ -62,6 +62,8 @@ from ecu_fdi.core.dtc import component_dtc
 _FUNCTIONAL_QUIET = frozenset({0x11, 0x12, 0x31, 0x7E, 0x7F})
 #: the NvM blocks (``docs/uds.md#non-volatile-memory``)
 DEM_BLOCK, BASELINE_BLOCK, SETTINGS_BLOCK = "dem", "baseline", "settings"
+#: the sequential tests' evidence, written at the end of an operation cycle (ecu_fdi.core.sequential)
+EVIDENCE_BLOCK = "evidence"
 
 # FDI_LearnRequest command values (the DBC's LR_Command value table), which the routine reuses
 _LEARN_START, _LEARN_STOP, _LEARN_CLEAR = 1, 2, 4
@@ -248,7 +250,9 @@ class Dcm:
             raise Nrc(0x31)
         events = dem.clear(None if group == ALL_DTCS else group)
         self.core.queue_events(events)
-        return Answer(b"\x54", writes=(Write(DEM_BLOCK, dem.to_record()),))
+        # a repaired car starts its evidence afresh: what the old part showed must not blame the new one
+        self.core.clear_evidence()
+        return Answer(b"\x54", writes=(Write(DEM_BLOCK, dem.to_record()), Write(EVIDENCE_BLOCK, None)))
 
     # -- 0x19 ReadDTCInformation ---------------------------------------------------------------
 

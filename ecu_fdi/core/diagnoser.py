@@ -174,18 +174,45 @@ class DiagnoserCore:
 
     def power_cycle(self) -> None:
         """Power off and on (a gap in the trace): the operation cycle ends and the next
-        starts, the filters and the evaluation restart; the Dem keeps its memory. A new
+        starts, the filters and the evaluation restart; the Dem keeps its memory, and the
+        sequential tests their evidence (as the DTC memory block would carry it). A new
         trip: the load is estimated afresh (a learning in progress goes on)."""
         if self._load_applied:
             self.residuals.set_vehicle(self.cal.vehicle)
             self._load_applied = False
             self._base_uncertainty()
+        evidence = self.evidence_record()
         self.residuals.reset()
         self.diagnostics.reset()
+        if evidence is not None:
+            self.restore_evidence(evidence)
         if self.load is not None:
             self.load.reset()
         self._pending += self.diagnostics.dem.restart_operation_cycle()
         self.tick = 0
+
+    def evidence_record(self) -> dict | None:
+        """The sequential tests' evidence, to outlive the operation cycle (None: they are off)."""
+        seq = self.evaluator.seq
+        return None if seq is None else seq.to_record()
+
+    def clear_evidence(self) -> None:
+        """Forget the sequential tests' evidence (a ClearDiagnosticInformation: the part was repaired)."""
+        seq = self.evaluator.seq
+        if seq is not None:
+            seq.reset()
+
+    def restore_evidence(self, record: dict) -> bool:
+        """Carry an earlier cycle's evidence into this one (``SequentialTests.restore``);
+        False when the record does not fit (another calibration): the evidence starts afresh."""
+        seq = self.evaluator.seq
+        if seq is None:
+            return False
+        try:
+            seq.restore(record)
+        except ValueError:
+            return False
+        return True
 
     def queue_events(self, events: tuple) -> None:
         """DTC status changes made outside a tick (a clear or an operation cycle ended by a

@@ -163,7 +163,7 @@ class Evaluator:
         # the sequential tests (ecu_fdi.core.sequential) fed from the same blocks
         scfg = cal.sequential
         self.seq = (
-            SequentialTests(scfg, dt * self.B, self.comp_pairs, N_RES * 2, self.damper_comp, N_COMP)
+            SequentialTests(scfg, dt * self.B, self.comp_pairs, N_RES * 2, self.damper_comp, self.comp_rows)
             if scfg.enabled
             else None
         )

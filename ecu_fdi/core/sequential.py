@@ -30,11 +30,14 @@ pairwise CUSUM ``P_hl = max(0, P_hl + llr_h - llr_l)`` (which of the two explain
 better, since the change began). Component k is **decided** when one of its hypotheses has
 ``S_h >= ln(n_hyp ARL0)`` (ARL0 in decision blocks: the bank's mean time between false
 decisions is at least ``arl0_h``, Lorden's bound with a union over the hypotheses) and
-``P_hl >= isolation_llr`` against every other component's hypotheses. It stays failed while
+``P_hl >= isolation_llr`` against every other component's hypotheses, both holding for
+``persist_s`` (the filters' transient at the onset of an abrupt change is a misfit of a block
+or two that can favour a wrong part for a moment). It stays failed while
 that CUSUM stays above ``release_ratio`` of the threshold and the data since the decision do
 not favour "no change" over the decided change by ``isolation_llr`` (a reverse CUSUM: a
 fault that ends is released within a few blocks of its end); a release starts the
-component's evidence afresh.
+component's evidence afresh after ``hold_s`` (the filters' transient at the end of an abrupt
+change is no evidence of a new one).
 
 **Excitation.** ``progress_k`` is the information of component k gathered since the start of
 the operation cycle over the information needed to decide a change of ``theta_min_k``
@@ -76,9 +79,11 @@ class SequentialTests:
         comp_pairs: np.ndarray,
         pad: int,
         damper_comp: np.ndarray,
-        n_comp: int = 8,
+        comp_rows: np.ndarray,
     ) -> None:
         self.cfg = cfg
+        comp_rows = np.asarray(comp_rows, dtype=bool)  # (8, 7): the residuals of each component
+        n_comp = comp_rows.shape[0]
         self.block_s = block_s
         self.n_comp = n_comp
         self.comp_pairs = np.asarray(comp_pairs, dtype=np.intp)
@@ -94,13 +99,20 @@ class SequentialTests:
         self.h_theta = (tmin[:, None, None] * signs[None, :, None] * grid[None, None, :]).reshape(-1)
         self.h_decide = np.tile(np.isin(grid, cfg.grid), 2 * n_comp)  # may decide (a designed size)
         self.n_hyp = int(self.h_decide.sum())
-        self.other = self.h_comp[:, None] != self.h_comp[None, :]  # (h, l): l is another component's
+        # (h, l): l is a competitor of h, a hypothesis of another component that shares a residual
+        # with h's (a spring and a damper explain different residuals: both can be decided)
+        share = (comp_rows[:, None, :] & comp_rows[None, :, :]).any(axis=2)
+        np.fill_diagonal(share, False)
+        self.other = share[self.h_comp][:, self.h_comp]
+        self._rivals = np.flatnonzero(self.other.any(axis=1))  # hypotheses with competitors (the dampers')
         self.arl0_blocks = cfg.arl0_h * 3600.0 / block_s
         self.h_det = math.log(self.n_hyp * self.arl0_blocks)
         self.h_iso = cfg.isolation_llr
         self.h_rel = cfg.release_ratio * self.h_det
         self.theta_min = tmin
         self.horizon = max(1, int(round(cfg.horizon_s / block_s)))
+        self.n_hold = int(round(cfg.hold_s / block_s))
+        self.n_persist = int(round(cfg.persist_s / block_s))
         nd = len(self.damper_comp)
         self.prior_eye = np.eye(nd) / cfg.id_prior**2
         self.prior_info = 1.0 / cfg.id_prior**2
@@ -146,6 +158,8 @@ class SequentialTests:
         self.failed = np.zeros(n, dtype=bool)
         self.decided_h = np.full(n, -1, dtype=np.intp)  # the deciding hypothesis of a failed component
         self.gone = np.zeros(n)  # CUSUM of "no change" against the decided change, since the decision
+        self.hold_until = np.zeros(n, dtype=np.int64)  # a released component gathers no evidence before this block
+        self.since = np.full(n, np.iinfo(np.int64).max, dtype=np.int64)  # block since which its decision holds
         self.stat = np.zeros(n)  # max_h S_h / threshold per component
         self.est = np.full(n, np.nan)
         self.est_sigma = np.full(n, np.nan)
@@ -195,10 +209,15 @@ class SequentialTests:
         np.maximum(S, 0.0, out=S)
         self.S = S
         self.block += 1
-        self.cp = np.where(S <= 0.0, self.block, self.cp)
         P = self.P
         P += llr[:, None] - llr[None, :]
         np.maximum(P, 0.0, out=P)
+        held = self.hold_until > self.block
+        if held.any():  # just released: the end of a fault (and its filters' transient) is no evidence
+            own = held[self.h_comp]
+            S[own] = 0.0
+            P[own] = 0.0
+        self.cp = np.where(S <= 0.0, self.block, self.cp)
         self.info += info
         self.info_total += info
         # cumulative sums for the estimate (slot b % L holds the sums after block b)
@@ -228,6 +247,10 @@ class SequentialTests:
             for k in np.flatnonzero(decide):
                 pen = abs(self.h_theta[best[k]]) * (np.abs(self._since_C(self.cp[best[k]])[k]) @ self.delta_body)
                 decide[k] = S[best[k]] - pen >= self.h_det and margin[k] - pen >= self.h_iso
+        # a decision must hold for persist_s: the filters' transient at the onset of an abrupt
+        # change (a model misfit of a block or two) can favour a wrong part for a moment
+        self.since = np.where(decide, np.minimum(self.since, self.block), np.iinfo(np.int64).max)
+        decide &= self.block - self.since >= self.n_persist
         changed = False
         for k in np.flatnonzero(decide & ~self.failed):
             self.failed[k] = True
@@ -249,6 +272,7 @@ class SequentialTests:
                 S[own] = 0.0
                 P[own] = 0.0
                 self.cp[own] = self.block
+                self.hold_until[k] = self.block + self.n_hold
                 changed = True
         if self.failed.any():
             self._estimate()
@@ -288,6 +312,49 @@ class SequentialTests:
                 P = info[k] + self.prior_info
                 self.est[k] = U[k] / P
                 self.est_sigma[k] = math.sqrt(1.0 / P)
+
+    # -- across operation cycles -----------------------------------------------------------
+
+    def to_record(self) -> dict:
+        """The evidence that outlives an operation cycle (JSON-able): every CUSUM, and the
+        pairwise CUSUMs of the hypotheses that have competitors (the dampers')."""
+        r = self._rivals
+        return {
+            "version": 1,
+            "hypotheses": [float(x) for x in self.h_theta],
+            "S": [float(x) for x in self.S],
+            "P": [float(x) for x in self.P[np.ix_(r, r)].ravel()],
+        }
+
+    def restore(self, record: dict) -> None:
+        """Carry the evidence of an earlier operation cycle into this one (after :meth:`reset`).
+
+        The fault that built it is still there, or the new cycle's data drive it down. A
+        component that was decided must fail *again*: its CUSUMs are capped at the threshold
+        minus ``isolation_llr``, so the new cycle must add a likelihood ratio of 10^4 before
+        it is decided again (and confirmed, by the Dem's cycle rule). The estimate of a new
+        decision uses this cycle's data. A record of other hypotheses (another calibration)
+        is refused with ``ValueError``: the caller starts afresh.
+        """
+        try:
+            hyps = np.asarray(record["hypotheses"], dtype=float)
+            S = np.asarray(record["S"], dtype=float)
+            P = np.asarray(record["P"], dtype=float)
+            version = record["version"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"sequential evidence: expected a record of to_record(), got {exc!r}") from None
+        r = self._rivals
+        if (
+            version != 1
+            or hyps.shape != self.h_theta.shape
+            or not np.array_equal(hyps, self.h_theta)
+            or S.shape != self.S.shape
+            or P.size != len(r) * len(r)
+            or not (np.isfinite(S).all() and np.isfinite(P).all() and (S >= 0).all() and (P >= 0).all())
+        ):
+            raise ValueError("sequential evidence: the record is of other hypotheses or damaged")
+        self.S = np.minimum(S, max(self.h_det - self.h_iso, 0.0))
+        self.P[np.ix_(r, r)] = P.reshape(len(r), len(r))
 
     # -- what the bench's bound needs ----------------------------------------------------
 

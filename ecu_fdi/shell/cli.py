@@ -309,11 +309,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if res.frames_in == 0:
         raise reader.error(f"no frames: {reader.no_frames()}")
     if startup.nvm is not None:  # the drive ended: its operation cycle too, and the DTC memory is written
-        from ecu_fdi.core.dcm import DEM_BLOCK
+        from ecu_fdi.core.dcm import DEM_BLOCK, EVIDENCE_BLOCK
 
         dem = ecu.core.diagnostics.dem
         dem.end_operation_cycle()
         startup.nvm.write(DEM_BLOCK, dem.to_record())
+        evidence = ecu.core.evidence_record()
+        if evidence is not None:
+            startup.nvm.write(EVIDENCE_BLOCK, evidence)
     if args.out:
         with CandumpWriter(args.out) as w:
             for f in res.out_frames:
@@ -396,6 +399,8 @@ def _say_startup(startup) -> None:
         print(f"ecu-fdi: DTC memory: {r.dem_problem}: starting empty (DTC U3000-44)", file=sys.stderr)
     if r is not None and r.settings_problem:
         print(f"ecu-fdi: settings: {r.settings_problem}: ignored, the calibration's are used", file=sys.stderr)
+    if r is not None and r.evidence_problem:
+        print(f"ecu-fdi: {r.evidence_problem}; the sequential tests start afresh", file=sys.stderr)
 
 
 def _run_live(args: argparse.Namespace, cal, db, ecu, bus, stamps: str, startup) -> int:

@@ -12,7 +12,11 @@ and submits three kinds of write:
 * the **learned baseline** (block ``baseline``), stored when a learning is adopted and
   erased when it is cleared (``TickOutput.store_baseline`` / ``erase_baseline``);
 * a **diagnostic request's writes** (``ecu_fdi.core.dcm.Write``), with a callback that
-  sends the final answer once they are durable (``ecu_fdi.shell.uds``).
+  sends the final answer once they are durable (``ecu_fdi.shell.uds``);
+* the sequential tests' **evidence** (block ``evidence``), once, when the operation cycle
+  ends cleanly (:meth:`MemoryKeeper.close` with ``end_of_cycle``): it changes every block,
+  so it is not written as it goes; a SIGKILL loses the evidence of that cycle, never the
+  DTC memory.
 
 :meth:`MemoryKeeper.flush` waits until everything submitted is durable: at the end of a
 run, and before an ECUReset restarts the ECU from what the memory holds.
@@ -29,7 +33,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from ecu_fdi.contract.errors import FdiError
-from ecu_fdi.core.dcm import BASELINE_BLOCK, DEM_BLOCK, SETTINGS_BLOCK, Write
+from ecu_fdi.core.dcm import BASELINE_BLOCK, DEM_BLOCK, EVIDENCE_BLOCK, SETTINGS_BLOCK, Write
 from ecu_fdi.core.dem import TestResult
 from ecu_fdi.core.dtc import DtcError
 from ecu_fdi.shell.nvm import Nvm
@@ -161,10 +165,16 @@ class MemoryKeeper:
     def flush(self, timeout: float | None = None) -> bool:
         return self.writer.flush(timeout)
 
-    def close(self) -> None:
-        """Write the last DTC memory and everything queued, then stop the writer."""
+    def close(self, end_of_cycle: bool = False) -> None:
+        """Write the last DTC memory and everything queued, then stop the writer.
+        ``end_of_cycle``: the operation cycle ended cleanly, so the sequential tests' evidence
+        is written too (block ``evidence``: it outlives the cycle as the DTC memory does)."""
         if self._dem.revision != self._written_revision or self._dirty:
             self.writer.submit([Write(DEM_BLOCK, self._dem.to_record())])
+        if end_of_cycle:
+            record = self.ecu.core.evidence_record()
+            if record is not None:
+                self.writer.submit([Write(EVIDENCE_BLOCK, record)])
         self.writer.close()
 
 
@@ -176,6 +186,8 @@ class Restored:
     dem_problem: str | None  # the DTC memory existed but could not be used (U3000-44)
     tolerance: tuple[float, ...] | None
     settings_problem: str | None
+    evidence_loaded: bool = False  # the sequential tests' evidence of the last cycle was carried in
+    evidence_problem: str | None = None  # it existed but could not be used (the evidence starts afresh)
 
 
 def restore(ecu, nvm: Nvm) -> Restored:
@@ -206,4 +218,11 @@ def restore(ecu, nvm: Nvm) -> Restored:
             tolerance = theta
         except (KeyError, TypeError, ValueError) as exc:
             settings_problem = f"{SETTINGS_BLOCK}: {exc}"
-    return Restored(loaded, problem, tolerance, settings_problem)
+    # after the settings: a tolerance rebuilds the evaluation, which would drop the evidence
+    ev = nvm.read(EVIDENCE_BLOCK)
+    evidence_loaded, evidence_problem = False, ev.problem
+    if ev.record is not None:
+        evidence_loaded = ecu.core.restore_evidence(ev.record)
+        if not evidence_loaded:
+            evidence_problem = f"{EVIDENCE_BLOCK}: of other hypotheses (another calibration) or damaged: not used"
+    return Restored(loaded, problem, tolerance, settings_problem, evidence_loaded, evidence_problem)

@@ -363,4 +363,4 @@ class LiveServices:
             self.server.close()
         if self.keeper is not None:
             self._live.ecu.core.diagnostics.dem.end_operation_cycle()
-            self.keeper.close()
+            self.keeper.close(end_of_cycle=True)

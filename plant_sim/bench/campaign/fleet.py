@@ -62,6 +62,10 @@ The schema (every table is optional; the values shown are the defaults)::
     damper_loss_fraction = 0.85
     onset_s = [20.0, 120.0]           # uniform, then clipped so that >= min_duration_s remain
     min_duration_s = 30.0             # the fault lasts to the end of the trip
+    persist_s = 0.0                   # > 0: the fault stays in the car's next drives (follow-ups,
+                                      # draw_follow_up), the ECU's DTC memory and evidence carried
+                                      # over, until its DTC is confirmed or this much driving has
+                                      # passed since the onset (the operation-cycle targets)
 
     [sensors]
     noise = "default"                 # "default" | "none"
@@ -270,8 +274,14 @@ class FleetFault:
     damper_loss_fraction: float = 0.85
     onset_s: tuple[float, float] = (20.0, 120.0)
     min_duration_s: float = 30.0
+    # the fault stays in the car's next drives (the ECU's memory carried over) until its DTC is
+    # confirmed or this much driving has passed since its onset; 0: the trip alone
+    persist_s: float = 0.0
 
     def validate(self, where: str) -> None:
+        require(
+            0.0 <= self.persist_s <= 36000.0, _key(where, "persist_s"), f"expected 0..36000 s, got {self.persist_s}"
+        )
         for name in ("spring_size", "damper_size"):
             _range(getattr(self, name), _key(where, name), 1e-4, 0.9)
             require(getattr(self, name)[0] > 0.0, _key(where, name), "expected a size > 0 (log-uniform)")
@@ -757,9 +767,39 @@ def draw_trip(spec: FleetSpec, index: int, car_draw: CarDraw | None = None) -> T
     car, trip = spec.car_of(index)
     built = car_draw if car_draw is not None else draw_car(spec, car)
     component = spec.layout()[index]
-    seed = trip_seed(spec.seed, car, trip)
+    return _drive_run(spec, index, car, trip, trip_seed(spec.seed, car, trip), built, component)
+
+
+def draw_follow_up(spec: FleetSpec, index: int, k: int, fault: dict, max_s: float, car_draw: CarDraw | None = None):
+    """The car's k-th drive (k >= 1) after trip ``index``, its fault (``{"component",
+    "change"}``) still there from the start: a new drive of its own seed
+    (``SeedSequence([seed, 2, car, trip, k])``, so no other draw moves), at most ``max_s``
+    long (and at least ``fault.min_duration_s``)."""
+    if not 0 <= index < spec.n_runs or k < 1:
+        raise ValueError(f"follow-up: expected a trip index 0..{spec.n_runs - 1} and k >= 1, got {index}, {k}")
+    car, trip = spec.car_of(index)
+    built = car_draw if car_draw is not None else draw_car(spec, car)
+    seed = _seed63([spec.seed, 2, car, trip, k])
+    return _drive_run(spec, index, car, trip, seed, built, fault["component"], persist=(fault["change"], max_s), k=k)
+
+
+def _drive_run(
+    spec: FleetSpec,
+    index: int,
+    car: int,
+    trip: int,
+    seed: int,
+    built: CarDraw,
+    component: str | None,
+    persist: tuple[float, float] | None = None,
+    k: int = 0,
+) -> TripRun:
+    """A drive of the car: every draw in a fixed order (module docstring). ``persist``:
+    ``(change, max_s)`` of a fault already there at the start (a follow-up drive)."""
     rng = np.random.default_rng(seed)
     duration = round(_u(rng, spec.trip.duration_s), 3)
+    if persist is not None:
+        duration = round(min(duration, max(persist[1], spec.fault.min_duration_s)), 3)
     payloads = draw_payload(rng, spec.payload)
     road_class = spec.trip.road_classes[int(rng.integers(len(spec.trip.road_classes)))]
     track_seeds = [int(s) for s in rng.integers(0, 2**31 - 1, size=2)]
@@ -778,12 +818,15 @@ def draw_trip(spec: FleetSpec, index: int, car_draw: CarDraw | None = None) -> T
         loss = spec.fault.spring_loss_fraction if spring else spec.fault.damper_loss_fraction
         change = -size if sign_draw < loss else size
         onset = round(min(onset, duration - spec.fault.min_duration_s), 3)
+        if persist is not None:  # the trip's fault, still there: from the first instant
+            change, onset = persist[0], 0.0
         faults = ({"component": component, "change": change, "start_s": onset, "end_s": duration},)
     # the plant loads the scenario's payloads onto the car as built (or, degraded, the car comes loaded)
     vehicle = built.vehicle if PLANT["payload"] else composed_vehicle(built.vehicle, payloads)
     vehicle.validate(f"trip {index}: vehicle")
+    name = f"{spec.name}-trip{index}" + (f"-follow{k}" if k else "")
     scenario, drive_desc = build_scenario(
-        spec, f"{spec.name}-trip{index}", built.vehicle, drive, road_class, track_seeds, noise_seed, faults, payloads
+        spec, name, built.vehicle, drive, road_class, track_seeds, noise_seed, faults, payloads
     )
     truth = payload_truth(built.vehicle, payloads)
     params = {

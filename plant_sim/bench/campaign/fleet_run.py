@@ -39,7 +39,7 @@ from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.core.tick import TickOutput
 from ecu_fdi.shell.replay import replay
-from plant_sim.bench.campaign.fleet import CarDraw, FleetSpec, TripRun, draw_car, draw_trip
+from plant_sim.bench.campaign.fleet import CarDraw, FleetSpec, TripRun, draw_car, draw_follow_up, draw_trip
 from plant_sim.bench.campaign.run import _frames, calibration_with_factor, info_probe, judge, score
 from plant_sim.bench.plant import Plant
 from plant_sim.runner import PlantSession
@@ -238,8 +238,10 @@ def execute_trip(spec: FleetSpec, index: int, cal: Calibration | None, factors: 
             frames = _frames(make_plant(draw, db))
             frames = frames if len(factors) == 1 else list(frames)
             outcomes = []
+            ecus = {}
             for factor in factors:
                 ecu = Ecu(calibration_with_factor(cal, factor), db)
+                ecus[float(factor)] = ecu
                 probe = LoadProbe(db)
                 info = info_probe(ecu, params)
                 on_tick = probe.on_tick if info is None else _both(probe.on_tick, info.on_tick)
@@ -252,11 +254,82 @@ def execute_trip(spec: FleetSpec, index: int, cal: Calibration | None, factors: 
             record["outcome"] = next((o for o in outcomes if o["factor"] == 1.0), outcomes[0])
             if len(factors) > 1:
                 record["sweep"] = outcomes
+            if params["component"] is not None and spec.fault.persist_s > 0.0:
+                main = ecus.get(1.0, next(iter(ecus.values())))
+                record["outcome"]["episode"] = follow_up(spec, index, cal, params, record["outcome"], main, db)
         except Exception as exc:
             record["status"] = "error"
             record["error"] = f"{type(exc).__name__}: {exc}"
             record["traceback"] = traceback.format_exc(limit=8)
     return record
+
+
+def _own(failed: list[dict], component: str, since: float = 0.0) -> tuple[float | None, float | None, bool]:
+    """(first decision naming ``component`` alone, its first confirmation, another part named
+    alone) among the failed episodes opening at or after ``since``."""
+    mine = [d for d in failed if d["detected_s"] >= since and d["component"] == component]
+    wrong = any(d["component"] not in (None, component) for d in failed if d["detected_s"] >= since)
+    decided = mine[0]["detected_s"] if mine else None
+    confirmed = min((d["confirmed_s"] for d in mine if d["confirmed_s"] is not None), default=None)
+    return decided, confirmed, wrong
+
+
+def follow_up(spec: FleetSpec, index: int, cal: Calibration, params: dict, outcome: dict, ecu: Ecu, db) -> dict:
+    """The trip's fault over the car's next drives (``[fault] persist_s``), until its DTC is
+    confirmed or ``persist_s`` of driving has passed since the onset.
+
+    Between two drives the ECU powers down as a car's does: the operation cycle ends, the DTC
+    memory and the sequential tests' evidence are what it keeps (the NvM blocks ``dem`` and
+    ``evidence``), and the next drive's ECU starts from them. Times are driving seconds since
+    the onset, summed over the drives: ``decided_s`` (the first decision naming the part
+    alone), ``confirmed_s`` (its DTC confirmed), ``wrong`` (another part named alone)."""
+    component, onset = params["component"], params["onset_s"]
+    decided, confirmed, wrong = _own(_failed_of(outcome), component, onset)
+    driven = params["duration_s"] - onset
+    rel = lambda t: None if t is None else t - onset  # noqa: E731
+    ep = {"drives": 1, "decided_s": rel(decided), "confirmed_s": rel(confirmed), "wrong": wrong, "follow_ups": []}
+    fault = {"component": component, "change": params["change"]}
+    k = 0
+    while ep["confirmed_s"] is None and driven < spec.fault.persist_s - 1e-9:
+        k += 1
+        dem = ecu.core.diagnostics.dem
+        dem.end_operation_cycle()
+        memory, evidence = dem.to_record(), ecu.core.evidence_record()
+        draw = draw_follow_up(spec, index, k, fault, spec.fault.persist_s - driven)
+        nxt = Ecu(ecu.cal, db)
+        nxt.core.diagnostics.dem.restore(memory)
+        carried = evidence is not None and nxt.core.restore_evidence(evidence)
+        res = replay(_frames(make_plant(draw, db)), nxt, keep_frames=False, monitor_residuals=False)
+        d, c, w = _own(res.dtcs.detections(failed=True), component)
+        ep["follow_ups"].append(
+            {
+                "k": k,
+                "duration_s": draw.params["duration_s"],
+                "road": draw.params["road"]["class"],
+                "evidence_carried": bool(carried),
+                "decided_s": d,
+                "confirmed_s": c,
+                "wrong": w,
+            }
+        )
+        if ep["decided_s"] is None and d is not None:
+            ep["decided_s"] = driven + d
+        if c is not None:
+            ep["confirmed_s"] = driven + c
+        ep["wrong"] = ep["wrong"] or w
+        driven += draw.params["duration_s"]
+        ep["drives"] += 1
+        ecu = nxt
+    ep["driving_s"] = driven
+    return ep
+
+
+def _failed_of(outcome: dict) -> list[dict]:
+    """The failed episodes of a scored outcome, in :func:`_own`'s form."""
+    return [
+        {"detected_s": d["t"], "component": d["component"], "confirmed_s": d.get("confirmed_s")}
+        for d in outcome.get("failed_detections", [])
+    ]
 
 
 def plot_trip(spec: FleetSpec, index: int, cal: Calibration, path, factor: float = 1.0) -> dict:

@@ -4,10 +4,14 @@ From the trip records of a campaign (plain or fleet) whose outcomes carry ``deci
 tests' decisions: failed episodes, confirmed or pending; :func:`~.run.score`) and ``bound``
 (Lorden's bound from the run's information; :mod:`~.bound`). Definitions:
 
-* **correct isolation within T**: the decision names the faulty part alone (and no other
-  part alone) at most T s after the onset. A damper found by the sequential tests alone is
-  *pending* in that trip and confirmed in the next trip it fails again (a Dem's
-  operation-cycle rule); its confirmation is reported apart (``confirmed_in_trip``);
+* **within 60 s** (dampers >= 20 %): the trip's decision names the faulty part alone (and
+  no other part alone) at most 60 s after the onset. A damper found by the sequential tests
+  alone is *pending* in that trip and confirmed in the next drive it fails again (a Dem's
+  operation-cycle rule); the confirmations within the trip are counted apart;
+* **within 5 min** (dampers >= 10 %): over the trip and its follow-up drives (``[fault]
+  persist_s``, :func:`~.fleet_run.follow_up`: the ECU's DTC memory and evidence carried
+  from drive to drive), the damper's DTC is confirmed, naming it alone, within 300 s of
+  driving since the onset, and no other part was named alone meanwhile;
 * **estimate error**: the decision's last estimate minus the change relative to the ECU's
   calibration, percentage points;
 * **efficiency**: ECU detection delay (the decision's first suspension DTC after onset) over
@@ -18,6 +22,7 @@ tests' decisions: failed episodes, confirmed or pending; :func:`~.run.score`) an
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -51,6 +56,12 @@ def _dampers(records: Sequence[dict], min_size: float) -> list[dict]:
 def _within(r: dict, limit_s: float) -> bool:
     d = r["outcome"]["decision"]
     return bool(d["isolated"] and d["isolation_delay_s"] is not None and d["isolation_delay_s"] <= limit_s)
+
+
+def _rate_text(k: int, runs: Sequence[dict], rate: dict) -> str:
+    if not runs:
+        return "no trips"
+    return f"{k}/{len(runs)} = {100 * rate['rate']:.1f} % [{100 * rate['ci95'][0]:.1f}, {100 * rate['ci95'][1]:.1f}]"
 
 
 def efficiency_table(records: Sequence[dict]) -> list[dict]:
@@ -87,25 +98,43 @@ def limit_summary(ok_bd: Sequence[dict]) -> dict:
     """The figures above over the ok trips on roads B-D, and the rows of the targets table."""
     out: dict = {"efficiency": efficiency_table(ok_bd)}
     rows: dict[str, dict] = {}
-    for key, size, limit_s, need in (("dampers_20", 0.20, 60.0, 0.95), ("dampers_10", 0.10, 300.0, 0.90)):
-        runs = _dampers(ok_bd, size)
-        good = [r for r in runs if _within(r, limit_s)]
-        confirmed = [r for r in good if r["outcome"]["decision"].get("confirmed_s") is not None]
-        rate = _rate(len(good), len(runs))
-        value = (
-            "no trips"
-            if not runs
-            else f"{len(good)}/{len(runs)} = {100 * rate['rate']:.1f} % [{100 * rate['ci95'][0]:.1f}, "
-            f"{100 * rate['ci95'][1]:.1f}]; confirmed in the same trip {len(confirmed)}"
-        )
-        note = "within the trip: each trip's fault is drawn afresh (consecutive trips are not simulated)"
-        rows[key] = {
-            "value": value,
-            "met": bool(rate["rate"] is not None and rate["rate"] >= need),
-            "note": note if key == "dampers_10" else "",
-            "rate": rate,
-            "isolation_delay_s": _quantiles([r["outcome"]["decision"]["isolation_delay_s"] for r in good]),
-        }
+    # >= 20 %: the trip's decision (pending or confirmed) names the damper alone within 60 s of onset
+    runs = _dampers(ok_bd, 0.20)
+    good = [r for r in runs if _within(r, 60.0)]
+    confirmed = [r for r in good if r["outcome"]["decision"].get("confirmed_s") is not None]
+    rate = _rate(len(good), len(runs))
+    rows["dampers_20"] = {
+        "value": _rate_text(len(good), runs, rate) + f"; confirmed in the same trip {len(confirmed)}",
+        "met": bool(rate["rate"] is not None and rate["rate"] >= 0.95),
+        "note": "the trip's decision; a damper the sequential tests found alone is confirmed the next trip",
+        "rate": rate,
+        "isolation_delay_s": _quantiles([r["outcome"]["decision"]["isolation_delay_s"] for r in good]),
+    }
+    # >= 10 %: confirmed, naming the damper alone, within 300 s of driving since onset over the car's
+    # drives (the trip and its follow-ups: [fault] persist_s), no other part named alone meanwhile
+    runs = _dampers(ok_bd, 0.10)
+    with_ep = [r for r in runs if r["outcome"].get("episode")]
+    good = [
+        r
+        for r in with_ep
+        if r["outcome"]["episode"]["confirmed_s"] is not None
+        and r["outcome"]["episode"]["confirmed_s"] <= 300.0
+        and not r["outcome"]["episode"]["wrong"]
+    ]
+    decided = [r for r in with_ep if (r["outcome"]["episode"]["decided_s"] or math.inf) <= 300.0]
+    rate = _rate(len(good), len(with_ep))
+    rows["dampers_10"] = {
+        "value": (
+            "no trips with follow-ups ([fault] persist_s = 0)"
+            if not with_ep
+            else _rate_text(len(good), with_ep, rate) + f"; decided (pending) within 5 min {len(decided)}"
+        ),
+        "met": bool(rate["rate"] is not None and rate["rate"] >= 0.90),
+        "note": "confirmed within 300 s of driving since onset, over the trip and its follow-up drives",
+        "rate": rate,
+        "confirmed_s": _quantiles([r["outcome"]["episode"]["confirmed_s"] for r in good]),
+        "drives": _quantiles([float(r["outcome"]["episode"]["drives"]) for r in with_ep]),
+    }
     errs = [
         100.0 * r["outcome"]["decision"]["est_error"]
         for r in _dampers(ok_bd, 0.0)

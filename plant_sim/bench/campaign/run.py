@@ -126,6 +126,18 @@ def score(
             if d["detected_s"] < exposure_end
         ]
         out["decision"] = decision
+        out["failed_detections"] = [
+            {
+                "t": d["detected_s"],
+                "dtc": d["dtc"],
+                "component": d["component"],
+                "candidates": d["candidates"],
+                "cleared_s": d["cleared_s"],
+                "confirmed_s": d["confirmed_s"],
+                "estimated_change": d["estimated_change"],
+            }
+            for d in failed
+        ]
     deviation = params.get("deviation_vs_calibration") or {}
     tolerance = dict(zip(COMPONENTS, theta_min, strict=True)) if theta_min is not None else {}
     out["false_alarms"] = []

@@ -43,6 +43,14 @@ from plant_sim.params import (
     P_BS,
     P_CBRAKE,
     P_CX,
+    P_DC,
+    P_DHC,
+    P_DHR,
+    P_DKC,
+    P_DKR,
+    P_DNL,
+    P_DR,
+    P_DTEMP,
     P_G,
     P_H,
     P_IW,
@@ -144,6 +152,20 @@ def _mf(s, B, C, E, D):
     """Magic Formula D sin(C atan(B s - E (B s - atan(B s))))."""
     bs = B * s
     return D * math.sin(C * math.atan(bs - E * (bs - math.atan(bs))))
+
+
+@njit(cache=True, nogil=True)
+def _damper_shape(v, p, i):
+    """g_i(v) of the damper characteristic (params.DamperCurve): piecewise linear, digressive, asymmetric."""
+    if v >= 0.0:
+        kc = p[P_DKC + i]
+        if v <= kc:
+            return p[P_DC + i] * v
+        return p[P_DC + i] * kc + p[P_DHC + i] * (v - kc)
+    kr = p[P_DKR + i]
+    if v >= -kr:
+        return p[P_DR + i] * v
+    return -p[P_DR + i] * kr + p[P_DHR + i] * (v + kr)
 
 
 @njit(cache=True, nogil=True)
@@ -278,7 +300,11 @@ def _rhs(x, u, p, xd, aux):
             T = u[IU_T + 3] + drv_T3
         # suspension: spring (compression positive) and damper in parallel along body z
         Fs = p[P_KS + i] * (1.0 + u[IU_KS + i]) * (s - p[P_SFREE + i])
-        Fd = p[P_BS + i] * (1.0 + u[IU_BS + i]) * sd
+        if p[P_DNL] > 0.5:
+            # a real damper: Bs (1 + change) k_T g(sd), the fault and the temperature scale the curve
+            Fd = p[P_BS + i] * (1.0 + u[IU_BS + i]) * p[P_DTEMP + i] * _damper_shape(sd, p, i)
+        else:
+            Fd = p[P_BS + i] * (1.0 + u[IU_BS + i]) * sd
         Fsus = Fs + Fd
         # tyre normal load from the world height of the wheel centre (zero at lift-off)
         zwheel = Zw + R20 * xi + R21 * yi + R22 * s
@@ -656,7 +682,7 @@ EXTRA_OUTPUTS: tuple[str, ...] = (
     *(f"SpringForceRate_{c}" for c in CORNERS),  # dFs/dt = Ks_eff sd, N/s
     *(f"CompressionSpeed_{c}" for c in CORNERS),  # sd_i = WheelSpeedZ_i - CornerSpeedZ_i, m/s
     *(f"CornerSpeedZ_{c}" for c in CORNERS),  # Z_i = vz + y_i wx - x_i wy, m/s
-    *(f"DamperForce_{c}" for c in CORNERS),  # Bs_eff sd, N
+    *(f"DamperForce_{c}" for c in CORNERS),  # Bs_eff sd, or Bs_eff k_T g(sd) with a DamperCurve, N
     *(f"TyreLoad_{c}" for c in CORNERS),  # tyre normal load, N
     *(f"TyreForceLong_{c}" for c in CORNERS),  # wheel-frame longitudinal tyre force, N
     *(f"TyreForceLat_{c}" for c in CORNERS),  # wheel-frame lateral tyre force, N

@@ -72,9 +72,121 @@ P_YC = 50  # 50..53 corner y_i (derived)
 P_MTOT = 54  # total mass m + sum(mu) (derived; the driver model's feed-forward)
 P_CBRAKE = 55  # viscous rate of a brake near standstill, N m s/rad (derived, see brake_rate())
 P_VREG_N = 56  # longitudinal slip floor per newton of tyre load, m/s/N (derived, see v_reg_per_newton())
-N_PARAMS = 57
+# damper characteristic (DamperCurve; docs/plant.md#dampers): 1 = the curve below, 0 = linear Bs v
+P_DNL = 57
+P_DC = 58  # 58..61 low-speed compression slope / Bs per corner
+P_DR = 62  # 62..65 low-speed rebound slope / Bs
+P_DHC = 66  # 66..69 compression slope beyond the knee / Bs
+P_DHR = 70  # 70..73 rebound slope beyond the knee / Bs
+P_DKC = 74  # 74..77 compression knee speed, m/s
+P_DKR = 78  # 78..81 rebound knee speed, m/s
+P_DTEMP = 82  # 82..85 temperature factor 1 + coeff (T - T_ref) (derived)
+N_PARAMS = 86
 
 Corners = tuple[float, float, float, float]
+
+#: names of DamperCurve's per-corner fields (a number applies to all four corners)
+_DAMPER_CORNER_KEYS = (
+    "compression",
+    "rebound",
+    "compression_high",
+    "rebound_high",
+    "knee_compression_mps",
+    "knee_rebound_mps",
+    "temperature_C",
+)
+
+
+@dataclass(frozen=True)
+class DamperCurve:
+    """A real damper's force-velocity characteristic, per corner FL FR RL RR (``docs/plant.md#dampers``).
+
+    The damper force of corner i is, with v the compression speed (v > 0: compression,
+    v < 0: rebound, i.e. extension),
+
+        F_i = Bs_i (1 + theta_i) k_T,i g_i(v),     k_T,i = 1 + temperature_coeff_per_K (T_i - T_ref)
+
+    with g_i piecewise linear and digressive: slope ``compression`` up to the knee
+    ``knee_compression_mps``, then ``compression_high``; in rebound slope ``rebound`` down to
+    -``knee_rebound_mps``, then ``rebound_high`` (all slopes relative to Bs_i, so Bs_i keeps its
+    meaning of a scale and theta_i, a fault or a production spread of Bs_i, scales the whole
+    curve). Every slope > 0, so F v >= 0: the damper only dissipates. ``temperature_C`` is
+    the oil temperature per corner (a parameter of the drive: a damper's thermal time
+    constant is minutes), the force drifts with it by ``temperature_coeff_per_K`` relative
+    to ``reference_temperature_C``.
+    """
+
+    compression: tuple[float, ...] | float = 0.6
+    rebound: tuple[float, ...] | float = 1.4
+    compression_high: tuple[float, ...] | float = 0.25
+    rebound_high: tuple[float, ...] | float = 0.55
+    knee_compression_mps: tuple[float, ...] | float = 0.08
+    knee_rebound_mps: tuple[float, ...] | float = 0.12
+    temperature_C: tuple[float, ...] | float = 20.0
+    reference_temperature_C: float = 20.0
+    temperature_coeff_per_K: float = -0.003
+
+    def __post_init__(self) -> None:
+        for k in _DAMPER_CORNER_KEYS:
+            v = getattr(self, k)
+            if isinstance(v, int | float):
+                object.__setattr__(self, k, (float(v),) * 4)
+            else:
+                object.__setattr__(self, k, tuple(float(e) for e in v))
+
+    def validate(self, where: str) -> None:
+        key = (lambda k: f"{where}.{k}") if where else (lambda k: k)
+        for k in _DAMPER_CORNER_KEYS:
+            v = getattr(self, k)
+            require(len(v) == 4, key(k), f"expected a number or an array of 4 values (FL FR RL RR), got {len(v)}")
+            require(all(math.isfinite(e) for e in v), key(k), f"expected finite values, got {list(v)}")
+        for k in ("compression", "rebound", "compression_high", "rebound_high"):
+            v = getattr(self, k)
+            require(
+                all(0.0 < e <= 5.0 for e in v),
+                key(k),
+                f"expected slopes relative to Bs in (0, 5] (a damper force grows with the speed), got {list(v)}",
+            )
+        for k in ("knee_compression_mps", "knee_rebound_mps"):
+            v = getattr(self, k)
+            require(all(0.0 < e <= 2.0 for e in v), key(k), f"expected knee speeds in (0, 2] m/s, got {list(v)}")
+        require(
+            all(-40.0 <= e <= 200.0 for e in self.temperature_C),
+            key("temperature_C"),
+            f"expected oil temperatures of -40..200 C, got {list(self.temperature_C)}",
+        )
+        require(
+            math.isfinite(self.reference_temperature_C) and -40.0 <= self.reference_temperature_C <= 200.0,
+            key("reference_temperature_C"),
+            f"expected -40..200 C, got {self.reference_temperature_C}",
+        )
+        require(
+            math.isfinite(self.temperature_coeff_per_K) and abs(self.temperature_coeff_per_K) <= 0.02,
+            key("temperature_coeff_per_K"),
+            f"expected a relative drift within +-0.02 per K, got {self.temperature_coeff_per_K}",
+        )
+        f = self.temperature_factor()
+        require(
+            all(e >= 0.2 for e in f),
+            key("temperature_C"),
+            f"expected the temperature factor 1 + coeff (T - T_ref) >= 0.2, got {[round(e, 3) for e in f]}",
+        )
+
+    def temperature_factor(self) -> tuple[float, ...]:
+        """k_T,i = 1 + temperature_coeff_per_K (T_i - T_ref) per corner."""
+        return tuple(
+            1.0 + self.temperature_coeff_per_K * (t - self.reference_temperature_C) for t in self.temperature_C
+        )
+
+    def shape(self, v, corner: int):
+        """g_i(v) of corner ``corner`` (0..3) for a speed or an array of speeds (the compiled plant's formula)."""
+        v = np.asarray(v, dtype=float)
+        c, r = self.compression[corner], self.rebound[corner]
+        ch, rh = self.compression_high[corner], self.rebound_high[corner]
+        kc, kr = self.knee_compression_mps[corner], self.knee_rebound_mps[corner]
+        comp = np.where(v <= kc, c * v, c * kc + ch * (v - kc))
+        reb = np.where(v >= -kr, r * v, -r * kr + rh * (v + kr))
+        return np.where(v >= 0.0, comp, reb)
 
 
 @dataclass(frozen=True)
@@ -125,6 +237,8 @@ class VehicleParams:
     # low-speed regularisation of the slips (docs/method.md#model and v_reg_min())
     v_reg: float = 7.5  # m/s, floor of the longitudinal slip denominator
     v_reg_lat: float = 1.0  # m/s, floor of the slip-angle denominator
+    # the dampers' force-velocity characteristic (None: linear, F = Bs v, the paper's car)
+    damper: DamperCurve | None = None
     name: str = ""
     description: str = ""
 
@@ -173,6 +287,8 @@ class VehicleParams:
             v = getattr(self, k)
             require(math.isfinite(v) and v <= 1.0, key(k), f"expected a curvature factor <= 1, got {v}")
         require(self.h > self.R, key("h"), f"expected a CoM height above the wheel radius {self.R} m, got {self.h}")
+        if self.damper is not None:
+            self.damper.validate(key("damper"))
         # the static wheel must hang below the body and the tyre must stay compressed
         for i, load in enumerate(self.sprung_corner_loads()):
             defl = (load + self.mu[i] * self.g) / self.Kt[i]
@@ -265,6 +381,16 @@ def _array_of(p: VehicleParams) -> np.ndarray:
     arr[P_MTOT] = p.total_mass
     arr[P_CBRAKE] = brake_rate(p)
     arr[P_VREG_N] = v_reg_per_newton(p)
+    d = p.damper
+    if d is not None:
+        arr[P_DNL] = 1.0
+        arr[P_DC : P_DC + 4] = d.compression
+        arr[P_DR : P_DR + 4] = d.rebound
+        arr[P_DHC : P_DHC + 4] = d.compression_high
+        arr[P_DHR : P_DHR + 4] = d.rebound_high
+        arr[P_DKC : P_DKC + 4] = d.knee_compression_mps
+        arr[P_DKR : P_DKR + 4] = d.knee_rebound_mps
+        arr[P_DTEMP : P_DTEMP + 4] = d.temperature_factor()
     arr.flags.writeable = False
     return arr
 

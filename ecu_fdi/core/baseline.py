@@ -18,6 +18,11 @@ the SHA-256 of its canonical TOML text (:func:`ecu_fdi.contract.config.dump_toml
 table but ``[baseline]``, ``[uncertainty]`` and the learned ``[vehicle]`` values, which
 learning itself changes). So the id does not depend on comments, key order or the float
 spelling of the file, and a learned calibration has the id of the one it was learned from.
+
+With a ``[vehicle.damper]`` shape the baseline also holds each damper's learned slopes
+(``Baseline.shape``; the knees are the calibration's, part of its id). A stored record
+without them (learned before dampers had shapes, or with a linear calibration) still
+loads: the calibration's own shape is then kept.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from dataclasses import dataclass
 from ecu_fdi.contract.config import dump_toml, to_table
 from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.contract.names import COMPONENTS
-from ecu_fdi.core.calibration import BaselineInfo, BaselineNominal, Calibration, UncertaintyConfig
+from ecu_fdi.core.calibration import SHAPE_SLOPES, BaselineInfo, BaselineNominal, Calibration, UncertaintyConfig
 
 #: the vehicle values a baseline replaces (the rest of ``[vehicle]`` is geometry: not learned)
 LEARNED_VEHICLE_KEYS = ("Ks", "Bs", "m", "Ixx", "Iyy")
@@ -48,6 +53,9 @@ def calibration_id(cal: Calibration) -> str:
     vehicle = dict(table.get("vehicle", {}))
     for key in LEARNED_VEHICLE_KEYS:
         vehicle.pop(key, None)
+    if "damper" in vehicle:
+        # the damper's knees are design data (in the id), its slopes are learned (not)
+        vehicle["damper"] = {k: v for k, v in vehicle["damper"].items() if k not in SHAPE_SLOPES}
     table["vehicle"] = vehicle
     digest = hashlib.sha256(dump_toml(table).encode()).hexdigest()[:12]
     return f"{cal.name}#{digest}"
@@ -62,16 +70,21 @@ class Baseline:
     calibration_id: str
     software_version: str
     learned_from: tuple[str, ...] = ()  # the traces (offline) or "online" (the live ECU)
+    # with a damper shape: slope name (calibration.SHAPE_SLOPES) -> 4 values, relative to the learned Bs
+    shape: dict[str, tuple[float, float, float, float]] | None = None
 
     def to_record(self) -> dict:
         """A JSON-able record (what non-volatile memory holds)."""
-        return {
+        record = {
             "values": {k: float(self.values[k]) for k in PARAMETERS},
             "sigma": {k: float(self.sigma[k]) for k in PARAMETERS},
             "calibration_id": self.calibration_id,
             "software_version": self.software_version,
             "learned_from": list(self.learned_from),
         }
+        if self.shape is not None:
+            record["damper_shape"] = {k: [float(e) for e in self.shape[k]] for k in SHAPE_SLOPES}
+        return record
 
     @classmethod
     def from_record(cls, record: dict) -> Baseline:
@@ -89,7 +102,17 @@ class Baseline:
         bad = [k for k in PARAMETERS if not values[k] > 0.0 or not 0.0 <= sigma[k] < 0.5]
         if bad:
             raise ConfigError(f"baseline record: expected values > 0 and sigma 0..0.5, got {', '.join(bad)} outside")
-        return cls(values, sigma, cid, version, learned_from)
+        shape = None
+        if record.get("damper_shape") is not None:  # absent in a record of a linear damper model
+            try:
+                shape = {k: tuple(float(e) for e in record["damper_shape"][k]) for k in SHAPE_SLOPES}
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ConfigError(
+                    f"baseline record: expected damper_shape with {', '.join(SHAPE_SLOPES)}, got one without {exc}"
+                ) from None
+            if any(len(v) != 4 or not all(0.0 < e <= 5.0 for e in v) for v in shape.values()):
+                raise ConfigError("baseline record: expected damper_shape slopes of 4 corners in (0, 5]")
+        return cls(values, sigma, cid, version, learned_from, shape)
 
     def mismatch(self, cal: Calibration, software_version: str) -> str | None:
         """Why this baseline may not be used with ``cal`` and this software, or None."""
@@ -109,9 +132,14 @@ def apply_baseline(cal: Calibration, baseline: Baseline) -> Calibration:
     nominal = (
         cal.baseline.nominal
         if cal.baseline is not None
-        else BaselineNominal(Ks=tuple(v.Ks), Bs=tuple(v.Bs), m=v.m, Ixx=v.Ixx, Iyy=v.Iyy)
+        else BaselineNominal(Ks=tuple(v.Ks), Bs=tuple(v.Bs), m=v.m, Ixx=v.Ixx, Iyy=v.Iyy, damper=v.damper)
     )
     b = baseline.values
+    damper = v.damper
+    if baseline.shape is not None:
+        if damper is None:
+            raise ConfigError("baseline: it holds a damper shape, the calibration has no [vehicle.damper]")
+        damper = dataclasses.replace(damper, **{k: tuple(baseline.shape[k]) for k in SHAPE_SLOPES})
     vehicle = dataclasses.replace(
         v,
         Ks=tuple(b[f"Ks{i}"] for i in range(1, 5)),
@@ -119,6 +147,7 @@ def apply_baseline(cal: Calibration, baseline: Baseline) -> Calibration:
         m=b["m"],
         Ixx=b["Ixx"],
         Iyy=b["Iyy"],
+        damper=damper,
     )
     s = baseline.sigma
     uncertainty = dataclasses.replace(
@@ -146,7 +175,10 @@ def discard_baseline(cal: Calibration) -> Calibration:
     if cal.baseline is None:
         return cal
     n = cal.baseline.nominal
-    vehicle = dataclasses.replace(cal.vehicle, Ks=tuple(n.Ks), Bs=tuple(n.Bs), m=n.m, Ixx=n.Ixx, Iyy=n.Iyy)
+    damper = n.damper if n.damper is not None else cal.vehicle.damper
+    vehicle = dataclasses.replace(
+        cal.vehicle, Ks=tuple(n.Ks), Bs=tuple(n.Bs), m=n.m, Ixx=n.Ixx, Iyy=n.Iyy, damper=damper
+    )
     return dataclasses.replace(cal, vehicle=vehicle, uncertainty=UncertaintyConfig(), baseline=None)
 
 
@@ -160,4 +192,5 @@ def baseline_of(cal: Calibration) -> Baseline | None:
     sigma = {**{f"Ks{i + 1}": k for i, k in enumerate(u.Ks)}, **{f"Bs{i + 1}": b for i, b in enumerate(u.Bs)}}
     sigma.update(m=u.m, Ixx=u.Ixx, Iyy=u.Iyy)
     info = cal.baseline
-    return Baseline(values, sigma, info.calibration_id, info.software_version, tuple(info.learned_from))
+    shape = None if v.damper is None else {k: tuple(getattr(v.damper, k)) for k in SHAPE_SLOPES}
+    return Baseline(values, sigma, info.calibration_id, info.software_version, tuple(info.learned_from), shape)

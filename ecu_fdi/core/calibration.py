@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
 
+import numpy as np
+
 from ecu_fdi.contract.config import load_file, require
 
 #: The shipped calibration of the default vehicle (package data: a wheel carries it).
@@ -44,6 +46,82 @@ class EcuConfig:
     @property
     def dt(self) -> float:
         return 1.0 / self.rate_hz
+
+
+#: the damper shape's slopes, in the order of a learned baseline's record (relative to Bs)
+SHAPE_SLOPES = ("compression", "rebound", "compression_high", "rebound_high")
+
+
+@dataclass(frozen=True, slots=True)
+class DamperShape:
+    """``[vehicle.damper]``: the characteristic shape g_k of each damper, F_k = Bs_k g_k(v_k).
+
+    v is the compression speed (> 0 compression, < 0 rebound). g_k is piecewise linear:
+    slope ``compression`` up to the knee ``knee_compression_mps``, ``compression_high``
+    beyond it; ``rebound`` down to -``knee_rebound_mps``, ``rebound_high`` beyond. The
+    slopes are relative to Bs_k and normalised, (compression + rebound) / 2 = 1, so Bs_k is
+    the damper's mean low-speed rate and a relative change theta of Bs_k is a uniform
+    scaling of its curve. All slopes 1 is g(v) = v. The knees are the damper's design data
+    (its valves' blow-off speeds, at the wheel); the slopes are learned per car with the
+    baseline (``docs/method.md#nonlinear-dampers``). In the basis of hinge functions
+    phi = (max(v, 0), min(v, 0), max(v - kc, 0), min(v + kr, 0)), g = w . phi with
+    w = (compression, rebound, compression_high - compression, rebound_high - rebound).
+    """
+
+    knee_compression_mps: tuple[float, float, float, float]
+    knee_rebound_mps: tuple[float, float, float, float]
+    compression: tuple[float, float, float, float] = (1.0,) * 4
+    rebound: tuple[float, float, float, float] = (1.0,) * 4
+    compression_high: tuple[float, float, float, float] = (1.0,) * 4
+    rebound_high: tuple[float, float, float, float] = (1.0,) * 4
+
+    def validate(self, where: str) -> None:
+        for name in ("knee_compression_mps", "knee_rebound_mps"):
+            v = getattr(self, name)
+            require(all(0.0 < e <= 2.0 for e in v), f"{where}.{name}", f"expected 4 knee speeds in (0, 2] m/s, got {v}")
+        for name in SHAPE_SLOPES:
+            v = getattr(self, name)
+            require(
+                all(0.0 < e <= 5.0 for e in v),
+                f"{where}.{name}",
+                f"expected 4 slopes relative to Bs in (0, 5] (a damper's force grows with its speed), got {v}",
+            )
+        mean = [0.5 * (c + r) for c, r in zip(self.compression, self.rebound, strict=True)]
+        require(
+            all(abs(e - 1.0) <= 1e-9 for e in mean),
+            f"{where}.rebound",
+            f"expected (compression + rebound) / 2 = 1 at every corner (Bs is the mean low-speed rate), got {mean}",
+        )
+
+    @property
+    def is_linear(self) -> bool:
+        """Every slope 1: g(v) = v."""
+        return all(e == 1.0 for name in SHAPE_SLOPES for e in getattr(self, name))
+
+    def weights(self) -> tuple[tuple[float, float, float, float], ...]:
+        """Per corner, the weights of g over the hinge basis (:meth:`basis`)."""
+        return tuple(
+            (c, r, ch - c, rh - r)
+            for c, r, ch, rh in zip(
+                self.compression, self.rebound, self.compression_high, self.rebound_high, strict=True
+            )
+        )
+
+    def slopes(self, corner: int) -> tuple[float, float, float, float]:
+        """(compression, rebound, compression_high, rebound_high) of one corner."""
+        return tuple(getattr(self, name)[corner] for name in SHAPE_SLOPES)
+
+    def basis(self, v, corner: int):
+        """The hinge functions of one corner, shape (..., 4), for a speed or an array of speeds."""
+        v = np.asarray(v, dtype=float)
+        kc, kr = self.knee_compression_mps[corner], self.knee_rebound_mps[corner]
+        return np.stack(
+            [np.maximum(v, 0.0), np.minimum(v, 0.0), np.maximum(v - kc, 0.0), np.minimum(v + kr, 0.0)], axis=-1
+        )
+
+    def g(self, v, corner: int):
+        """g_k(v): the equivalent speed whose product with Bs_k is the damper force."""
+        return self.basis(v, corner) @ np.asarray(self.weights()[corner])
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,8 +144,12 @@ class VehicleNominal:
     rho: float = 1.2  # air density, kg/m^3
     A: float = 2.2  # frontal area, m^2
     g: float = 9.81  # gravity, m/s^2
+    # the dampers' characteristic shape (None: linear, F = Bs v, the paper's car)
+    damper: DamperShape | None = None
 
     def validate(self, where: str) -> None:
+        if self.damper is not None:
+            self.damper.validate(f"{where}.damper")
         for name in ("m", "Ixx", "Iyy", "Izz", "a", "b", "c", "d", "h", "R", "g"):
             require(getattr(self, name) > 0.0, f"{where}.{name}", f"expected > 0, got {getattr(self, name)}")
         require(all(k > 0 for k in self.Ks), f"{where}.Ks", f"expected 4 values > 0, got {self.Ks}")
@@ -488,8 +570,11 @@ class BaselineNominal:
     m: float
     Ixx: float
     Iyy: float
+    damper: DamperShape | None = None  # the damper shape before learning (with a [vehicle.damper] table)
 
     def validate(self, where: str) -> None:
+        if self.damper is not None:
+            self.damper.validate(f"{where}.damper")
         require(all(k > 0 for k in self.Ks), f"{where}.Ks", f"expected 4 values > 0, got {self.Ks}")
         require(all(k > 0 for k in self.Bs), f"{where}.Bs", f"expected 4 values > 0, got {self.Bs}")
         for name in ("m", "Ixx", "Iyy"):

@@ -32,7 +32,7 @@ from cantools.database.can import Database
 
 from ecu_fdi.contract.cli import version as software_version
 from ecu_fdi.core.baseline import PARAMETERS, Baseline, apply_baseline, calibration_id, discard_baseline
-from ecu_fdi.core.calibration import Calibration
+from ecu_fdi.core.calibration import SHAPE_SLOPES, Calibration
 from ecu_fdi.core.dem import TestResult
 from ecu_fdi.core.learning import LearnResult, implausible
 from ecu_fdi.core.tx import LearnView, value_table
@@ -52,7 +52,10 @@ def baseline_from_result(result: LearnResult, cal: Calibration, version: str, le
     unc = result.uncertainty()
     sigma = {**{f"Ks{i + 1}": s for i, s in enumerate(unc["Ks"])}, **{f"Bs{i + 1}": s for i, s in enumerate(unc["Bs"])}}
     sigma.update({k: float(unc[k]) for k in ("m", "Ixx", "Iyy")})
-    return Baseline(values, sigma, calibration_id(cal), version, tuple(learned_from))
+    shape = None
+    if result.shape is not None and v.damper is not None:  # the learned characteristic of each damper
+        shape = {k: tuple(float(e) for e in getattr(v.damper, k)) for k in SHAPE_SLOPES}
+    return Baseline(values, sigma, calibration_id(cal), version, tuple(learned_from), shape)
 
 
 class BaselineControl:

@@ -19,6 +19,18 @@ keeps unexcited parameters at the nominal value; it does not count as informatio
 ``progress()`` is the information gathered over the information needed for the target
 1-sigma (``[learning]``); a parameter is *identified* when it reaches 1. :func:`implausible`
 lists learned values beyond the production tolerance. Pure: no I/O, no clock.
+
+**Nonlinear dampers.** With a ``[vehicle.damper]`` shape in the calibration the damper
+force is Bs_k g_k(v) = Bs_k w_k . phi(v), phi the shape's hinge functions
+(``DamperShape.basis``), and the learning fits the characteristic itself: the unknowns of
+the damper group are the changes delta_kb of the 16 weights (plus the body), with the
+generator's matched regressors ``ResidualSample.G``:
+
+    Res5..7 = sum_kb G_kb delta_kb + Z theta_body + e
+
+The learned curve Bs_k (w_k + delta_k) . phi is then normalised again (Bs_k: the mean
+low-speed rate, ``DamperShape``): theta_Bs_k = (delta_k0 + delta_k1) / 2, whose information
+is that of this combination; the learned slopes are reported in ``LearnResult.shape``.
 """
 
 from __future__ import annotations
@@ -29,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ecu_fdi.core.calibration import Calibration, VehicleNominal
+from ecu_fdi.core.calibration import SHAPE_SLOPES, Calibration, DamperShape, VehicleNominal
 from ecu_fdi.core.residuals import BODY_PARAMS, ResidualSample
 
 #: Learned parameters, in array order.
@@ -69,6 +81,10 @@ class LearnResult:
     tolerance: np.ndarray  # (11,) production tolerance (relative) of each parameter ([learning].plausible_*)
     z: float = 3.0  # [uncertainty].z: a parameter not identified is known to its tolerance / z (1-sigma)
     floor: np.ndarray | None = None  # (11,) least relative 1-sigma written to [uncertainty] ([learning].sigma_floor_Bs)
+    # with a [vehicle.damper] shape: per corner the learned slopes (compression, rebound, compression_high,
+    # rebound_high) relative to the learned Bs (normalised: (compression + rebound) / 2 = 1), and their 1-sigma
+    shape: np.ndarray | None = None  # (4, 4)
+    shape_sigma: np.ndarray | None = None  # (4, 4)
 
     @property
     def complete(self) -> bool:
@@ -90,7 +106,21 @@ class LearnResult:
             m=pick("m", base.m),
             Ixx=pick("Ixx", base.Ixx),
             Iyy=pick("Iyy", base.Iyy),
+            damper=self.damper(base.damper),
         )
+
+    def damper(self, base: DamperShape | None) -> DamperShape | None:
+        """``base`` with the learned slopes of every identified damper (the others keep ``base``'s)."""
+        if self.shape is None or base is None:
+            return base
+        slopes = {name: list(getattr(base, name)) for name in SHAPE_SLOPES}
+        for k in range(4):
+            if not self.identified[4 + k]:
+                continue
+            for b, name in enumerate(SHAPE_SLOPES):
+                slopes[name][k] = float(self.shape[k, b])
+            slopes["rebound"][k] = 2.0 - slopes["compression"][k]  # the normalisation, exactly
+        return dataclasses.replace(base, **{name: tuple(v) for name, v in slopes.items()})
 
     def uncertainty(self) -> dict[str, float | list[float]]:
         """Relative 1-sigma per parameter for the calibration's ``[uncertainty]`` table: the learned
@@ -149,6 +179,14 @@ def implausible(result: LearnResult, base: VehicleNominal) -> list[str]:
         dev = float(result.value[k]) / nominal[name] - 1.0
         if abs(dev) > result.tolerance[k]:
             out.append(f"{name} {100.0 * dev:+.0f} %")
+    if result.shape is not None:
+        # a learned characteristic must stay a damper: every slope positive (F v >= 0)
+        for k in range(4):
+            if not result.identified[4 + k]:
+                continue
+            for b, slope in enumerate(SHAPE_SLOPES):
+                if not 0.0 < result.shape[k, b] <= 5.0:
+                    out.append(f"Bs{k + 1} {slope} slope {result.shape[k, b]:+.2f}")
     return out
 
 
@@ -182,6 +220,18 @@ class BaselineLearner:
         self._S = np.zeros((B, 7, 8))
         self._Z = np.zeros((B, 7, 3))
         self._u = np.zeros((B, 7), dtype=bool)
+        # a damper shape: the damper group learns its 16 weights (corner-major) instead of 4 scales
+        d = self.shape = v.damper
+        if d is not None:
+            self.w = np.array(d.weights(), dtype=float)  # (4, 4)
+            self._G = np.zeros((B, 3, 16))
+            # theta_Bs_k = (delta_k0 + delta_k1) / 2: the rows of this map
+            self._bs_map = np.zeros((4, 16 + 3))
+            for k in range(4):
+                self._bs_map[k, 4 * k : 4 * k + 2] = 0.5
+            self._scale_map = np.zeros((19, 7))
+            self._scale_map[16:, 4:] = np.eye(3)
+        self.n_d = 19 if d is not None else 7
         self.reset()
 
     def reset(self) -> None:
@@ -190,8 +240,10 @@ class BaselineLearner:
         self.ticks = 0  # ticks with a usable residual
         self.As = np.zeros(4)  # spring information sum w x^2 (before / gamma)
         self.bs = np.zeros(4)
-        self.Ad = np.zeros((7, 7))  # dampers + body: [Bs1..Bs4, m, Ixx, Iyy]
-        self.bd = np.zeros(7)
+        self.Ad = np.zeros((self.n_d, self.n_d))  # dampers + body: [Bs1..Bs4 or delta (16), m, Ixx, Iyy]
+        self.bd = np.zeros(self.n_d)
+        self.theta_d = np.zeros(self.n_d)  # the damper group's unknowns
+        self.cov_d = np.eye(self.n_d) / self.prior_info
         self.nu_est = np.ones(7)
         self.n_seen = np.zeros(7)
         self.theta = np.zeros(N_PARAMS)
@@ -203,6 +255,10 @@ class BaselineLearner:
         self._S[i] = sample.S
         self._Z[i] = sample.Z
         self._u[i] = sample.usable
+        if self.shape is not None:
+            if sample.G is None:
+                raise ValueError("BaselineLearner: the calibration has a damper shape, the sample no G")
+            self._G[i] = sample.G.reshape(3, 16)
         self.i = i + 1
         if self.i == self.B:
             self.i = 0
@@ -215,12 +271,15 @@ class BaselineLearner:
         self.ticks += int(u.any(axis=1).sum())
         R = np.where(u, self._r, 0.0)
         xs = np.where(u[:, :4], np.diagonal(self._S[:, :4, :4], axis1=1, axis2=2), 0.0)  # (B, 4) spring regressors
-        X = np.concatenate([self._S[:, 4:, 4:], self._Z[:, 4:, :]], axis=2)  # (B, 3, 7)
+        if self.shape is None:
+            X = np.concatenate([self._S[:, 4:, 4:], self._Z[:, 4:, :]], axis=2)  # (B, 3, 7)
+        else:
+            X = np.concatenate([self._G, self._Z[:, 4:, :]], axis=2)  # (B, 3, 19)
         X = np.where(u[:, 4:, None], X, 0.0)
         # fit error with the current estimate, normalised by the noise floor: the online noise level.
         # The weights depend on it per block only, never on a sample's own error (that would bias
         # the estimate towards the current one)
-        pred = np.concatenate([xs * self.theta[:4], np.einsum("bjk,k->bj", X, self.theta[4:])], axis=1)
+        pred = np.concatenate([xs * self.theta[:4], np.einsum("bjk,k->bj", X, self.theta_d)], axis=1)
         e2 = (R - pred) ** 2 / self.sigma2
         nu = np.maximum(self.nu_est, 1.0)
         w = u / (self.sigma2 * nu * self.gamma)  # information weight of each sample
@@ -246,10 +305,26 @@ class BaselineLearner:
         P = self.As + self.prior_info
         self.theta[:4] = self.bs / P
         self._info[:4] = self.As
-        cov = np.linalg.inv(self.Ad + self.prior_info * np.eye(7))
-        self.theta[4:] = cov @ self.bd
-        # information of the data alone: 1/var of the marginal, less the prior's share
-        self._info[4:] = np.maximum(1.0 / np.diag(cov) - self.prior_info, 0.0)
+        cov = self.cov_d = np.linalg.inv(self.Ad + self.prior_info * np.eye(self.n_d))
+        self.theta_d = cov @ self.bd
+        if self.shape is None:
+            self.theta[4:] = self.theta_d
+            # information of the data alone: 1/var of the marginal, less the prior's share
+            self._info[4:] = np.maximum(1.0 / np.diag(cov) - self.prior_info, 0.0)
+            return
+        # the dampers' values: the normalisation theta_Bs_k = (delta_k0 + delta_k1) / 2; the body as it is
+        self.theta[4:8] = self._bs_map @ self.theta_d
+        self.theta[8:] = self.theta_d[16:]
+        # information: that of a uniform scaling of each damper's learned curve (what theta means in the
+        # tests) and of the body, jointly, the shape held at its estimate: T maps (scales, body) to the
+        # 19 unknowns, delta_k = s_k (w_k + delta_k)
+        T = self._scale_map
+        T[:16, :4] = 0.0
+        wl = self.w + self.theta_d[:16].reshape(4, 4)
+        for k in range(4):
+            T[4 * k : 4 * k + 4, k] = wl[k]
+        cov_s = np.linalg.inv(T.T @ self.Ad @ T + self.prior_info * np.eye(7))
+        self._info[4:] = np.maximum(1.0 / np.diag(cov_s) - self.prior_info, 0.0)
 
     def progress(self) -> np.ndarray:
         """(11,) per parameter in [0, 1]: information gathered over the information needed
@@ -264,6 +339,7 @@ class BaselineLearner:
         value_all = self.nominal * (1.0 + self.theta)
         value = np.where(identified, value_all, self.nominal)
         rel_sigma = sig_theta / np.maximum(1.0 + self.theta, 1e-6)
+        shape, shape_sigma = self._shape_result()
         driven = self.ticks * self.dt
         rate = info / driven if driven > 0 else np.zeros(N_PARAMS)  # information per second
         need = 1.0 / self.target**2
@@ -282,7 +358,27 @@ class BaselineLearner:
             tolerance=self.tolerance.copy(),
             floor=self.floor.copy(),
             z=self.z,
+            shape=shape,
+            shape_sigma=shape_sigma,
         )
+
+    def _shape_result(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The learned slopes relative to the learned Bs, per corner, and their 1-sigma (None without a shape)."""
+        if self.shape is None:
+            return None, None
+        # weights of the learned curve relative to the nominal Bs: w + delta; as slopes (c, r, c_high, r_high)
+        wl = self.w + self.theta_d[:16].reshape(4, 4)
+        to_slopes = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [1.0, 0, 1.0, 0], [0, 1.0, 0, 1.0]])
+        scale = 1.0 + self.theta[4:8]  # the learned Bs over the nominal one
+        shape = (wl @ to_slopes.T) / np.maximum(scale, 1e-6)[:, None]
+        cov = self.cov_d[:16, :16]
+        sigma = np.zeros((4, 4))
+        for k in range(4):
+            ck = cov[4 * k : 4 * k + 4, 4 * k : 4 * k + 4]
+            sigma[k] = np.sqrt(np.maximum(np.einsum("bi,ij,bj->b", to_slopes, ck, to_slopes), 0.0)) / max(
+                scale[k], 1e-6
+            )
+        return shape, sigma
 
 
 def _huber_consistency(k: float) -> float:

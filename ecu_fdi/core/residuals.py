@@ -67,6 +67,15 @@ def compression_speeds(sig: dict, nominal: VehicleNominal) -> np.ndarray:
     return np.stack(out, axis=-1)
 
 
+def damper_speeds(sig: dict, nominal: VehicleNominal) -> np.ndarray:
+    """g_k(v_k), the dampers' equivalent speeds (F_k = Bs_k g_k(v_k)), shape (..., 4); v_k without a shape."""
+    v = compression_speeds(sig, nominal)
+    d = nominal.damper
+    if d is None:
+        return v
+    return np.stack([d.g(v[..., k], k) for k in range(4)], axis=-1)
+
+
 def generalised_forces(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.ndarray:
     """[Fz', Tx', Ty'] that the body motion requires from the suspension, shape (..., 3)."""
     n = nominal
@@ -98,13 +107,13 @@ def generalised_forces(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.nd
 
 
 def corner_force_residuals(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.ndarray:
-    """ResA..ResD = F'_i - Fs_i - Bs_i v_i with exact derivatives, shape (..., 4).
+    """ResA..ResD = F'_i - Fs_i - Bs_i g_i(v_i) with exact derivatives, shape (..., 4) (g_i(v) = v: linear).
 
     Healthy, these equal -K(t) [1, -1, -1, 1] (the warp), not zero.
     """
     _, P = corner_force_map(nominal)
     Fp = generalised_forces(sig, deriv, nominal) @ P.T
-    v = compression_speeds(sig, nominal)
+    v = damper_speeds(sig, nominal)
     Fs = np.stack([_get(sig, f"SpringForce_{c}", "sig") for c in CORNERS], axis=-1)
     # F'_i minus the suspension force the nominal spring and damper transmit
     return Fp - Fs - np.asarray(nominal.Bs) * v
@@ -129,16 +138,36 @@ def sensitivities_exact(sig: dict, nominal: VehicleNominal) -> np.ndarray:
     """S (7x8) or (N, 7, 8): d Res / d theta for relative changes of Ks1..4, Bs1..4.
 
     A true stiffness Ks_i (1 + theta) gives dFs_i/dt = Ks_i (1 + theta) v_i, so Res_i = theta v_i;
-    a true damper Bs_i (1 + theta) adds Bs_i theta v_i to ResX_i and enters Res5..7 with
-    the combination coefficients (``docs/method.md#sensitivities``).
+    a true damper Bs_i (1 + theta) adds Bs_i theta g_i(v_i) to ResX_i (theta scales its whole curve;
+    g_i(v) = v when linear) and enters Res5..7 with the combination coefficients
+    (``docs/method.md#sensitivities``, ``#nonlinear-dampers``).
     """
     v = compression_speeds(sig, nominal)
+    gv = damper_speeds(sig, nominal)
     C = damper_combinations()
     S = np.zeros(v.shape[:-1] + (N_RES, N_COMP))
     for i in range(4):
         S[..., i, i] = v[..., i]
-        S[..., 4:, 4 + i] = C[:, i] * nominal.Bs[i] * v[..., i, None]
+        S[..., 4:, 4 + i] = C[:, i] * nominal.Bs[i] * gv[..., i, None]
     return S
+
+
+def shape_sensitivities_exact(sig: dict, nominal: VehicleNominal) -> np.ndarray:
+    """(..., 7, 4, 4): d Res / d delta_kb, delta_kb the change of damper k's weight on hinge function b.
+
+    A true characteristic Bs_k (w_k + delta_k) . phi(v_k) (``DamperShape.basis``) adds
+    Bs_k delta_k . phi(v_k) to ResX_k; Res5..7 get it with the combination coefficients.
+    Needs a ``[vehicle.damper]`` shape (its knees define phi)."""
+    d = nominal.damper
+    if d is None:
+        raise ValueError("shape_sensitivities_exact: the vehicle has no damper shape ([vehicle.damper])")
+    v = compression_speeds(sig, nominal)
+    C = damper_combinations()
+    out = np.zeros(v.shape[:-1] + (N_RES, 4, 4))
+    for k in range(4):
+        phi = d.basis(v[..., k], k)  # (..., 4)
+        out[..., 4:, k, :] = C[:, k, None] * nominal.Bs[k] * phi[..., None, :]
+    return out
 
 
 def generalised_force_parts(sig: dict, deriv: dict, nominal: VehicleNominal) -> np.ndarray:
@@ -197,7 +226,11 @@ class ResidualSample:
     and filters settled. ``scale``: magnitude of the residual's dominant nominal term
     (|v_i| for springs; sum over its corners of |c_k| (|Bs_k v_k| + |F'_k|) for dampers).
     ``Z``: matched sensitivity to relative errors of the body parameters m, Ixx, Iyy
-    (:data:`BODY_PARAMS`): r ~ S theta + Z theta_body; rows Res1..4 are zero.
+    (:data:`BODY_PARAMS`): r ~ S theta + Z theta_body; rows Res1..4 are zero. ``G`` (only with
+    a ``[vehicle.damper]`` shape, else None): (3, 4, 4) matched sensitivity of Res5..7 to the
+    changes delta_kb of damper k's weights on its hinge functions b (the baseline learning's
+    regressors, :func:`shape_sensitivities_exact`); zero where corner k is not in the residual
+    or the residual is not usable.
     """
 
     r: np.ndarray  # (7,)
@@ -205,9 +238,11 @@ class ResidualSample:
     usable: np.ndarray  # (7,) bool
     scale: np.ndarray  # (7,)
     Z: np.ndarray  # (7, 3)
+    G: np.ndarray | None = None  # (3, 4, 4)
 
     def copy(self) -> ResidualSample:
-        return ResidualSample(self.r.copy(), self.S.copy(), self.usable.copy(), self.scale.copy(), self.Z.copy())
+        G = None if self.G is None else self.G.copy()
+        return ResidualSample(self.r.copy(), self.S.copy(), self.usable.copy(), self.scale.copy(), self.Z.copy(), G)
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -306,7 +341,29 @@ class ResidualGenerator:
         self._sample = ResidualSample(
             _readonly(self._r), _readonly(self._S), _readonly(self._usable), _readonly(self._scale), _readonly(self._Z)
         )
+        self._init_shape()
         self.reset()
+
+    def _init_shape(self) -> None:
+        """The damper-shape bank (a third bank, only with a ``[vehicle.damper]`` shape): the hinge
+        functions phi_b(v_k) of every damper regressor channel (j, k), as D[int phi], each with the
+        update mask and (re)initialisation of its channel (j, k), so G is matched to S."""
+        self._G = None
+        self.bank_g = None
+        if self._shape is None:
+            return
+        ng = len(self._g_src)
+        self.bank_g = KalmanBank(self.design, ng)
+        self._phi = np.zeros(16)  # phi_b(v_k), corner-major
+        self._qg = np.zeros(ng)
+        self._pg = np.zeros(ng)  # regressors: no derivative-type part
+        self._qhist_g = np.zeros((4, ng))
+        self._u_int_g = np.zeros(ng)
+        self._G = np.zeros((3, 4, 4))
+        self._G_flat = self._G.reshape(-1)
+        self._sample = ResidualSample(
+            self._sample.r, self._sample.S, self._sample.usable, self._sample.scale, self._sample.Z, _readonly(self._G)
+        )
 
     # -- construction ---------------------------------------------------------------------
 
@@ -317,6 +374,13 @@ class ResidualGenerator:
         C = damper_combinations()
         Ks, Bs = np.asarray(n.Ks), np.asarray(n.Bs)
         self._xy = tuple((float(x), float(y)) for x, y in n.corner_xy)
+        # with a damper shape the q rows act on u_q = [v(4), b(3), Fs(4), g(v)(4)], the damper terms on g(v);
+        # without one, on [v(4), b(3), Fs(4)] exactly as before (bit for bit)
+        d = self._shape = n.damper
+        if d is not None:
+            self._knees = tuple((float(kc), float(kr)) for kc, kr in zip(d.knee_compression_mps, d.knee_rebound_mps))
+            self._w = tuple(tuple(float(e) for e in w) for w in d.weights())
+        zg = np.zeros(4) if d is not None else np.zeros(0)
         self._par = (n.m, n.Ixx, n.Iyy, n.Izz, n.h, n.R, n.g, 0.5 * n.rho * n.Cx * n.A)
 
         springs = [rd for rd in RESIDUAL_DEFS if rd.kind == "spring"]
@@ -329,28 +393,33 @@ class ResidualGenerator:
         for i, rd in enumerate(springs):
             # y_i = Fs_i / Ks_i + int(-v_i)
             chans.append(
-                (i, rd.channels, rd.derivative_channels, np.r_[e4[i] / Ks[i], z3], np.r_[-e4[i], z3, z4], False)
+                (i, rd.channels, rd.derivative_channels, np.r_[e4[i] / Ks[i], z3], np.r_[-e4[i], z3, z4, zg], False)
             )
         for j, rd in enumerate(dampers):
             cP = C[j] @ P
-            # y_j = c.P g + int(c.P b - c.Fs - c.(Bs v))  (c: the warp-free combination of ResA..D)
-            chans.append(
-                (4 + j, rd.channels, rd.derivative_channels, np.r_[z4, cP], np.r_[-C[j] * Bs, cP, -C[j]], False)
-            )
+            # y_j = c.P g + int(c.P b - c.Fs - c.(Bs g(v)))  (c: the warp-free combination of ResA..D)
+            if d is None:
+                q_row = np.r_[-C[j] * Bs, cP, -C[j]]
+            else:
+                q_row = np.r_[z4, cP, -C[j], -C[j] * Bs]
+            chans.append((4 + j, rd.channels, rd.derivative_channels, np.r_[z4, cP], q_row, False))
         s_map: list[tuple[int, int, float, int]] = []  # (S row, S column, coefficient, channel)
         for i, rd in enumerate(springs):
             # regressor int v_i: dRes_i/dtheta(Ks_i) = v_i
             s_map.append((i, i, 1.0, len(chans)))
-            chans.append((i, rd.channels, rd.derivative_channels, z7, np.r_[e4[i], z3, z4], True))
+            chans.append((i, rd.channels, rd.derivative_channels, z7, np.r_[e4[i], z3, z4, zg], True))
+        g_src: list[tuple[int, int, int]] = []  # shape bank: (damper row j, corner k, first-bank channel)
         for j, rd in enumerate(dampers):
             for k in rd.corners:
-                # regressor int v_k: dRes_j/dtheta(Bs_k) = c_k Bs_k v_k
+                # regressor int g_k(v_k) (v_k when linear): dRes_j/dtheta(Bs_k) = c_k Bs_k g_k(v_k)
                 s_map.append((4 + j, 4 + k, float(C[j, k] * Bs[k]), len(chans)))
-                chans.append((4 + j, rd.channels, rd.derivative_channels, z7, np.r_[e4[k], z3, z4], True))
+                g_src.append((j, k, len(chans)))
+                q_row = np.r_[e4[k], z3, z4] if d is None else np.r_[z4, z3, z4, e4[k]]
+                chans.append((4 + j, rd.channels, rd.derivative_channels, z7, q_row, True))
         self._ch_force = len(chans)
         for m in range(3):
             # matched generalised forces [Fz', Tx', Ty'] = D[g + int(b)], for the damper scales
-            chans.append((-1, body_inputs, BODY_DERIVATIVE_CHANNELS, np.r_[z4, e3[m]], np.r_[z4, e3[m], z4], False))
+            chans.append((-1, body_inputs, BODY_DERIVATIVE_CHANNELS, np.r_[z4, e3[m]], np.r_[z4, e3[m], z4, zg], False))
         self.n_channels = nc = len(chans)
         # one block map [p; q] = [[Ap, 0], [0, Aq]] [u_p; u_q]
         Ap = np.vstack([c[3] for c in chans])
@@ -382,6 +451,13 @@ class ResidualGenerator:
         for ch, (r, par) in enumerate(self._body_ch):
             Zmap[np.arange(3) * N_BODY + par, ch] = -CP[:, r]
         self._Zmap = Zmap
+        # shape bank: channel (j, k, b) integrates phi_b(v_k) with the mask of first-bank channel (j, k);
+        # G[j, k, b] = c_jk Bs_k D[int phi_b(v_k)]
+        self._g_src = [(j, k, b, ch) for j, k, ch in g_src for b in range(4)]
+        self._g_ch = np.array([ch for _, _, _, ch in self._g_src], dtype=np.intp)
+        self._g_phi = np.array([4 * k + b for _, k, b, _ in self._g_src], dtype=np.intp)
+        self._g_out = np.array([16 * j + 4 * k + b for j, k, b, _ in self._g_src], dtype=np.intp)
+        self._g_coef = np.array([C[j, k] * Bs[k] for j, k, _, _ in self._g_src])
         # Adams-Moulton weights per ring position, scaled by -dt: u = -(increment of int q)
         w = -self.dt * np.asarray(AM3_WEIGHTS)
         # row s: the weights when the newest q sits in ring slot s (q_k-i in slot s - i mod 4)
@@ -395,6 +471,8 @@ class ResidualGenerator:
         the old maps).
         """
         v.validate("vehicle")
+        if (v.damper is None) != (self._shape is None):
+            raise ConfigError("set_vehicle: expected a vehicle with the same kind of damper model (shape or linear)")
         self.vehicle = v
         self._build(v)
         self.reset()
@@ -406,6 +484,10 @@ class ResidualGenerator:
         self.bank_b.reset(0.0)
         self._qhist_b[:] = 0.0
         self._Z[:] = 0.0
+        if self.bank_g is not None:
+            self.bank_g.reset(0.0)
+            self._qhist_g[:] = 0.0
+            self._G[:] = 0.0
         self.bank.reset(0.0)
         self._was_ok[:] = False
         self._age[:] = 0
@@ -441,7 +523,22 @@ class ResidualGenerator:
         b1 = m * (wx * vy - wy * vx) - Wz
         b2 = (Izz - Iyy) * wy * wz - h * (m * (wz * vx - wx * vz) - Wy)
         b3 = (Ixx - Izz) * wz * wx + (h - R) * (m * (wy * vz - wz * vy) - Wx + ka * vx * abs(vx)) + (t1 + t2 + t3 + t4)
-        self._u[:] = (fs1, fs2, fs3, fs4, g1, g2, g3, v1, v2, v3, v4, b1, b2, b3, fs1, fs2, fs3, fs4)
+        if self._shape is None:
+            self._u[:] = (fs1, fs2, fs3, fs4, g1, g2, g3, v1, v2, v3, v4, b1, b2, b3, fs1, fs2, fs3, fs4)
+        else:
+            phi = self._phi
+            gv = []
+            for k, v in enumerate((v1, v2, v3, v4)):
+                # hinge functions of the damper shape (calibration.DamperShape.basis) and g_k(v) = w_k . phi
+                kc, kr = self._knees[k]
+                f0 = v if v > 0.0 else 0.0
+                f1 = v if v < 0.0 else 0.0
+                f2 = v - kc if v > kc else 0.0
+                f3 = v + kr if v < -kr else 0.0
+                phi[4 * k : 4 * k + 4] = (f0, f1, f2, f3)
+                w = self._w[k]
+                gv.append(w[0] * f0 + w[1] * f1 + w[2] * f2 + w[3] * f3)
+            self._u[:] = (fs1, fs2, fs3, fs4, g1, g2, g3, v1, v2, v3, v4, b1, b2, b3, fs1, fs2, fs3, fs4, *gv)
         # body-parameter parts (p dG/dp): derivative-type g, value-type b, per channel of _body_ch
         wxwz, wywz = wx * wz, wy * wz
         self._ub[:] = (
@@ -505,7 +602,32 @@ class ResidualGenerator:
         np.abs(absw, out=absw)
         np.matmul(self._Gscale, absw, out=self._scale)
         self._body_step(all_in, fresh)
+        if self.bank_g is not None:
+            self._shape_step(all_in, fresh)
         return self._sample
+
+    def _shape_step(self, all_in: bool, fresh: np.ndarray) -> None:
+        """The damper-shape channels: each with its regressor channel's mask, state and settling."""
+        slot = self._slot
+        np.take(self._phi, self._g_phi, out=self._qg)
+        self._qhist_g[slot] = self._qg
+        np.matmul(self._w_ring[slot], self._qhist_g, out=self._u_int_g)
+        bg = self.bank_g
+        bg.predict(self._u_int_g)
+        src = self._g_ch
+        if all_in and fresh.all():
+            bg.update(self._pg)
+        else:
+            bg.update(self._pg, self._upd[src])
+        new = self._new[src]
+        if new.any():  # their regressor channel came back up this tick: so do these (rate known: q)
+            bg.reset(self._pg, where=new)
+            np.copyto(bg.x[1], self._qg, where=new)
+            np.copyto(self._qhist_g, self._qg, where=new)
+        G = self._G_flat
+        G[:] = 0.0
+        ok = self._settled[src] & self._was_ok[src]
+        G[self._g_out] = np.where(ok, self._g_coef * bg.x[1], 0.0)
 
     def _body_step(self, all_in: bool, fresh: np.ndarray) -> None:
         """The body-parameter channels: the generalised forces' channel 17's mask and state."""

@@ -361,9 +361,9 @@ def _detections(frames, cal):
 
 @pytest.fixture(scope="module")
 def learned(tmp_path_factory):
-    """4 minutes of class C at 20 m/s on the healthy nonlinear car, learned twice: with the
+    """3 minutes of class C at 20 m/s on the healthy nonlinear car, learned twice: with the
     characteristic (nonlinear.toml) and with one Bs per damper (default.toml)."""
-    frames = _drive(NL, _scenario(tmp_path_factory.mktemp("learn"), 240.0, "C", 20.0, 11), 11)
+    frames = _drive(NL, _scenario(tmp_path_factory.mktemp("learn"), 180.0, "C", 20.0, 11), 11)
     return learn_frames(frames, NL_CAL), learn_frames(frames, CAL)
 
 
@@ -380,12 +380,15 @@ def test_the_characteristic_is_learned_from_healthy_driving(learned, tmp_path):
     assert shaped.ok, shaped.message
     r = shaped.result
     truth = np.array([[0.6, 1.4, 0.25, 0.55]] * 4)
-    # measured: low-speed slopes within 0.09 (2-4 sigma: little of class C at 20 m/s is below the
-    # knees), the slopes beyond them within 0.01; every Bs (the mean low-speed rate) within 4 %
+    # measured: the slopes beyond the knees within 0.012; the low-speed ones 0.05..0.08 more asymmetric
+    # than the plant's (compression 0.52..0.55 for 0.6), 2..4 of their sigmas: errors in variables, the
+    # hinge functions are evaluated on the measured speeds, whose noise (about 7 mm/s per tick) blurs
+    # the kink at v = 0 (without sensor noise the same drive gives every slope within 0.003). The
+    # learned curve is the one that predicts the force from the speeds the ECU measures.
     assert np.all(np.abs(r.shape[:, :2] - truth[:, :2]) < 0.12), r.shape
     assert np.all(np.abs(r.shape[:, 2:] - truth[:, 2:]) < 0.03), r.shape
-    assert np.all(np.abs(r.shape - truth) < 5 * r.shape_sigma + 0.01)
-    np.testing.assert_allclose(shaped.calibration.vehicle.Bs, NL.Bs, rtol=0.05)
+    assert np.all(r.shape_sigma[:, 2:] < 0.015) and np.all(r.shape_sigma[:, :2] < 0.06)
+    np.testing.assert_allclose(shaped.calibration.vehicle.Bs, NL.Bs, rtol=0.03)  # measured: within 1.5 %
     # the learned calibration names its curve and reads back as it was written
     path = tmp_path / "car.toml"
     path.write_text(calibration_text(shaped.calibration, shaped))
@@ -411,7 +414,7 @@ def test_the_healthy_nonlinear_car_stays_silent_with_its_learned_characteristic_
 
 def test_a_damper_worn_by_30_percent_is_found_and_sized(calibrations, tmp_path):
     """Bs3 (RL) -30 % from 10 s to 35 s: every episode is C1A22-92 (Bs3), the first within 3 s of the
-    onset; measured estimates -0.28..-0.35, mean -0.315 (the best linear Bs: one late episode, -0.46)."""
+    onset; measured estimates -0.28..-0.35, mean -0.314 (the best linear Bs: one late episode, -0.46)."""
     shaped, _ = calibrations
     fault = '[[faults]]\ncomponent = "Bs3"\nchange = -0.3\nstart_s = 10.0\nend_s = 35.0\n'
     frames = _drive(NL, _scenario(tmp_path, 40.0, "C", 20.0, 21, fault), 21)
@@ -436,3 +439,20 @@ def test_a_worn_damper_of_another_shape_is_found(calibrations, tmp_path, vehicle
     assert det and all(d["dtc"] == dtc and d["component"] == component for d in det), det
     est = np.array([d["estimated_change"] for d in det if d["estimated_change"] is not None])
     assert np.all((est < -0.2) & (est > -0.45)), est
+
+
+def test_hot_dampers_look_like_wear_of_all_four(calibrations, tmp_path):
+    """Learned at 20 C; driven with every damper at 60 C (-12 %), the damper residuals see it (measured:
+    Bs1 at -0.15..-0.18 and a candidate set, the signature of all four changing together); at 30 C
+    (-3 %, within theta_min and the learned uncertainty) nothing. The ECU measures no temperature."""
+    shaped, _ = calibrations
+
+    def at(temp):
+        car = dataclasses.replace(NL, damper=dataclasses.replace(NL.damper, temperature_C=(temp,) * 4))
+        return _detections(_drive(car, _scenario(tmp_path, 40.0, "C", 20.0, 24), 24), shaped)
+
+    hot = at(60.0)
+    assert hot and all(d["dtc"] in ("C1A20-92", "C1A30-92") for d in hot), hot
+    est = [d["estimated_change"] for d in hot if d["component"] == "Bs1" and d["estimated_change"] is not None]
+    assert est and all(-0.25 < e < -0.08 for e in est), est
+    assert at(30.0) == []

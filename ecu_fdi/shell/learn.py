@@ -147,6 +147,11 @@ def calibration_text(cal: Calibration, outcome: LearnOutcome) -> str:
     ]
     for name, value, sig, theta in zip(r.names, r.value, r.rel_sigma, r.theta, strict=True):
         lines.append(f"  {name:<5} {value:>12.2f}   {100 * sig:6.3f} %   {100 * theta:+7.3f} %")
+    if r.shape is not None:
+        lines.append("Damper characteristic, slopes relative to Bs (1-sigma): compression, rebound, beyond the knees")
+        for k in range(4):
+            slopes = "  ".join(f"{s:5.3f} ({e:5.3f})" for s, e in zip(r.shape[k], r.shape_sigma[k], strict=True))
+            lines.append(f"  Bs{k + 1}   {slopes}")
     lines.append("[vehicle] holds the learned values, [uncertainty] their relative 1-sigma, [baseline] their origin.")
     return dump_toml(to_table(cal), "\n".join(lines))
 

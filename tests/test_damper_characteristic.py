@@ -456,3 +456,48 @@ def test_hot_dampers_look_like_wear_of_all_four(calibrations, tmp_path):
     est = [d["estimated_change"] for d in hot if d["component"] == "Bs1" and d["estimated_change"] is not None]
     assert est and all(-0.25 < e < -0.08 for e in est), est
     assert at(30.0) == []
+
+
+def test_a_learned_curve_that_is_no_damper_is_implausible(learned):
+    from ecu_fdi.core.learning import implausible
+
+    shaped, _ = learned
+    r = shaped.result
+    assert implausible(r, NL_CAL.vehicle) == []
+    bad = r.shape.copy()
+    bad[2, 3] = -0.05  # RL: the force would fall beyond the rebound knee
+    assert implausible(dataclasses.replace(r, shape=bad), NL_CAL.vehicle) == ["Bs3 rebound_high slope -0.05"]
+
+
+def test_set_vehicle_between_a_linear_and_a_shaped_damper_model_equals_a_fresh_generator(nl_truth):
+    out, nominal = nl_truth
+    vals = np.stack([out[c] for c in CHANNELS], axis=1)[4::5][:200]
+    ones = np.ones(len(CHANNELS), dtype=bool)
+    for start, target in ((CAL.vehicle, nominal), (nominal, CAL.vehicle)):
+        gen = ResidualGenerator(dataclasses.replace(CAL, vehicle=start))
+        for v in vals[:50]:
+            gen.step(v, ones, ones)
+        gen.set_vehicle(target)
+        fresh = ResidualGenerator(dataclasses.replace(CAL, vehicle=target))
+        for v in vals:
+            a, b = gen.step(v, ones, ones), fresh.step(v, ones, ones)
+            np.testing.assert_array_equal(a.r, b.r)
+            np.testing.assert_array_equal(a.S, b.S)
+            assert (a.G is None) == (target.damper is None)
+
+
+def test_a_stored_baseline_brings_its_curve_back_at_the_next_start(learned, tmp_path):
+    """The baseline the ECU stores in NvM (``--nvm``) holds the curve; the next start runs on it."""
+    from ecu_fdi.contract.dbc import default_database
+    from ecu_fdi.shell.nvm import Nvm
+    from ecu_fdi.shell.startup import BASELINE_BLOCK, make_ecu
+
+    shaped, _ = learned
+    Nvm(tmp_path).write(BASELINE_BLOCK, shaped.baseline.to_record())
+    ecu, st = make_ecu(NL_CAL, default_database(), tmp_path)
+    assert st.source == "LEARNED" and st.discarded is None
+    assert ecu.core.cal.vehicle == shaped.calibration.vehicle
+    assert ecu.core.residuals.vehicle.damper == shaped.calibration.vehicle.damper
+    # the same record under the linear calibration: another calibration id, discarded with its reason
+    ecu, st = make_ecu(CAL, default_database(), tmp_path)
+    assert st.source == "DISCARDED" and "learned with calibration nonlinear-set-A#" in st.discarded

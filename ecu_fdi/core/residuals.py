@@ -13,6 +13,7 @@ delays: ``docs/method.md#matched-delay-kalman-derivatives``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -472,7 +473,9 @@ class ResidualGenerator:
         """
         v.validate("vehicle")
         if (v.damper is None) != (self._shape is None):
-            raise ConfigError("set_vehicle: expected a vehicle with the same kind of damper model (shape or linear)")
+            # a damper shape where there was none (or the reverse): other inputs and banks, built afresh
+            self.__init__(dataclasses.replace(self.cal, vehicle=v))
+            return
         self.vehicle = v
         self._build(v)
         self.reset()

@@ -414,7 +414,9 @@ def test_the_healthy_nonlinear_car_stays_silent_with_its_learned_characteristic_
 
 def test_a_damper_worn_by_30_percent_is_found_and_sized(calibrations, tmp_path):
     """Bs3 (RL) -30 % from 10 s to 35 s: every episode is C1A22-92 (Bs3), the first within 3 s of the
-    onset; measured estimates -0.28..-0.35, mean -0.314 (the best linear Bs: one late episode, -0.46)."""
+    onset; measured: one episode held to the end by the sequential tests, estimate -0.296 (before
+    them, five detect-and-clear episodes of the windows, -0.28..-0.35; the best linear Bs: one late
+    episode, -0.46)."""
     shaped, _ = calibrations
     fault = '[[faults]]\ncomponent = "Bs3"\nchange = -0.3\nstart_s = 10.0\nend_s = 35.0\n'
     frames = _drive(NL, _scenario(tmp_path, 40.0, "C", 20.0, 21, fault), 21)
@@ -422,7 +424,7 @@ def test_a_damper_worn_by_30_percent_is_found_and_sized(calibrations, tmp_path):
     assert det and all(d["dtc"] == "C1A22-92" and d["component"] == "Bs3" for d in det), det
     assert 10.0 < det[0]["detected_s"] < 13.0
     est = np.array([d["estimated_change"] for d in det if d["estimated_change"] is not None])
-    assert len(est) >= 3 and np.all(np.abs(est + 0.3) < 0.06), est
+    assert len(est) >= 1 and np.all(np.abs(est + 0.3) < 0.06), est
     assert abs(est.mean() + 0.3) < 0.03, est
 
 

@@ -207,6 +207,7 @@ def test_a_ten_percent_damper_loss_on_a_class_c_road_is_decided_pending_and_size
     assert seq.est[5] == pytest.approx(-0.10, abs=0.015)
     failed = [d for d in res.dtcs.detections(failed=True) if d["detected_s"] >= 10.0]
     assert failed and failed[0]["component"] == "Bs2" and failed[0]["confirmed_s"] is None
+    assert failed[0]["decided_by"] == "sequential"  # FDI_Evidence: the windows never named it
     assert failed[0]["estimated_change"] == pytest.approx(-0.10, abs=0.015)
     st = ecu.core.diagnostics.dem.status(component_dtc("Bs2").dtc)
     assert st & PENDING_DTC and not st & CONFIRMED_DTC  # the sequential tests alone: confirmed next cycle
@@ -268,3 +269,38 @@ def test_a_power_cycle_carries_the_evidence_and_a_clear_forgets_it():
     assert ans.response == b"\x54"
     assert any(w.block == EVIDENCE_BLOCK and w.record is None for w in ans.writes)
     assert not ecu.core.diagnostics.evaluator.seq.S.any()
+
+
+def test_fdi_evidence_carries_who_names_each_part_and_the_progress():
+    from ecu_fdi.core.tx import EvidenceView, Transmitter
+
+    db = default_database()
+    tx = Transmitter(db, CAL.ecu.dt)
+    view = EvidenceView(
+        tuple(c == "Ks2" for c in COMPONENTS),
+        tuple(c == "Bs3" for c in COMPONENTS),
+        (0.0, 0.19, 0.5, 0.999, 1.0, 1.26, 2.0, float("nan")),
+    )
+    kw = dict(
+        residuals=np.zeros(7),
+        thresholds=np.ones(7),
+        alarms=np.zeros(7, dtype=bool),
+        completed=np.ones(7, dtype=bool),
+        stats=np.zeros(7),
+        component_flags=(False,) * 8,
+        node_status=np.zeros(6, dtype=np.int8),
+        ecu_state=1,
+        overrun_count=0,
+        events=(),
+        active=[],
+    )
+    msg = db.get_message_by_name("FDI_Evidence")
+    frames = [f for f in tx.step(0, 0.0, evidence=view, **kw) if f.arbitration_id == msg.frame_id]
+    assert len(frames) == 1
+    sig = msg.decode(frames[0].data, decode_choices=False)
+    assert [sig[f"Win_Named_{c}"] for c in COMPONENTS] == [int(c == "Ks2") for c in COMPONENTS]
+    assert [sig[f"Seq_Decided_{c}"] for c in COMPONENTS] == [int(c == "Bs3") for c in COMPONENTS]
+    # 10 % steps rounded down (100 % only once completed), saturating at 150 %; NaN (no test) is 0
+    assert [sig[f"Seq_Progress_{c}"] for c in COMPONENTS] == [0, 10, 50, 90, 100, 120, 150, 0]
+    # cyclic 100 ms: not at the next tick
+    assert not [f for f in tx.step(1, CAL.ecu.dt, evidence=view, **kw) if f.arbitration_id == msg.frame_id]

@@ -10,6 +10,8 @@ testFailed rose again on an already confirmed DTC) and closes when testFailed fa
 *Failed episodes* (``detections(failed=True)``) open at testFailed whether the DTC is
 confirmed or not: a test's decision, as the sequential tests' first-cycle failure, which is
 pending until the next cycle confirms it (``confirmed_s`` when it is seen confirmed).
+``decided_by`` (both kinds): which test named the episode's part, from the first
+``FDI_Evidence`` frame at or after its opening: ``"windows"``, ``"sequential"`` or ``"both"``.
 ``component`` is the single candidate of the frame's DTC_Candidates mask, or None when
 the mask lists several (an ambiguous detection); communication and ECU DTCs (U codes)
 and the baseline's own DTCs (C1A40-64 learning refused, C1A41-56 stored baseline
@@ -30,6 +32,7 @@ from ecu_fdi.core.dtc import DTC_TABLE, Kind, dtc_to_str
 from ecu_fdi.core.tx import est_not_available, mask_candidates
 
 _MAIN_BITS = TEST_FAILED | PENDING_DTC | CONFIRMED_DTC
+EVIDENCE_MESSAGE = "FDI_Evidence"
 #: C codes of the table that are not a suspension fault (the baseline's own DTCs)
 _NOT_SUSPENSION = frozenset(d.dtc for d in DTC_TABLE if d.kind is Kind.BASELINE)
 
@@ -58,6 +61,7 @@ class Episode:
     cleared_s: float | None = None
     estimated_change: float | None = None
     confirmed_s: float | None = None  # failed episodes only: when confirmedDTC was first seen set
+    decided_by: str | None = None  # "windows", "sequential" or "both" (FDI_Evidence), None: not told
 
 
 class DtcMonitor:
@@ -66,6 +70,11 @@ class DtcMonitor:
     def __init__(self, db: Database, t0: float = 0.0) -> None:
         self._msg = db.get_message_by_name("FDI_DTC")
         self._spec = e2e_spec(db, self._msg)
+        try:
+            self._evidence = db.get_message_by_name(EVIDENCE_MESSAGE)
+            self._evidence_spec = e2e_spec(db, self._evidence)
+        except KeyError:  # a DBC of before the sequential tests: no decided_by
+            self._evidence = None
         self._est_na = est_not_available(db)
         self._last_counter: int | None = None
         self.t0 = t0  # subtracted from frame times (bus clock -> scenario time)
@@ -81,6 +90,9 @@ class DtcMonitor:
         self.failed_episodes: list[Episode] = []
 
     def on_frame(self, frame: Frame) -> DtcRecord | None:
+        if self._evidence is not None and frame.arbitration_id == self._evidence.frame_id:
+            self._on_evidence(frame)
+            return None
         if frame.arbitration_id != self._msg.frame_id or frame.is_extended_id:
             return None
         if len(frame.data) != self._msg.length or check(self._spec, frame.data, None) is E2EStatus.ERROR:
@@ -97,6 +109,27 @@ class DtcMonitor:
         )
         self._apply(rec)
         return rec
+
+    def _on_evidence(self, frame: Frame) -> None:
+        """FDI_Evidence: which test names each part. It settles ``decided_by`` of the open
+        episodes that name one part and do not have it yet (the frame is cyclic, 100 ms: the
+        first one at or after the episode's opening tells)."""
+        if len(frame.data) != self._evidence.length or check(self._evidence_spec, frame.data, None) is E2EStatus.ERROR:
+            self.rejected += 1
+            return
+        waiting = [
+            ep
+            for ep in (*self._open.values(), *self._open_failed.values())
+            if ep.decided_by is None and len(ep.candidates) == 1
+        ]
+        if not waiting:
+            return
+        sig = self._evidence.decode(frame.data, decode_choices=False)
+        for ep in waiting:
+            (c,) = ep.candidates
+            w, q = bool(sig.get(f"Win_Named_{c}", 0)), bool(sig.get(f"Seq_Decided_{c}", 0))
+            if w or q:
+                ep.decided_by = "both" if w and q else ("windows" if w else "sequential")
 
     def _apply(self, rec: DtcRecord) -> None:
         prev = self._status.get(rec.dtc)
@@ -154,6 +187,7 @@ class DtcMonitor:
                     "detected_s": round(ep.detected_s, 6),
                     "cleared_s": None if ep.cleared_s is None else round(ep.cleared_s, 6),
                     "estimated_change": None if ep.estimated_change is None else round(ep.estimated_change, 6),
+                    "decided_by": ep.decided_by,
                 }
             )
             if failed:

@@ -70,6 +70,14 @@ def limit_lines(lim: dict) -> list[str]:
         rows,
     )
     L.append("")
+    by = lim.get("decided_by") or {}
+    if by:
+        L.append(
+            "Which test named the part first, in the correctly isolated trips (FDI_Evidence): "
+            + "; ".join(f"{fam}s: " + ", ".join(f"{k} {v}" for k, v in c.items()) for fam, c in by.items())
+            + "."
+        )
+        L.append("")
     return L
 
 

@@ -94,9 +94,22 @@ def efficiency_table(records: Sequence[dict]) -> list[dict]:
     return rows
 
 
+def decided_by(records: Sequence[dict]) -> dict:
+    """Per family, which test named the part first in the correctly isolated trips (FDI_Evidence)."""
+    out = {}
+    for fam, prefix in (("spring", "Ks"), ("damper", "Bs")):
+        counts = {"windows": 0, "sequential": 0, "both": 0, "not told": 0}
+        for r in records:
+            d = r["outcome"].get("decision")
+            if d and d["isolated"] and (r["params"]["component"] or "").startswith(prefix):
+                counts[d.get("decided_by") or "not told"] += 1
+        out[fam] = counts
+    return out
+
+
 def limit_summary(ok_bd: Sequence[dict]) -> dict:
     """The figures above over the ok trips on roads B-D, and the rows of the targets table."""
-    out: dict = {"efficiency": efficiency_table(ok_bd)}
+    out: dict = {"efficiency": efficiency_table(ok_bd), "decided_by": decided_by(ok_bd)}
     rows: dict[str, dict] = {}
     # >= 20 %: the trip's decision (pending or confirmed) names the damper alone within 60 s of onset
     runs = _dampers(ok_bd, 0.20)

@@ -120,6 +120,7 @@ def score(
             _judge(decision, failed, params)
             right = [d for d in failed if d["component"] == component and d["detected_s"] >= params["onset_s"]]
             decision["confirmed_s"] = next((d["confirmed_s"] for d in right if d["confirmed_s"] is not None), None)
+            decision["decided_by"] = right[0].get("decided_by") if right else None  # which test named it first
         decision["false_alarms"] = [
             {"t": d["detected_s"], "dtc": d["dtc"], "candidates": d["candidates"]}
             for d in failed
@@ -135,6 +136,7 @@ def score(
                 "cleared_s": d["cleared_s"],
                 "confirmed_s": d["confirmed_s"],
                 "estimated_change": d["estimated_change"],
+                "decided_by": d.get("decided_by"),
             }
             for d in failed
         ]

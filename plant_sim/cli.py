@@ -40,7 +40,7 @@ def stamped(frame, start: float):
 DESCRIPTION = """\
 Simulate the 14-DoF vehicle of a scenario file and emit its sensor frames (dbc/fdi_vehicle.dbc:
 corner modules, body motion unit, powertrain/steering; AUTOSAR-style counter + CRC) on a CAN
-bus, paced in real time. Bench fault commands (HIL_FaultInject) read from the bus are applied
+bus, paced in real time. Bench fault commands (HIL_FaultInject, HIL_SensorFaultInject) read from the bus are applied
 while running.
 
 A scenario is a TOML file:
@@ -305,6 +305,11 @@ def _report(session, args, wall: float, pacer, writer, truth_note: str, interrup
     else:
         print("deadline overruns: n/a (--no-realtime)")
     print(f"bench commands: {stats['bench_applied']} applied, {stats['bench_rejected']} rejected")
+    if stats["sensor_bench_applied"] or stats["sensor_bench_rejected"]:
+        print(
+            f"bench sensor-fault commands: {stats['sensor_bench_applied']} applied, "
+            f"{stats['sensor_bench_rejected']} rejected"
+        )
     if writer is not None:
         print(f"log: {writer.path} ({writer.count} frames)")
     if truth_note:

@@ -21,6 +21,14 @@ a bench fault (``HIL_FaultInject`` with FI_Active = 1) sets ``bench_j = FI_Chang
 the instant it is received until FI_Active = 0 for that component (or FI_Component = 0
 with FI_Active = 0, which clears every bench fault). Bench faults add to, and never
 cancel, the scenario's.
+
+Sensor faults (``plant_sim.sensors``). The scenario's ``[[sensor_faults]]`` apply over
+their windows. A bench ``HIL_SensorFaultInject`` with SFI_Active = 1 gives SFI_Signal the
+fault SFI_Kind of size SFI_Size from the next sample on (the first one not yet emitted),
+until SFI_Active = 0 for that signal (or SFI_Signal = 0 with SFI_Active = 0, which clears
+every bench sensor fault); a new command for a signal replaces the bench's earlier fault
+of it. The rest of the chunk is discarded as for a component fault, and a stuck holds
+the value of its first faulty sample.
 """
 
 from __future__ import annotations
@@ -41,11 +49,13 @@ from plant_sim import model
 from plant_sim.inputs import InputSchedule, half_step_times
 from plant_sim.params import DEFAULT_DT, VehicleParams, load_vehicle
 from plant_sim.scenario import Scenario, load_scenario
-from plant_sim.sensors import SensorModel
+from plant_sim.sensors import SensorFault, SensorModel
 from plant_sim.truth import Truth
 
 #: DBC name of the bench's fault-injection command.
 FAULT_INJECT_MESSAGE = "HIL_FaultInject"
+#: DBC name of the bench's sensor-fault injection command.
+SENSOR_FAULT_MESSAGE = "HIL_SensorFaultInject"
 #: E2E statuses under which a bench command is applied.
 _ACCEPTED = (E2EStatus.OK, E2EStatus.OK_SOME_LOST)
 
@@ -58,6 +68,19 @@ class BenchEvent:
     component: int  # FI_Component: 0 none/all, 1..8 Ks1..Ks4, Bs1..Bs4
     change: float  # FI_Change, relative
     active: bool  # FI_Active
+    status: str  # E2E status, or "rejected: reason"
+    applied: bool
+
+
+@dataclass(frozen=True, slots=True)
+class SensorBenchEvent:
+    """One received ``HIL_SensorFaultInject`` and what the plant did with it."""
+
+    t: float  # simulated time of the last emitted sample when it was received, s
+    signal: str  # SFI_Signal's name ("None" for 0)
+    kind: str  # SFI_Kind's name
+    size: float
+    active: bool
     status: str  # E2E status, or "rejected: reason"
     applied: bool
 
@@ -106,7 +129,16 @@ class PlantSession:
             raise ConfigError(f"noise: expected 'default' or 'none', got {noise!r}")
         self.noise = noise if noise is not None else sc.sensors.noise
         self.seed = sc.seed if seed is None else int(seed)
-        self.sensors = SensorModel(self.db, sc.sensors.sigmas(self.noise), sc.sensors.bias, self.seed)
+        self._scenario_sensor_faults = tuple(
+            SensorFault(f.signal, f.kind, f.size, f.onset_s, math.inf if f.end_s is None else f.end_s)
+            for f in sc.sensor_faults
+        )
+        try:
+            self.sensors = SensorModel(
+                self.db, sc.sensors.sigmas(self.noise), sc.sensors.bias, self.seed, self._scenario_sensor_faults
+            )
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
         self.sample_period = self.sensors.base_period_s
         self.dt = sc.step_s
         steps = self.sample_period / self.dt
@@ -138,6 +170,16 @@ class PlantSession:
         self._fi_counter: int | None = None
         self.bench = np.zeros(len(COMPONENTS))  # run-time relative changes, Ks1..Bs4
         self.bench_events: list[BenchEvent] = []
+        self._sfi_msg = self.db.get_message_by_name(SENSOR_FAULT_MESSAGE)
+        sfi_spec = e2e_spec(self.db, self._sfi_msg)
+        if sfi_spec is None:
+            raise ContractError(f"DBC message {SENSOR_FAULT_MESSAGE}: expected E2E protection, got no E2E_DataID")
+        self._sfi_spec = sfi_spec
+        self._sfi_counter: int | None = None
+        self._sfi_signals = dict(self._sfi_msg.get_signal_by_name("SFI_Signal").choices or {})
+        self._sfi_kinds = dict(self._sfi_msg.get_signal_by_name("SFI_Kind").choices or {})
+        self.bench_sensor: dict[str, SensorFault] = {}  # run-time sensor faults per signal
+        self.sensor_events: list[SensorBenchEvent] = []
 
         # simulation state
         self.k = -1
@@ -184,6 +226,8 @@ class PlantSession:
             "frames": sent,
             "bench_applied": sum(e.applied for e in self.bench_events),
             "bench_rejected": sum(not e.applied for e in self.bench_events),
+            "sensor_bench_applied": sum(e.applied for e in self.sensor_events),
+            "sensor_bench_rejected": sum(not e.applied for e in self.sensor_events),
         }
 
     # ---- stepping -------------------------------------------------------------------------
@@ -267,13 +311,16 @@ class PlantSession:
 
     # ---- bench commands -------------------------------------------------------------------
     def handle_frame(self, frame: Frame) -> bool:
-        """Apply a bench ``HIL_FaultInject`` command; other frames are ignored.
+        """Apply a bench ``HIL_FaultInject`` or ``HIL_SensorFaultInject`` command; other frames are ignored.
 
         The command is checked with E2E (CRC and alive counter; statuses OK and
         OK_SOME_LOST are applied, a repeated counter, a wrong sequence or a bad CRC is
         rejected), then takes effect at the current simulated time :attr:`t`. Returns
         True if it changed the plant's faults.
         """
+        sfi = self._sfi_msg
+        if frame.arbitration_id == sfi.frame_id and frame.is_extended_id == sfi.is_extended_frame:
+            return self._handle_sensor_fault(frame)
         if frame.arbitration_id != self._fi_msg.frame_id or frame.is_extended_id != self._fi_msg.is_extended_frame:
             return False
         t = self.t
@@ -319,6 +366,59 @@ class PlantSession:
             return False
         self.bench = new
         self._bench_log.append((t, comp, change, active))
+        self._discard_chunk_ahead()
+        return True
+
+    def _handle_sensor_fault(self, frame: Frame) -> bool:
+        """``HIL_SensorFaultInject``: checked like ``HIL_FaultInject`` (E2E, length, values)."""
+        t = self.t
+        msg = self._sfi_msg
+
+        def event(signal: str, kind: str, size: float, active: bool, status: str, applied: bool) -> bool:
+            self.sensor_events.append(SensorBenchEvent(t, signal, kind, size, active, status, applied))
+            return applied
+
+        if frame.is_remote_frame or frame.is_error_frame or len(frame.data) != msg.length:
+            return event(
+                "None", "None", 0.0, False, f"rejected: expected {msg.length} data bytes, got {len(frame.data)}", False
+            )
+        status = check(self._sfi_spec, frame.data, self._sfi_counter)
+        if status is not E2EStatus.ERROR:
+            self._sfi_counter = counter_of(frame.data)
+        sig = msg.decode(frame.data, decode_choices=False)
+        index, kind_index = int(sig["SFI_Signal"]), int(sig["SFI_Kind"])
+        size, active = float(sig["SFI_Size"]), bool(sig["SFI_Active"])
+        signal = str(self._sfi_signals.get(index, index))
+        kind = str(self._sfi_kinds.get(kind_index, kind_index))
+        if status not in _ACCEPTED:
+            return event(signal, kind, size, active, f"rejected: E2E {status.value}", False)
+        if index not in self._sfi_signals or (index == 0 and active):
+            return event(
+                signal,
+                kind,
+                size,
+                active,
+                f"rejected: expected SFI_Signal 1..{len(self._sfi_signals) - 1} (or 0 with SFI_Active=0), got {index}",
+                False,
+            )
+        new = dict(self.bench_sensor)
+        if index == 0:
+            new.clear()
+        elif not active:
+            new.pop(signal, None)
+        else:
+            onset = self.time_of(self.k + 1)  # the first sample not yet emitted
+            try:
+                if kind_index == 0 or kind_index not in self._sfi_kinds:
+                    raise ConfigError(f"expected SFI_Kind 1..{len(self._sfi_kinds) - 1}, got {kind_index}")
+                new[signal] = SensorFault(signal, kind, size, onset)
+            except ConfigError as exc:
+                return event(signal, kind, size, active, f"rejected: {exc}", False)
+        event(signal, kind, size, active, status.value, True)
+        if new == self.bench_sensor:
+            return False
+        self.bench_sensor = new
+        self.sensors.set_faults(self._scenario_sensor_faults + tuple(new.values()))
         self._discard_chunk_ahead()
         return True
 

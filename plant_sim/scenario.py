@@ -43,6 +43,13 @@ key and the problem. The schema (every key but ``duration_s`` is optional)::
     start_s = 5.0                     # active on [start_s, end_s)
     end_s = 11.5
 
+    [[sensor_faults]]                 # any number; one signal's windows must not overlap
+    signal = "SpringForce_FL"         # a signal the ECU reads (ecu_fdi.contract.names.CHANNELS)
+    kind = "offset"                   # offset | drift | gain | stuck | dropout (plant_sim.sensors)
+    size = 300.0                      # offset: unit; drift: unit/s; gain: relative; stuck, dropout: 0
+    onset_s = 8.0                     # active on [onset_s, end_s)
+    end_s = 20.0                      # optional: default the end of the scenario
+
     [sensors]
     noise = "default"                 # "default" (DEFAULT_SIGMA below) | "none"
     sigma = { BodyVx = 0.02 }         # per-signal 1-sigma overrides, SI (DBC signal names)
@@ -65,7 +72,10 @@ Road kinds (every road starts at height 0):
   ignored (the distance road needs neither; docs/plant.md#roads-over-distance).
 
 Precedence of faults: a scenario fault applies over its window; a fault injected at run
-time by the bench frame (``HIL_FaultInject``) adds to it (see ``plant_sim.runner``).
+time by the bench frame (``HIL_FaultInject``) adds to it (see ``plant_sim.runner``). A
+sensor fault of the bench frame ``HIL_SensorFaultInject`` replaces the bench's earlier
+fault of that signal and combines with the scenario's as two faults of one signal do
+(``plant_sim.sensors``).
 """
 
 from __future__ import annotations
@@ -81,7 +91,7 @@ import numpy as np
 
 from ecu_fdi.contract.config import from_table, read_toml, require
 from ecu_fdi.contract.errors import ConfigError
-from ecu_fdi.contract.names import COMPONENTS, CORNERS
+from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS
 from plant_sim.params import Payload, VehicleParams
 
 #: Default 1-sigma sensor noise per DBC signal, SI units (docs/calibration.md#the-plants-sensor-noise).
@@ -322,6 +332,43 @@ class FaultSpec:
         return COMPONENTS.index(self.component)
 
 
+#: Kinds of sensor fault (``plant_sim.sensors.SENSOR_FAULT_KINDS``; kept here so the schema needs no DBC).
+SENSOR_FAULT_KINDS: tuple[str, ...] = ("gain", "offset", "drift", "stuck", "dropout")
+
+
+@dataclass(frozen=True, slots=True)
+class SensorFaultSpec:
+    """A fault of one sensor signal the ECU reads over ``[onset_s, end_s)`` (``plant_sim.sensors``)."""
+
+    signal: str
+    kind: str
+    size: float = 0.0
+    onset_s: float = 0.0
+    end_s: float | None = None  # None: to the end of the scenario
+
+    def validate(self, where: str) -> None:
+        require(
+            self.signal in CHANNELS,
+            _key(where, "signal"),
+            f"expected a signal the ECU reads ({', '.join(CHANNELS)}), got {self.signal!r}",
+        )
+        require(
+            self.kind in SENSOR_FAULT_KINDS,
+            _key(where, "kind"),
+            f"expected one of {', '.join(SENSOR_FAULT_KINDS)}, got {self.kind!r}",
+        )
+        require(math.isfinite(self.size), _key(where, "size"), f"expected a finite number, got {self.size}")
+        if self.kind == "gain":
+            require(self.size > -1.0, _key(where, "size"), f"expected a relative gain error > -1, got {self.size}")
+        require(self.onset_s >= 0.0, _key(where, "onset_s"), f"expected >= 0, got {self.onset_s}")
+        if self.end_s is not None:
+            require(
+                self.end_s > self.onset_s,
+                _key(where, "end_s"),
+                f"expected > onset_s = {self.onset_s}, got {self.end_s}",
+            )
+
+
 @dataclass(frozen=True, slots=True)
 class SensorSpec:
     """Sensor model options (the ``[sensors]`` table)."""
@@ -365,6 +412,7 @@ class Scenario:
     payload: tuple[Payload, ...] = ()
     inputs: InputsSpec = field(default_factory=InputsSpec)
     faults: tuple[FaultSpec, ...] = ()
+    sensor_faults: tuple[SensorFaultSpec, ...] = ()
     sensors: SensorSpec = field(default_factory=SensorSpec)
     #: the file it came from (None when built in code); informational, not a TOML key
     source: Path | None = field(default=None, init=False, compare=False)
@@ -395,6 +443,24 @@ class Scenario:
                     _key(where, f"faults[{j}]"),
                     f"window {b.start_s}..{b.end_s} s of {component} overlaps faults[{i}] "
                     f"({a.start_s}..{a.end_s} s); expected disjoint windows per component",
+                )
+
+        by_signal: dict[str, list[tuple[int, SensorFaultSpec]]] = {}
+        for i, sf in enumerate(self.sensor_faults):
+            require(
+                sf.onset_s < self.duration_s,
+                _key(where, f"sensor_faults[{i}].onset_s"),
+                f"expected an onset inside the duration 0..{self.duration_s} s, got {sf.onset_s}",
+            )
+            by_signal.setdefault(sf.signal, []).append((i, sf))
+        for signal, windows in by_signal.items():
+            windows.sort(key=lambda item: item[1].onset_s)
+            for (i, a), (j, b) in zip(windows, windows[1:]):
+                require(
+                    a.end_s is not None and b.onset_s >= a.end_s,
+                    _key(where, f"sensor_faults[{j}]"),
+                    f"window from {b.onset_s} s of {signal} overlaps sensor_faults[{i}] (from {a.onset_s} s to "
+                    f"{'the end' if a.end_s is None else f'{a.end_s} s'}); expected disjoint windows per signal",
                 )
 
     def vehicle_ref(self) -> str:

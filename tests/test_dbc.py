@@ -195,8 +195,10 @@ def test_send_types_are_the_vector_standard_ones():
     assert DB.get_message_by_name("HIL_FaultInject").send_type == "NoMsgSendType"  # was "Event"
     assert DB.get_message_by_name("FDI_DTC").send_type == "IfActive"  # was "CyclicAndSpontaneous"
     assert DB.get_message_by_name("FDI_LearnRequest").send_type == "NoMsgSendType"  # a command
+    assert DB.get_message_by_name("HIL_SensorFaultInject").send_type == "NoMsgSendType"  # a command
     assert {m.name for m in DB.messages if m.send_type == "Cyclic"} == {m.name for m in DB.messages} - {
         "HIL_FaultInject",
+        "HIL_SensorFaultInject",
         "FDI_LearnRequest",
         "FDI_DTC",
         "UDS_FunctionalRequest",  # on request: ISO-TP
@@ -215,6 +217,8 @@ def test_event_driven_frames_are_triggered_by_their_signals():
     for name in ("FI_Component", "FI_Change", "FI_Active"):
         assert _signal_send_type("HIL_FaultInject", name) == "OnWrite"
     assert _signal_send_type("FDI_LearnRequest", "LR_Command") == "OnWrite"
+    for name in ("SFI_Kind", "SFI_Signal", "SFI_Size", "SFI_Active"):
+        assert _signal_send_type("HIL_SensorFaultInject", name) == "OnWrite"
     # IfActive: the cyclic repeat of active DTCs, plus one frame per status change
     assert _signal_send_type("FDI_DTC", "DTC_Status") == "OnWrite"
 

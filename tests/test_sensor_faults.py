@@ -1,0 +1,279 @@
+"""Sensor faults: the plant's injection (plant_sim/sensors.py, the scenario's [[sensor_faults]],
+the bench frame HIL_SensorFaultInject) and the ECU's sensor monitors (docs/method.md#sensor-faults).
+
+Independent expectations: the decoded values come from cantools with the DBC, a fault-free
+run of the same seed is the reference (the noise stream is per sample, so a fault changes
+only its own signal inside its window), and an offset that is a multiple of the DBC scale
+moves the raw value by exactly that many LSB. Seeds are fixed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ecu_fdi.contract.dbc import default_database
+from ecu_fdi.contract.e2e import E2EStatus, Protector, check, e2e_spec
+from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.contract.frame import Frame
+from ecu_fdi.contract.names import CHANNELS
+from plant_sim.runner import PlantSession
+from plant_sim.scenario import scenario_from_table
+from plant_sim.sensors import SensorFault, sna_raw
+
+DB = default_database()
+
+
+def scenario(duration: float = 1.5, noise: str = "default", seed: int = 5, sensor_faults=(), speed: float = 10.0):
+    table = {
+        "name": "sensor-faults",
+        "duration_s": duration,
+        "seed": seed,
+        "initial_speed_mps": speed,
+        "inputs": {
+            "motor_torque_nm": [60.0, 60.0, 0.0, 0.0],
+            "steering": {"t_s": [0.0, 0.5, 1.0], "delta_rad": [0.0, 0.03, 0.0]},
+            "road": [
+                {"kind": "sine", "amplitude_mps": 0.4, "omega_radps": 20.0},
+                {"kind": "sine", "amplitude_mps": 0.25, "omega_radps": 30.0},
+                {"kind": "sine", "amplitude_mps": 0.3, "omega_radps": 25.0},
+                {"kind": "sine", "amplitude_mps": 0.2, "omega_radps": 17.0},
+            ],
+        },
+        "sensor_faults": [dict(f) for f in sensor_faults],
+        "sensors": {"noise": noise},
+    }
+    return scenario_from_table(table, "test")
+
+
+def frames_of(session: PlantSession) -> list[Frame]:
+    out = []
+    while not session.done:
+        out.extend(session.advance())
+    return out
+
+
+def series(frames: list[Frame], signal: str, raw: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(t, decoded value) of ``signal`` over ``frames`` (cantools, not our decoder)."""
+    msg = next(m for m in DB.messages if signal in [s.name for s in m.signals])
+    t, v = [], []
+    for f in frames:
+        if f.arbitration_id == msg.frame_id:
+            t.append(f.timestamp)
+            v.append(msg.decode(f.data, decode_choices=False, scaling=not raw)[signal])
+    return np.array(t), np.array(v, dtype=float)
+
+
+def clean_and_faulty(fault: dict, **kw):
+    clean = frames_of(PlantSession(scenario(**kw)))
+    faulty_session = PlantSession(scenario(sensor_faults=[fault], **kw), record_truth=True)
+    faulty = frames_of(faulty_session)
+    return clean, faulty, faulty_session
+
+
+def others_unchanged(clean, faulty, signal):
+    """Every other signal decodes to the same values (a frame shared with ``signal`` differs in its CRC only)."""
+    for name in CHANNELS:
+        if name != signal:
+            ta, a = series(clean, name)
+            tb, b = series(faulty, name)
+            assert np.array_equal(ta, tb) and np.array_equal(a, b), name
+
+
+# ---- the plant -----------------------------------------------------------------------------------
+def test_no_fault_is_bit_for_bit_the_old_frames_and_other_signals_stay():
+    fault = {"signal": "SpringForce_FL", "kind": "offset", "size": 300.0, "onset_s": 0.5, "end_s": 1.0}
+    clean, faulty, _ = clean_and_faulty(fault)
+    assert len(clean) == len(faulty)
+    others_unchanged(clean, faulty, "SpringForce_FL")
+    # outside the window the faulty signal is the clean one, frames identical byte for byte
+    t, a = series(clean, "SpringForce_FL")
+    _, b = series(faulty, "SpringForce_FL")
+    out = (t < 0.5) | (t >= 1.0)
+    assert np.array_equal(a[out], b[out]) and not np.array_equal(a[~out], b[~out])
+    same = [(f.timestamp, f.arbitration_id, f.data) for f in clean if not 0.5 <= f.timestamp < 1.0]
+    assert same == [(f.timestamp, f.arbitration_id, f.data) for f in faulty if not 0.5 <= f.timestamp < 1.0]
+
+
+def test_offset_moves_the_raw_value_by_exactly_its_lsb():
+    fault = {"signal": "SpringForce_FL", "kind": "offset", "size": 300.0, "onset_s": 0.5, "end_s": 1.0}
+    clean, faulty, _ = clean_and_faulty(fault)
+    t, a = series(clean, "SpringForce_FL", raw=True)
+    _, b = series(faulty, "SpringForce_FL", raw=True)
+    on = (t >= 0.5) & (t < 1.0)
+    assert np.array_equal(b[on] - a[on], np.full(on.sum(), 600.0))  # 300 N / 0.5 N per LSB
+
+
+def test_drift_grows_from_its_onset():
+    rate = 0.02  # m/s per s on a wheel speed
+    fault = {"signal": "WheelSpeedZ_RR", "kind": "drift", "size": rate, "onset_s": 0.4}
+    clean, faulty, _ = clean_and_faulty(fault)
+    t, a = series(clean, "WheelSpeedZ_RR")
+    _, b = series(faulty, "WheelSpeedZ_RR")
+    on = t >= 0.4
+    assert np.array_equal(a[~on], b[~on])
+    assert np.abs((b - a)[on] - rate * (t[on] - 0.4)).max() <= 0.0002 + 1e-12  # one LSB
+
+
+def test_gain_scales_the_true_value():
+    fault = {"signal": "BodyRateX", "kind": "gain", "size": 0.2, "onset_s": 0.3}
+    clean, faulty, session = clean_and_faulty(fault, noise="none")
+    truth = session.truth()
+    t, b = series(faulty, "BodyRateX")
+    exact = np.interp(t, truth.t, truth.output("BodyRateX"))
+    on = t >= 0.3
+    assert np.abs(b[on] - 1.2 * exact[on]).max() <= 0.5e-4 + 1e-12  # half an LSB
+    assert np.abs(b[~on] - exact[~on]).max() <= 0.5e-4 + 1e-12
+    assert np.abs(exact[on]).max() > 0.01  # the test means something: the rate moves
+
+
+def test_stuck_holds_the_value_of_its_first_sample_then_recovers():
+    fault = {"signal": "SpringForce_RL", "kind": "stuck", "onset_s": 0.4025, "end_s": 1.2}
+    clean, faulty, _ = clean_and_faulty(fault)
+    t, a = series(clean, "SpringForce_RL")
+    _, b = series(faulty, "SpringForce_RL")
+    on = (t >= 0.4025) & (t < 1.2)
+    first = int(np.flatnonzero(on)[0])
+    assert t[first] == pytest.approx(0.405)  # the first sample at or after the onset
+    assert np.all(b[on] == a[first])  # what the sensor measured there, noise included
+    assert np.array_equal(a[~on], b[~on])
+    assert np.ptp(a[on]) > 100.0  # the live signal moves
+
+
+def test_dropout_sends_the_sna_value_and_the_ecu_rejects_those_frames():
+    from ecu_fdi.core.calibration import load_calibration
+    from ecu_fdi.core.rx import Receiver
+
+    fault = {"signal": "SpringForce_FR", "kind": "dropout", "onset_s": 0.5, "end_s": 1.0}
+    clean, faulty, _ = clean_and_faulty(fault)
+    t, raw = series(faulty, "SpringForce_FR", raw=True)
+    on = (t >= 0.5) & (t < 1.0)
+    assert np.all(raw[on] == -32768) and np.all(raw[~on] > -32000)
+    sig = DB.get_message_by_name("CORNER_FR").get_signal_by_name("SpringForce_FR")
+    assert sna_raw(-32000, 32000, sig.length, sig.is_signed) == -32768
+    spec = e2e_spec(DB, DB.get_message_by_name("CORNER_FR"))
+    dropped = [f for f in faulty if f.arbitration_id == 0x111 and 0.5 <= f.timestamp < 1.0]
+    assert all(check(spec, f.data, None) is E2EStatus.OK for f in dropped)  # CRC good: the node is alive
+    cal = load_calibration()
+    rx = Receiver(DB, cal.rx, sensor_sigma=cal.sensors.sigma)
+    for f in faulty:
+        rx.on_frame(f)
+    assert rx.counts["range"] == len(dropped)
+
+
+def test_chunking_never_changes_the_frames():
+    faults = [
+        {"signal": "SpringForce_FL", "kind": "stuck", "onset_s": 0.33},
+        {"signal": "BodyVz", "kind": "drift", "size": -0.05, "onset_s": 0.21, "end_s": 0.9},
+        {"signal": "MotorTorque_RR", "kind": "dropout", "onset_s": 0.6},
+    ]
+    sc = scenario(duration=1.0, sensor_faults=faults)
+    ref = [(f.timestamp, f.arbitration_id, f.data) for f in frames_of(PlantSession(sc, chunk_samples=20))]
+    for chunk in (1, 7):
+        got = [(f.timestamp, f.arbitration_id, f.data) for f in frames_of(PlantSession(sc, chunk_samples=chunk))]
+        assert got == ref, chunk
+
+
+class SensorBench:
+    def __init__(self) -> None:
+        self.msg = DB.get_message_by_name("HIL_SensorFaultInject")
+        self.p = Protector(DB, self.msg)
+        self.signals = {str(v): k for k, v in self.msg.get_signal_by_name("SFI_Signal").choices.items()}
+        self.kinds = {str(v): k for k, v in self.msg.get_signal_by_name("SFI_Kind").choices.items()}
+
+    def frame(self, signal: str, kind: str, size: float, active: bool) -> Frame:
+        data = self.p.encode(
+            {
+                "SFI_Signal": self.signals[signal],
+                "SFI_Kind": self.kinds[kind],
+                "SFI_Size": size,
+                "SFI_Active": int(active),
+            }
+        )
+        return Frame(0.0, self.msg.frame_id, data, False)
+
+
+def test_bench_frame_is_the_scenario_fault_from_the_next_sample():
+    bench = SensorBench()
+    session = PlantSession(scenario(duration=1.0))
+    out = []
+    while session.t < 0.3 - 1e-9:
+        out.extend(session.advance())
+    assert session.handle_frame(bench.frame("SpringForce_FL", "stuck", 0.0, True))
+    while session.t < 0.7 - 1e-9:
+        out.extend(session.advance())
+    assert session.handle_frame(bench.frame("SpringForce_FL", "stuck", 0.0, False))
+    out.extend(frames_of(session))
+    # the scenario's fault over [next sample, the next sample after the removal)
+    ref = frames_of(
+        PlantSession(
+            scenario(
+                duration=1.0,
+                sensor_faults=[{"signal": "SpringForce_FL", "kind": "stuck", "onset_s": 0.305, "end_s": 0.705}],
+            )
+        )
+    )
+    assert [(f.timestamp, f.arbitration_id, f.data) for f in out] == [
+        (f.timestamp, f.arbitration_id, f.data) for f in ref
+    ]
+    assert [e.applied for e in session.sensor_events] == [True, True]
+
+
+def test_bench_frame_is_e2e_checked_and_clears():
+    bench = SensorBench()
+    session = PlantSession(scenario(duration=0.3))
+    session.advance()
+    good = bench.frame("BodyVx", "offset", 0.5, True)
+    assert session.handle_frame(good)
+    assert not session.handle_frame(good)  # a repeated counter: rejected
+    assert session.bench_sensor["BodyVx"] == SensorFault("BodyVx", "offset", 0.5, 0.005)
+    bad = bench.frame("BodyVy", "gain", 0.1, True)
+    assert not session.handle_frame(Frame(0.0, bad.arbitration_id, bytes([bad.data[0] ^ 0x5A]) + bad.data[1:]))
+    assert session.handle_frame(bench.frame("BodyVy", "gain", -0.1, True))
+    assert not session.handle_frame(bench.frame("BodyVy", "gain", -1.5, True))  # not a gain error
+    assert session.handle_frame(bench.frame("None", "None", 0.0, False))  # clear all
+    assert session.bench_sensor == {}
+    statuses = [e.status for e in session.sensor_events]
+    assert statuses[1].startswith("rejected: E2E") and statuses[2].startswith("rejected: E2E")
+    assert "gain error > -1" in statuses[4]
+
+
+def test_the_ecu_does_not_consume_the_bench_frame():
+    from ecu_fdi.core.calibration import load_calibration
+    from ecu_fdi.core.rx import Receiver
+
+    cal = load_calibration()
+    rx = Receiver(DB, cal.rx, sensor_sigma=cal.sensors.sigma)
+    rx.on_frame(SensorBench().frame("BodyVx", "offset", 0.5, True))
+    assert rx.counts["not_consumed"] == 1 and rx.counts["received"] == 0
+
+
+@pytest.mark.parametrize(
+    "fault, key, words",
+    [
+        ({"signal": "SteerAngle", "kind": "offset"}, "sensor_faults[0].signal", "a signal the ECU reads"),
+        ({"signal": "BodyVx", "kind": "wobble"}, "sensor_faults[0].kind", "expected one of"),
+        ({"signal": "BodyVx", "kind": "gain", "size": -1.0}, "sensor_faults[0].size", "> -1"),
+        ({"signal": "BodyVx", "kind": "offset", "size": math.inf}, "sensor_faults[0].size", "finite"),
+        ({"signal": "BodyVx", "kind": "offset", "onset_s": 0.5, "end_s": 0.5}, "sensor_faults[0].end_s", "> onset_s"),
+        ({"signal": "BodyVx", "kind": "offset", "onset_s": 9.0}, "sensor_faults[0].onset_s", "inside the duration"),
+        ({"signal": "BodyVx", "kind": "offset", "colour": 1}, "sensor_faults[0]", "colour"),
+    ],
+)
+def test_bad_sensor_faults_are_config_errors(fault, key, words):
+    with pytest.raises(ConfigError) as err:
+        scenario(sensor_faults=[fault])
+    assert key in str(err.value) and words in str(err.value)
+
+
+def test_overlapping_windows_of_one_signal_are_refused():
+    faults = [
+        {"signal": "BodyVz", "kind": "offset", "size": 0.1, "onset_s": 0.2},
+        {"signal": "BodyVz", "kind": "stuck", "onset_s": 1.0},
+    ]
+    with pytest.raises(ConfigError, match=r"sensor_faults\[1\].*overlaps sensor_faults\[0\]"):
+        scenario(sensor_faults=faults)
+    faults[0]["end_s"] = 1.0
+    scenario(sensor_faults=faults)  # back to back is fine

@@ -72,12 +72,24 @@ def test_no_false_alarm_when_healthy(noise, seed):
 @pytest.mark.parametrize("component", ["Ks1", "Ks2", "Ks3", "Ks4", "Bs1", "Bs2", "Bs3", "Bs4"])
 def test_every_single_fault_is_isolated(component):
     """A 5 % change of each component, with the default noise: confirmed for that component
-    (never another one, never a candidate set) while the fault is there, healed after it."""
+    (never another one, never a candidate set) while the fault is there, healed after it.
+
+    Bs1 is the exception (docs/method.md#sensor-faults): five body-motion channels have its
+    column, so it is the not-isolable DTC with Bs1 the only component candidate, and those
+    channels' (and, where Res6 lags, the motor torques') implausible DTCs."""
     scenario = load_scenario(SCEN / "single" / f"{component.lower()}.toml")
     (fault,) = scenario.faults
     assert fault.component == component and abs(fault.change) == 0.05
     _res, det, other = run(scenario, "default")
-    assert det and other == [], (det, other)
+    assert det, det
+    if component == "Bs1":
+        body = {"C1B20-64", "C1B21-64", "C1B25-64", "C1B26-64", "C1B27-64"}
+        torques = {f"C1B3{i}-64" for i in range(4)}
+        assert body <= {o["dtc"] for o in other} <= body | torques, other
+        assert all(d["dtc"] == "C1A30-92" and d["candidates"] == [component] for d in det), det
+        assert fault.start_s < det[0]["detected_s"] < fault.end_s, det
+        return
+    assert other == [], (det, other)
     assert all(d["component"] == component and d["candidates"] == [component] for d in det), det
     assert fault.start_s < det[0]["detected_s"] < fault.end_s, det
     assert all(d["cleared_s"] is not None and d["cleared_s"] <= fault.end_s + 1.5 for d in det), det

@@ -93,8 +93,10 @@ def test_an_unreadable_dtc_memory_has_the_control_modules_data_memory_code():
     assert d.severity is dtc.Severity.MAINTENANCE_ONLY and not d.warning_indicator
     assert d.text == "Control module: DTC memory unreadable, defaults used"
     assert dtc.by_code("U3000-44") is d and d is not dtc.OVERRUN
-    # appended last: the Dem slots of the other rows did not move
-    assert dtc.DTC_TABLE[-1] is d and dtc.DTC_TABLE[-2] is dtc.BASELINE_DISCARDED
+    # appended after the older rows (the Dem slots of those did not move); only the sensor rows follow
+    i = dtc.DTC_TABLE.index(d)
+    assert i == 24 and dtc.DTC_TABLE[i - 1] is dtc.BASELINE_DISCARDED
+    assert all(dtc.is_sensor_dtc(x.dtc) for x in dtc.DTC_TABLE[i + 1 :])
 
 
 def test_severity_and_lamp_follow_the_kind():
@@ -104,6 +106,35 @@ def test_severity_and_lamp_follow_the_kind():
         suspension = d.kind in (dtc.Kind.COMPONENT, dtc.Kind.NOT_ISOLABLE)
         assert d.warning_indicator is suspension
         assert d.severity is (dtc.Severity.CHECK_AT_NEXT_HALT if suspension else dtc.Severity.MAINTENANCE_ONLY)
+
+
+def test_each_sensor_channel_has_chassis_codes_appended_after_the_older_rows():
+    from ecu_fdi.contract.names import CHANNELS
+
+    first = dtc.DTC_TABLE.index(dtc.MEMORY_LOST) + 1
+    sensor_rows = dtc.DTC_TABLE[first:]
+    assert {d.subject for d in sensor_rows} == set(CHANNELS)
+    for ch in CHANNELS:
+        implausible = dtc.sensor_dtc(ch, "implausible")
+        assert implausible.code[0] == "C" and implausible.dtc & 0xFF == 0x64 and implausible.subject == ch
+        if ch.startswith("MotorTorque_"):  # not watched for stuck: a coasting wheel's torque holds still
+            with pytest.raises(FdiError, match="no stuck DTC"):
+                dtc.sensor_dtc(ch, "stuck")
+        else:
+            stuck = dtc.sensor_dtc(ch, "stuck")
+            assert stuck.dtc & 0xFF == 0x2A and stuck.dtc >> 8 == implausible.dtc >> 8  # one base per channel
+    assert len({d.dtc >> 8 for d in sensor_rows}) == len(CHANNELS)
+    assert len(sensor_rows) == len(dtc.STUCK_CHANNELS) + len(CHANNELS) + 4
+    assert not any(dtc.is_sensor_dtc(d.dtc) for d in dtc.DTC_TABLE[:first])
+    for corner in ("FL", "FR", "RL", "RR"):  # the spring-force sensors' zero (the damper residuals' mean)
+        bias = dtc.sensor_dtc(f"SpringForce_{corner}", "bias")
+        assert bias.dtc & 0xFF == 0x28 and bias.dtc >> 8 == dtc.sensor_dtc(f"SpringForce_{corner}", "stuck").dtc >> 8
+    with pytest.raises(FdiError, match="no bias DTC"):
+        dtc.sensor_dtc("BodyVx", "bias")
+    with pytest.raises(FdiError, match="expected 'stuck', 'implausible' or 'bias'"):
+        dtc.sensor_dtc("BodyVx", "bent")
+    with pytest.raises(FdiError, match="expected one of"):
+        dtc.sensor_dtc("SteerAngle", "stuck")
 
 
 def test_lookups_reject_unknown_names():

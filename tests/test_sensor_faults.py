@@ -10,6 +10,7 @@ moves the raw value by exactly that many LSB. Seeds are fixed.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from ecu_fdi.contract.e2e import E2EStatus, Protector, check, e2e_spec
 from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import CHANNELS
+from ecu_fdi.contract.uds import dtc_to_str
 from plant_sim.runner import PlantSession
 from plant_sim.scenario import scenario_from_table
 from plant_sim.sensors import SensorFault, sna_raw
@@ -277,3 +279,203 @@ def test_overlapping_windows_of_one_signal_are_refused():
         scenario(sensor_faults=faults)
     faults[0]["end_s"] = 1.0
     scenario(sensor_faults=faults)  # back to back is fine
+
+
+# ---- the ECU: signal-level monitors ------------------------------------------------------------
+from ecu_fdi.contract.names import CHANNEL_INDEX  # noqa: E402
+from ecu_fdi.core.calibration import load_calibration  # noqa: E402
+from ecu_fdi.core.diagnoser import channel_lsb  # noqa: E402
+from ecu_fdi.core.dtc import STUCK_CHANNELS, sensor_dtc  # noqa: E402
+from ecu_fdi.core.isolation import Isolation, SensorIsolator  # noqa: E402
+from ecu_fdi.core.sensor_monitor import (  # noqa: E402
+    OFFSET_DIRECTIONS,
+    BiasMonitor,
+    SensorMonitor,
+    SensorMonitorConfig,
+)
+
+DT = 0.005
+LSB = channel_lsb(DB)
+NC, PASSED, FAILED = 0, 1, 2
+
+
+def signals(rng, n, speed=15.0):
+    """n ticks of live, noisy decoded values (quantised to the DBC scale), all fresh and valid."""
+    v = rng.normal(0.0, 1.0, (n, len(CHANNELS))) * 20 * LSB
+    v[:, CHANNEL_INDEX["BodyVx"]] += speed
+    return np.round(v / LSB) * LSB
+
+
+def test_stuck_monitor_fails_a_held_channel_only_while_moving():
+    rng = np.random.default_rng(11)
+    mon = SensorMonitor(LSB, STUCK_CHANNELS, DT, SensorMonitorConfig(stuck_window_s=1.0))
+    vals = signals(rng, 600)
+    k = CHANNEL_INDEX["SpringForce_RL"]
+    vals[200:, k] = vals[200, k]  # stuck from tick 200
+    vals[300:, k] += np.where(np.arange(300) % 2, LSB[k], 0.0)  # and dithering by one LSB: still stuck
+    fresh = valid = np.ones(len(CHANNELS), dtype=bool)
+    results = []
+    for row in vals:
+        mon.step(row, fresh, valid)
+        results.append(mon.result.copy())
+    results = np.array(results)
+    assert (results[150:, CHANNEL_INDEX["WheelSpeedZ_FL"]] == PASSED).all()
+    assert (results[210:399, k] == PASSED).all()  # not yet a window
+    assert (results[400:, k] == FAILED).all() and results[399, k] == PASSED  # exactly the window after the last move
+    assert (results[:, CHANNEL_INDEX["MotorTorque_FL"]] == NC).all()  # not watched
+    # standing still: not completed, even for a held channel
+    mon.reset()
+    still = signals(rng, 300, speed=0.0)
+    still[:, k] = still[0, k]
+    for row in still:
+        mon.step(row, fresh, valid)
+    assert (mon.result == NC).all()
+    # an invalid channel is not completed and restarts its window
+    mon.reset()
+    valid_k = valid.copy()
+    valid_k[k] = False
+    for row in vals[200:]:
+        mon.step(row, fresh, valid_k)
+    assert mon.result[k] == NC
+
+
+def test_bias_monitor_convicts_the_corner_whose_offset_explains_the_means():
+    rng = np.random.default_rng(12)
+    cfg = SensorMonitorConfig()
+    for corner in range(4):
+        mon = BiasMonitor(DT, cfg)
+        usable = np.ones(7, dtype=bool)
+        for _ in range(400):
+            r = np.concatenate([rng.normal(0, 0.01, 4), rng.normal(0, 40.0, 3) + 250.0 * OFFSET_DIRECTIONS[:, corner]])
+            mon.step(r, usable)
+        assert mon.convicted.tolist() == [i == corner for i in range(4)], corner
+        assert mon.estimate[corner] == pytest.approx(250.0, abs=25.0)
+        assert mon.result[corner] == FAILED and not mon.clear
+    # no mean: clear, every corner passes
+    mon = BiasMonitor(DT, cfg)
+    for _ in range(400):
+        mon.step(np.concatenate([rng.normal(0, 0.01, 4), rng.normal(0, 40.0, 3)]), usable)
+    assert mon.clear and (mon.result == PASSED).all() and not mon.biased.any()
+    # the FL direction with a mean in Res1 too is the wheel-speed sensor's, not the spring-force sensor's
+    mon = BiasMonitor(DT, cfg)
+    for _ in range(400):
+        r = np.concatenate([[0.02, 0.0, 0.0, 0.0], 250.0 * OFFSET_DIRECTIONS[:, 0]]) + rng.normal(0, 1e-3, 7)
+        mon.step(r, usable)
+    assert not mon.convicted.any() and mon.biased.tolist() == [True, False, False, False, True, True, True]
+    # not usable: nothing known
+    mon.step(np.zeros(7), np.zeros(7, dtype=bool))
+    assert (mon.result == NC).all() and not mon.clear
+
+
+def _isolator():
+    return SensorIsolator(load_calibration().evaluation, DT, confirm_wait_s=1.0)
+
+
+def _res(*alarmed):
+    a = np.zeros(7, dtype=bool)
+    a[[j - 1 for j in alarmed]] = True
+    return a
+
+
+NO = np.zeros(len(CHANNELS), dtype=bool)
+
+
+def test_a_damper_is_named_alone_only_once_offsets_are_cleared_and_the_wait_is_over():
+    named = Isolation("Bs2", ("Bs2",), -0.3, True)
+    alarms, done = _res(5), np.ones(7, dtype=bool)
+    iso = _isolator()
+    verdicts = [iso.step(named, alarms, done, NO, offset_clear=True) for _ in range(int(1.0 / DT) + 1)]
+    assert all(not v.decided for v in verdicts[:-1])  # a corner sensor's other residual may respond later
+    assert verdicts[-1] is named
+    # the same alarms with the means not clear: the spring-force offset FR has Bs2's column
+    iso = _isolator()
+    v = iso.step(named, alarms, done, NO, offset_clear=False)
+    assert v.ambiguous and v.candidates == ("Bs2",) and v.sensors == ("SpringForce_FR",)
+
+
+def test_bs1_is_never_named_alone_the_body_channels_share_its_column():
+    v = _isolator().step(Isolation("Bs1", ("Bs1",), 0.3, True), _res(5, 6, 7), np.ones(7, bool), NO, True)
+    assert v.ambiguous and v.candidates == ("Bs1",)
+    assert set(v.sensors) == {"BodyVx", "BodyVy", "BodyRateZ", "BodyRoll", "BodyPitch"}
+
+
+def test_a_spring_waits_for_the_residuals_its_corner_sensors_would_also_fire():
+    named = Isolation("Ks2", ("Ks2",), -0.1, True)
+    iso = _isolator()
+    out = [iso.step(named, _res(2), np.ones(7, bool), NO, True) for _ in range(int(1.0 / DT) + 1)]
+    assert not out[0].decided and out[-1] is named
+    # Res5 not completed: the FR sensors stay pending candidates, then the candidate set
+    done = np.ones(7, dtype=bool)
+    done[4] = False
+    iso = _isolator()
+    out = [iso.step(named, _res(2), done, NO, True) for _ in range(iso.timeout_ticks + 2)]
+    assert not out[0].decided and set(out[0].sensors) >= {"SpringForce_FR", "WheelSpeedZ_FR"}
+    assert out[-1].ambiguous and out[-1].candidates == ("Ks2",)
+    # the sensor's other residual fires: a sure candidate at once
+    v = _isolator().step(named, _res(2, 5), np.ones(7, bool), NO, True)
+    assert v.ambiguous and {"SpringForce_FR", "WheelSpeedZ_FR"} <= set(v.sensors)
+
+
+def test_a_residual_mean_is_a_sensor_fault_whatever_the_isolation_named():
+    conv = NO.copy()
+    conv[CHANNEL_INDEX["SpringForce_RR"]] = True
+    biased = _res(7)
+    v = _isolator().step(Isolation("Ks4", ("Ks4",), 0.1, True), _res(4), np.ones(7, bool), conv, False, biased)
+    assert v.ambiguous and v.candidates == ("Ks4",) and v.sensors == ("SpringForce_RR",)
+    # no alarm at all: the isolation stays healthy (no C1A30) but names the sensor
+    healthy = Isolation(None, (), math.nan, True)
+    v = _isolator().step(healthy, _res(), np.ones(7, bool), NO, False, _res(1, 2, 3, 4))
+    assert v.healthy and set(v.sensors) == {"BodyVz", "BodyRateX", "BodyRateY"}
+
+
+# ---- the ECU end to end --------------------------------------------------------------------------
+NOMINAL = Path(__file__).resolve().parent.parent / "scenarios" / "nominal.toml"
+
+
+def ecu_run(sensor_faults=(), duration=16.0):
+    import dataclasses
+
+    from ecu_fdi.core.ecu import Ecu, FrameTicker
+    from plant_sim.scenario import SensorFaultSpec, load_scenario
+
+    sc = load_scenario(NOMINAL)
+    sc = dataclasses.replace(sc, duration_s=duration, sensor_faults=tuple(SensorFaultSpec(**f) for f in sensor_faults))
+    plant = PlantSession(sc, db=DB)
+    ecu = Ecu(None, DB)
+    ticker = FrameTicker(ecu)
+    failed: dict[str, float] = {}
+    while not plant.done:
+        for f in plant.advance():
+            for out in ticker.feed(f):
+                for e in out.events:
+                    if e.status & 0x08 and dtc_to_str(e.dtc) not in failed:  # confirmed
+                        failed[dtc_to_str(e.dtc)] = out.t
+    return failed, ecu
+
+
+def _component_blamed(confirmed):
+    return sorted(c for c in confirmed if c[:4] in ("C1A1", "C1A2"))
+
+
+def test_healthy_drive_confirms_no_dtc_and_the_sensor_tests_pass():
+    confirmed, ecu = ecu_run()
+    assert confirmed == {}
+    dem = ecu.core.diagnostics.dem
+    for ch in CHANNELS:
+        assert dem.status(sensor_dtc(ch, "implausible").dtc) & 0x10 == 0, ch  # testNotCompletedSinceLastClear cleared
+    for ch in STUCK_CHANNELS:
+        assert dem.status(sensor_dtc(ch, "stuck").dtc) & 0x10 == 0, ch
+
+
+@pytest.mark.parametrize(
+    "fault, expect",
+    [
+        ({"signal": "SpringForce_FR", "kind": "offset", "size": 300.0, "onset_s": 8.0}, "C1B01-28"),
+        ({"signal": "SpringForce_FL", "kind": "stuck", "onset_s": 8.0}, "C1B00-2A"),
+        ({"signal": "SpringForce_RR", "kind": "gain", "size": 0.1, "onset_s": 8.0}, "C1B03-28"),
+    ],
+)
+def test_sensor_faults_get_their_own_dtc_and_no_component_is_blamed_alone(fault, expect):
+    confirmed, _ = ecu_run([fault])
+    assert expect in confirmed and confirmed[expect] > 8.0
+    assert _component_blamed(confirmed) == []

@@ -43,6 +43,7 @@ from ecu_fdi.core.structure import (
     isolability,
     isolable,
 )
+from ecu_fdi.core.structure import NUMERICAL_ZEROS as structure_zeros
 
 DOC = (Path(__file__).resolve().parent.parent / "docs" / "method.md").read_text()
 SECTION = "## Structural analysis and sensor faults"
@@ -180,6 +181,7 @@ def test_sensor_columns_against_residuals_exact(asymmetric):
         assert not (code & ~structural).any(), name  # the code never reads what the definitions do not name
         zeros = {(RESIDUALS[j], SENSORS[k]) for j, k in zip(*np.nonzero(structural & ~code), strict=True)}
         assert zeros == set(NUMERICAL_ZEROS), name
+    assert set(structure_zeros) == set(NUMERICAL_ZEROS)  # what the isolator's matrices leave out
     # the zero is exact: the left side (Res6) gets no pitch moment, the front axle (Res5) no roll moment
     _, P = corner_force_map(nominal)
     CP = damper_combinations() @ P

@@ -45,7 +45,7 @@ import math
 import numpy as np
 from cantools.database.can import Database
 
-from ecu_fdi.contract.names import CHANNEL_INDEX, COMPONENTS
+from ecu_fdi.contract.names import CHANNEL_INDEX, CHANNELS, COMPONENTS
 from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.dem import Snapshot
 from ecu_fdi.core.diagnostics import Diagnostics, DiagResult
@@ -58,6 +58,15 @@ from ecu_fdi.core.tick import TickInput, TickOutput
 from ecu_fdi.core.tx import LoadView, Transmitter
 
 
+def channel_lsb(db: Database) -> np.ndarray:
+    """(20,) the DBC scale (one LSB) of each channel the core reads, in CHANNELS order."""
+    scale = {s.name: float(s.scale) for m in db.messages for s in m.signals if s.name in CHANNEL_INDEX}
+    missing = [ch for ch in CHANNELS if ch not in scale]
+    if missing:
+        raise ValueError(f"DBC: expected a signal for every channel, missing {', '.join(missing)}")
+    return np.array([abs(scale[ch]) for ch in CHANNELS])
+
+
 class DiagnoserCore:
     """Residuals, evaluation, DTC handling and output frames, one tick at a time."""
 
@@ -67,6 +76,7 @@ class DiagnoserCore:
         self.cal = cal
         self.residuals = ResidualGenerator(cal)
         self.diagnostics = Diagnostics(cal)
+        self.diagnostics.enable_sensor_monitors(channel_lsb(db))  # docs/method.md#sensor-faults
         self.tx = Transmitter(db, cal.ecu.dt)
         self.states = self.tx.states  # EcuState values, from the DBC's value table
         self.tick = 0
@@ -213,6 +223,7 @@ class DiagnoserCore:
             usable = usable & self._hold  # the tests wait for the trip's body
         if self._feed_z:
             self.evaluator.feed_body(rs.Z)
+        self.diagnostics.observe_signals(inp.values, inp.fresh, inp.valid)
         d = self.diagnostics.step(rs.r, rs.S, usable, rs.scale, inp.node_status, inp.overrun)
         if d.events and self.diagnostics.dem.new_failures:  # a new failure is a status change: an event
             self._capture(inp, rs, d)

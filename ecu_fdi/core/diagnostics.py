@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ecu_fdi.contract.names import COMPONENTS, SENSOR_NODES
+from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS, SENSOR_NODES
 from ecu_fdi.contract.uds import CONFIRMED_DTC
 from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.dem import Dem, TestResult, ticks
@@ -26,11 +26,14 @@ from ecu_fdi.core.dtc import (
     MEMORY_LOST,
     NOT_ISOLABLE,
     OVERRUN,
+    STUCK_CHANNELS,
     component_dtc,
     node_dtc,
+    sensor_dtc,
 )
 from ecu_fdi.core.evaluation import N_COMP, Evaluator
-from ecu_fdi.core.isolation import Isolation, Isolator
+from ecu_fdi.core.isolation import SENSOR_ANY, Isolation, Isolator, SensorIsolator
+from ecu_fdi.core.sensor_monitor import BiasMonitor, SensorMonitor, SensorMonitorConfig
 from ecu_fdi.core.signature import FSM
 from ecu_fdi.core.tick import DtcEvent, NodeStatus
 
@@ -66,7 +69,14 @@ class Diagnostics:
     * overrun DTC: fails on an overrun tick, passes otherwise;
     * baseline DTCs: the learning control's results (:meth:`set_baseline_results`);
     * DTC memory DTC (U3000-44): the shell's result of reading the DTC memory at start-up
-      (:meth:`set_memory_result`), held until it reports another; not completed until then.
+      (:meth:`set_memory_result`), held until it reports another; not completed until then;
+    * sensor DTCs (``docs/method.md#sensor-faults``, the block at the end of this class):
+      C1Bxx-2A is the stuck monitor's result (:meth:`observe_signals`, once
+      :meth:`enable_sensor_monitors` gave the channels' LSB); C1Bxx-64 fails while the
+      isolation's decided verdict keeps the channel a candidate (``SensorIsolator``), and
+      passes while it is decided otherwise and a completed residual reads the channel.
+      A channel the stuck monitor convicts suspends the residuals that read it (their
+      tests not completed) until ``[kalman].settle_s`` after it recovered.
     """
 
     def __init__(self, cal: Calibration, fsm: np.ndarray = FSM) -> None:
@@ -94,6 +104,7 @@ class Diagnostics:
             springs.index(k) if k in springs else self.evaluator.n_groups - 1 for k in range(len(COMPONENTS))
         ]  # (8, 7) residuals of each component
         self._startup = ticks(cal.dem.comm_startup_s, cal.ecu.dt) if cal.dem.comm_startup_s > 0 else 0
+        self._init_sensor_block(cal, fsm)
         self.reset()
 
     def reset(self) -> None:
@@ -108,6 +119,7 @@ class Diagnostics:
         self._comp_key: tuple | None = None
         self._nis_cands: tuple[str, ...] | None = None
         self.dem.idle = False
+        self._reset_sensor_block()
 
     def set_calibration(self, cal: Calibration) -> None:
         """Evaluate against ``cal`` from now on (an adopted baseline): a new evaluator and a
@@ -121,6 +133,9 @@ class Diagnostics:
         self.isolator = Isolator(cal.evaluation, cal.ecu.dt, self.evaluator.fsm)
         self._comp_key = None
         self._nis_cands = None
+        self.sensor_isolator = SensorIsolator(
+            cal.evaluation, cal.ecu.dt, self.evaluator.fsm, self._sensor_cfg.confirm_wait_s
+        )
 
     def tolerance(self) -> tuple[float, ...]:
         """The relevance tolerance ``theta_min`` per component in force (Ks1..Bs4, relative)."""
@@ -169,6 +184,7 @@ class Diagnostics:
         node_status: np.ndarray,
         overrun: bool = False,
     ) -> DiagResult:
+        usable = self._sensor_usable(r, usable)
         ev = self.evaluator.step(r, S, usable, scale)
         iso = self.isolator.step(
             ev.alarms,
@@ -179,6 +195,9 @@ class Diagnostics:
             ev.component_completed,
             ev.sigma_reach,
             ev.version,
+        )
+        iso = self.sensor_isolator.step(
+            iso, ev.alarms, ev.completed, self._convicted, self.bias.clear, self.bias.biased
         )
         res = self._results
         dirty = self._outside_dirty  # did any monitor's result change since the last tick?
@@ -232,6 +251,7 @@ class Diagnostics:
         if res[self._overrun] != value:
             res[self._overrun] = value
             dirty = True
+        dirty |= self._sensor_results(iso, ev.completed)
         # the Dem only runs when a result changed or its counters are still moving
         events = self.dem.process(res, est, cands) if dirty or not self.dem.idle else ()
         self.tick += 1
@@ -252,3 +272,79 @@ class Diagnostics:
                 for c in cands:
                     flags[COMPONENTS.index(c)] = True
         return tuple(flags)
+
+    # -- sensor faults (docs/method.md#sensor-faults) ----------------------------------------
+
+    def _init_sensor_block(self, cal: Calibration, fsm: np.ndarray) -> None:
+        idx = self.dem.index
+        self._sensor_cfg = SensorMonitorConfig()
+        self.sensor_isolator = SensorIsolator(cal.evaluation, cal.ecu.dt, fsm, self._sensor_cfg.confirm_wait_s)
+        self.sensor_monitor: SensorMonitor | None = None  # enable_sensor_monitors
+        self.bias = BiasMonitor(cal.ecu.dt, self._sensor_cfg)
+        self._spring_force = np.array([CHANNELS.index(f"SpringForce_{c}") for c in CORNERS], dtype=np.intp)
+        self._bias_slot = np.array([idx[sensor_dtc(f"SpringForce_{c}", "bias").dtc] for c in CORNERS], dtype=np.intp)
+        self._stuck_channels = np.array([CHANNELS.index(ch) for ch in STUCK_CHANNELS], dtype=np.intp)
+        self._stuck_slot = np.array([idx[sensor_dtc(ch, "stuck").dtc] for ch in STUCK_CHANNELS], dtype=np.intp)
+        self._implausible_slot = np.array([idx[sensor_dtc(ch, "implausible").dtc] for ch in CHANNELS], dtype=np.intp)
+        self._reads = SENSOR_ANY  # (7, 20): residual j reads channel k (with weight)
+        self._hold_ticks = ticks(cal.kalman.settle_s, cal.ecu.dt)
+
+    def _reset_sensor_block(self) -> None:
+        self.sensor_isolator.reset()
+        self.bias.reset()
+        if self.sensor_monitor is not None:
+            self.sensor_monitor.reset()
+        self._convicted = np.zeros(len(CHANNELS), dtype=bool)  # stuck or biased: a sure candidate
+        self._stuck = np.zeros(len(CHANNELS), dtype=bool)
+        self._suspend_left = np.zeros(len(CHANNELS), dtype=np.int64)  # ticks the channel's residuals stay suspended
+        self._sensor_key: bytes | None = None
+
+    def enable_sensor_monitors(self, lsb: np.ndarray, cfg: SensorMonitorConfig | None = None) -> None:
+        """Run the signal-level monitors from now on; ``lsb``: (20,) DBC scale of each channel."""
+        if cfg is not None:
+            self._sensor_cfg = cfg
+            self.bias = BiasMonitor(self.cal.ecu.dt, cfg)
+            self.sensor_isolator = SensorIsolator(
+                self.cal.evaluation, self.cal.ecu.dt, self.evaluator.fsm, cfg.confirm_wait_s
+            )
+        self.sensor_monitor = SensorMonitor(lsb, STUCK_CHANNELS, self.cal.ecu.dt, self._sensor_cfg)
+
+    def observe_signals(self, values: np.ndarray, fresh: np.ndarray, valid: np.ndarray) -> None:
+        """This tick's decoded inputs (``TickInput``), before :meth:`step`: the signal-level monitors."""
+        mon = self.sensor_monitor
+        if mon is None:
+            return
+        mon.step(values, fresh, valid)
+        self._stuck = mon.stuck.copy()
+
+    def _sensor_usable(self, r: np.ndarray, usable: np.ndarray) -> np.ndarray:
+        """The bias monitor on this tick's residuals; ``usable`` without the residuals that read
+        a stuck channel (or one that recovered less than settle_s ago)."""
+        left = self._suspend_left
+        self._convicted = self._stuck.copy()
+        left[self._stuck] = self._hold_ticks
+        suspended = left > 0
+        left[suspended & ~self._stuck] -= 1
+        if suspended.any():
+            usable = np.asarray(usable, dtype=bool) & ~self._reads[:, suspended].any(axis=1)
+        self.bias.step(r, usable)
+        self._convicted[self._spring_force] |= self.bias.convicted
+        return usable
+
+    def _sensor_results(self, iso: Isolation, completed: np.ndarray) -> bool:
+        """The sensor DTCs' results of this tick; True if any changed."""
+        res = self._results
+        mon = self.sensor_monitor
+        if mon is not None:
+            res[self._stuck_slot] = mon.result[self._stuck_channels]
+        res[self._bias_slot] = self.bias.result
+        if iso.decided:
+            cand = np.isin(CHANNELS, iso.sensors)
+            read = self._reads[np.asarray(completed, dtype=bool)].any(axis=0)
+            res[self._implausible_slot] = np.where(cand, _FAILED, np.where(read, _PASSED, _NC))
+        else:
+            res[self._implausible_slot] = _NC
+        key = res.tobytes()
+        changed = key != self._sensor_key
+        self._sensor_key = key
+        return changed

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 # the code layout (dtc_to_str, str_to_dtc) and DtcError are the bus contract's, for a tester reads
 # them too; they are imported here for the table and for the modules that import them from here
 from ecu_fdi.contract.errors import DtcError
-from ecu_fdi.contract.names import COMPONENTS, CORNERS, SENSOR_NODES
+from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS, SENSOR_NODES
 from ecu_fdi.contract.uds import dtc_to_str, str_to_dtc
 
 FTB_PERFORMANCE = 0x92  # performance or incorrect operation
@@ -35,6 +35,8 @@ FTB_SUPERVISION_SW = 0x48  # supervision software failure
 FTB_PLAUSIBILITY = 0x64  # signal plausibility failure
 FTB_INCOMPATIBLE_CONFIG = 0x56  # invalid / incompatible configuration
 FTB_DATA_MEMORY = 0x44  # data memory failure
+FTB_STUCK_IN_RANGE = 0x2A  # signal stuck in range
+FTB_BIAS = 0x28  # signal bias level out of range / zero adjustment failure
 
 
 class Severity(enum.IntEnum):
@@ -82,6 +84,29 @@ def make_dtc(letter: str, digits: str, ftb: int) -> int:
 
 
 _CORNER_TEXT = {"FL": "front left", "FR": "front right", "RL": "rear left", "RR": "rear right"}
+
+#: Base code (after the letter C) and the workshop's name of each sensor channel the ECU reads.
+SENSOR_BASE: dict[str, str] = {
+    **{f"SpringForce_{c}": f"1B0{i}" for i, c in enumerate(CORNERS)},
+    **{f"WheelSpeedZ_{c}": f"1B1{i}" for i, c in enumerate(CORNERS)},
+    **{ch: f"1B2{i}" for i, ch in enumerate(CHANNELS[8:16])},
+    **{f"MotorTorque_{c}": f"1B3{i}" for i, c in enumerate(CORNERS)},
+}
+_SENSOR_TEXT: dict[str, str] = {
+    **{f"SpringForce_{c}": f"Spring force sensor {c}" for c in CORNERS},
+    **{f"WheelSpeedZ_{c}": f"Wheel vertical speed sensor {c}" for c in CORNERS},
+    "BodyVx": "Body motion unit: longitudinal speed",
+    "BodyVy": "Body motion unit: lateral speed",
+    "BodyVz": "Body motion unit: vertical speed",
+    "BodyRateX": "Body motion unit: roll rate",
+    "BodyRateY": "Body motion unit: pitch rate",
+    "BodyRateZ": "Body motion unit: yaw rate",
+    "BodyRoll": "Body motion unit: roll angle",
+    "BodyPitch": "Body motion unit: pitch angle",
+    **{f"MotorTorque_{c}": f"Motor torque signal {c}" for c in CORNERS},
+}
+#: Channels the stuck monitor watches (a wheel's drive torque may hold still for as long as it coasts).
+STUCK_CHANNELS: tuple[str, ...] = tuple(ch for ch in CHANNELS if not ch.startswith("MotorTorque_"))
 
 
 def _table() -> tuple[DtcDef, ...]:
@@ -217,6 +242,49 @@ def _table() -> tuple[DtcDef, ...]:
             "so the DTCs of earlier trips are lost",
         )
     )
+    # the sensor signals' own DTCs (docs/method.md#sensor-faults), appended after every older row
+    for ch in STUCK_CHANNELS:
+        rows.append(
+            DtcDef(
+                make_dtc("C", SENSOR_BASE[ch], FTB_STUCK_IN_RANGE),
+                Kind.COMM,  # a signal-level test, debounced as the receive path's
+                ch,
+                Severity.MAINTENANCE_ONLY,
+                False,
+                f"{_SENSOR_TEXT[ch]}: signal stuck in range",
+                f"{ch} held within one LSB for [sensor_monitor] stuck_window_s while the car moved (a live "
+                "sensor's noise moves it every sample); the residuals that read it are suspended",
+            )
+        )
+    for ch in CHANNELS:
+        rows.append(
+            DtcDef(
+                make_dtc("C", SENSOR_BASE[ch], FTB_PLAUSIBILITY),
+                Kind.COMM,
+                ch,
+                Severity.MAINTENANCE_ONLY,
+                False,
+                f"{_SENSOR_TEXT[ch]}: signal implausible (suspect, see C1A30-92)",
+                f"the residuals fire in a pattern a fault of {ch} (offset, drift, gain or stuck) explains as well "
+                "as the suspension fault they might show: the sensor stays a candidate next to the not-isolable "
+                "DTC C1A30-92, whose candidate mask lists the components",
+            )
+        )
+    for corner in CORNERS:
+        ch = f"SpringForce_{corner}"
+        rows.append(
+            DtcDef(
+                make_dtc("C", SENSOR_BASE[ch], FTB_BIAS),
+                Kind.COMM,
+                ch,
+                Severity.MAINTENANCE_ONLY,
+                False,
+                f"{_SENSOR_TEXT[ch]}: signal bias level out of range (zero adjustment)",
+                "the damper residuals carry a mean that an offset of this sensor explains (a damper fault has "
+                "none; [sensor_monitor] bias_threshold_n): the sensor's zero shifted during the trip, or its gain "
+                "changed (its static load moves with it); an offset present since the start is taken for payload",
+            )
+        )
     return tuple(rows)
 
 
@@ -263,6 +331,26 @@ def node_dtc(node: str, failure: str) -> DtcDef:
         return _BY_NODE[(node, ftb)]
     except KeyError:
         raise DtcError(f"sensor node: expected one of {', '.join(SENSOR_NODES)}, got {node!r}") from None
+
+
+def sensor_dtc(channel: str, failure: str) -> DtcDef:
+    """A sensor channel's own DTC; ``failure`` is ``"stuck"`` (0x2A), ``"implausible"`` (0x64) or
+    ``"bias"`` (0x28, the spring-force sensors)."""
+    ftb = {"stuck": FTB_STUCK_IN_RANGE, "implausible": FTB_PLAUSIBILITY, "bias": FTB_BIAS}.get(failure)
+    if ftb is None:
+        raise DtcError(f"failure: expected 'stuck', 'implausible' or 'bias', got {failure!r}")
+    if channel not in SENSOR_BASE:
+        raise DtcError(f"sensor channel: expected one of {', '.join(CHANNELS)}, got {channel!r}")
+    code = make_dtc("C", SENSOR_BASE[channel], ftb)
+    if code not in _BY_CODE:
+        raise DtcError(f"sensor channel {channel}: no {failure} DTC")
+    return _BY_CODE[code]
+
+
+def is_sensor_dtc(dtc: int) -> bool:
+    """A sensor signal's own DTC (stuck or implausible): not a suspension fault."""
+    d = _BY_CODE.get(dtc)
+    return d is not None and d.subject in SENSOR_BASE
 
 
 def format_table() -> str:

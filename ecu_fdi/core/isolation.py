@@ -9,6 +9,10 @@ joint damper estimate must agree); otherwise the verdict is a candidate set, or
 *undecided* (which the DTC monitors treat as not completed) for at most
 ``isolation_timeout_s``. Never a guessed component. The rules and their reasons:
 ``docs/method.md#isolation``.
+
+:class:`SensorIsolator` then checks the verdict against the sensor columns of the
+extended signature matrix (``ecu_fdi.core.structure``): a component is not blamed alone
+while a sensor fault explains the alarms as well (``docs/method.md#sensor-faults``).
 """
 
 from __future__ import annotations
@@ -18,9 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ecu_fdi.contract.names import COMPONENTS
+from ecu_fdi.contract.names import CHANNELS, COMPONENTS
 from ecu_fdi.core.calibration import EvalConfig
 from ecu_fdi.core.signature import FSM
+from ecu_fdi.core.structure import FAULTS, ISOLATION_FSM, ISOLATION_OFFSET_FSM, SENSORS
 
 
 @dataclass(frozen=True, slots=True)
@@ -31,6 +36,7 @@ class Isolation:
     candidates: tuple[str, ...]  # (component,) when isolated; the suspects otherwise; () when healthy
     est_change: float  # identified relative change of the isolated component, NaN otherwise
     decided: bool = True  # False while the evidence still builds up or conflicts
+    sensors: tuple[str, ...] = ()  # sensor channels a fault of which explains the alarms as well (candidates)
 
     @property
     def healthy(self) -> bool:
@@ -227,3 +233,167 @@ class Isolator:
 
 def _names(mask: np.ndarray) -> tuple[str, ...]:
     return tuple(c for c, m in zip(COMPONENTS, mask, strict=True) if m)
+
+
+#: Sensor columns of the isolator's matrices, in CHANNELS order (a channel no residual reads: an empty column).
+_SENSOR_COLS = np.array([FAULTS.index(ch) if ch in SENSORS else -1 for ch in CHANNELS])
+
+
+def _sensor_columns(fsm: np.ndarray) -> np.ndarray:
+    out = np.zeros((fsm.shape[0], len(CHANNELS)), dtype=bool)
+    have = _SENSOR_COLS >= 0
+    out[:, have] = fsm[:, _SENSOR_COLS[have]]
+    return out
+
+
+SENSOR_ANY: np.ndarray = _sensor_columns(ISOLATION_FSM)  # 7 x 20: offset, gain, drift or stuck
+SENSOR_OFFSET: np.ndarray = _sensor_columns(ISOLATION_OFFSET_FSM)  # 7 x 20: a constant offset
+
+
+def _strict_supersets(fsm: np.ndarray, sensors: np.ndarray) -> np.ndarray:
+    """(components, channels): the channel's column strictly contains the component's."""
+    col = fsm[:, :, None]
+    sens = sensors[:, None, :]
+    return (col <= sens).all(axis=0) & (col != sens).any(axis=0)
+
+
+class SensorIsolator:
+    """The isolation verdict against the sensor faults (``docs/method.md#sensor-faults``).
+
+    Per tick, after :meth:`Isolator.step`: a sensor channel is a candidate when its column
+    (any fault, or a constant offset) matches the alarms as a single fault's
+    (``consistent_columns``' ``match``: it covers every alarm and equals them on the
+    completed residuals), or when its column is the named component's (the isolator may
+    name a component from part of its column and the joint identification: the same
+    evidence fits the sensor).
+
+    * A candidate is *sure* when every residual of its column is completed, when its
+      column is the named component's, or when a signal-level monitor convicted it; it is
+      *pending* when some residual of its column is not completed yet.
+    * The spring-force offsets are exonerated while the bias monitor is clear
+      (``sensor_monitor.BiasMonitor``: no residual has a mean, which a component fault
+      never makes and an offset always does).
+    * A residual with a mean (``biased``) is a sensor fault's: no component is named
+      alone, and the candidates are the convicted channels, else the sensors whose column
+      covers the biased and alarmed residuals (else those whose column meets the biased
+      ones), even without an alarm.
+    * A named component is not blamed alone while a sure candidate remains: the verdict is
+      the candidate set (component,) with the sensors (the not-isolable DTC). With only
+      pending ones, or while a sensor whose column strictly contains the component's is not
+      yet exonerated for ``confirm_wait_s`` since the alarms began (its other residuals may
+      respond later), it is undecided (the DTCs not completed), for at most
+      ``isolation_timeout_s``; then the candidate set, or the component once the wait is over.
+    * A candidate set gets the sensor candidates too; an undecided verdict stays as it is.
+    """
+
+    def __init__(self, cfg: EvalConfig, dt: float, fsm: np.ndarray = FSM, confirm_wait_s: float = 1.0) -> None:
+        fsm = self.fsm = np.asarray(fsm, dtype=bool)
+        self.damper = fsm[fsm.sum(axis=1) > 1].any(axis=0)  # as the Isolator's
+        self.timeout_ticks = int(cfg.isolation_timeout_s / dt + 1e-9)
+        self.wait_ticks = int(confirm_wait_s / dt + 1e-9)
+        # per component: the sensors whose column strictly contains its own (any fault or offset)
+        self.superset_any = _strict_supersets(fsm, SENSOR_ANY)  # (8, 20)
+        self.superset_offset = _strict_supersets(fsm, SENSOR_OFFSET)
+        self.reset()
+
+    def reset(self) -> None:
+        self.undecided_ticks = 0
+        self.alarm_ticks = 0  # consecutive ticks with an alarm
+
+    def candidates(
+        self,
+        alarms: np.ndarray,
+        completed: np.ndarray,
+        convicted: np.ndarray,
+        named: int | None = None,
+        offset_clear: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(sure, pending)`` per channel (bool, CHANNELS order); ``named``: the component the
+        isolation named; ``offset_clear``: the bias monitor exonerates the spring-force offsets."""
+        a = np.asarray(alarms, dtype=bool)
+        known = np.asarray(completed, dtype=bool) | a
+        # a single sensor fault: its column covers every alarm and agrees on the completed residuals
+        as_any, _ = consistent_columns(a, completed, SENSOR_ANY)
+        as_offset, _ = consistent_columns(a, completed, SENSOR_OFFSET)
+        same = np.zeros(len(CHANNELS), dtype=bool)
+        if named is not None:
+            col = self.fsm[:, named][:, None]
+            same_any = (SENSOR_ANY == col).all(axis=0)
+            same_off = (SENSOR_OFFSET == col).all(axis=0)
+            as_any |= same_any
+            as_offset |= same_off
+            same = same_any | same_off
+        if offset_clear:
+            as_offset[:] = False  # no mean in the damper residuals: no spring-force offset
+            same &= as_any
+        consistent = as_any | as_offset
+        column = np.where(as_any[None, :], SENSOR_ANY, SENSOR_OFFSET)
+        complete = (column <= known[:, None]).all(axis=0)
+        conv = np.asarray(convicted, dtype=bool)
+        sure = consistent & (complete | conv | same)
+        return sure, consistent & ~sure
+
+    def biased_candidates(self, alarms: np.ndarray, biased: np.ndarray, convicted: np.ndarray) -> np.ndarray:
+        """The sensors a residual mean points to (see the class docstring)."""
+        conv = np.asarray(convicted, dtype=bool)
+        b = np.asarray(biased, dtype=bool)
+        need = (b | np.asarray(alarms, dtype=bool))[:, None]
+        cover = ((SENSOR_ANY >= need).all(axis=0) | (SENSOR_OFFSET >= need).all(axis=0)) & conv
+        if cover.any():
+            return cover
+        cover = (SENSOR_ANY >= need).all(axis=0) | (SENSOR_OFFSET >= need).all(axis=0)
+        if cover.any():
+            return cover
+        return (SENSOR_ANY & b[:, None]).any(axis=0)
+
+    def step(
+        self,
+        iso: Isolation,
+        alarms: np.ndarray,
+        completed: np.ndarray,
+        convicted: np.ndarray,
+        offset_clear: bool = False,
+        biased: np.ndarray | None = None,
+    ) -> Isolation:
+        alarms = np.asarray(alarms, dtype=bool)
+        if biased is not None and np.asarray(biased, dtype=bool).any():
+            if not alarms.any():
+                self.undecided_ticks = self.alarm_ticks = 0
+            else:
+                self.alarm_ticks += 1
+            if not iso.decided:
+                return iso
+            cand = self.biased_candidates(alarms, biased, convicted)
+            sensors = tuple(ch for ch, s in zip(CHANNELS, cand, strict=True) if s)
+            self.undecided_ticks = 0
+            comps = (iso.component,) if iso.component is not None else iso.candidates
+            return Isolation(None, comps, math.nan, True, sensors)
+        if not alarms.any():
+            self.undecided_ticks = self.alarm_ticks = 0
+            return iso
+        self.alarm_ticks += 1
+        if not iso.decided:
+            self.undecided_ticks = 0
+            return iso
+        named = iso.component
+        k = None if named is None else COMPONENTS.index(named)
+        sure, pending = self.candidates(alarms, completed, convicted, k, offset_clear)
+        conv = np.asarray(convicted, dtype=bool)
+        sure |= conv & (SENSOR_ANY >= alarms[:, None]).all(axis=0)  # a convicted sensor that covers the alarms
+        pending &= ~sure
+        sensors = tuple(ch for ch, s in zip(CHANNELS, sure | pending, strict=True) if s)
+        if named is None:  # already a candidate set: the sensors join it
+            self.undecided_ticks = 0
+            return Isolation(None, iso.candidates, math.nan, True, sensors) if sensors else iso
+        if sure.any():
+            self.undecided_ticks = 0
+            return Isolation(None, (named,), math.nan, True, sensors)
+        waiting = self.superset_any[k] | (self.superset_offset[k] & ~offset_clear)
+        if pending.any() or (waiting.any() and self.alarm_ticks <= self.wait_ticks):
+            self.undecided_ticks += 1
+            if self.undecided_ticks <= self.timeout_ticks:
+                return Isolation(None, iso.candidates, math.nan, False, sensors)
+            if pending.any():
+                return Isolation(None, (named,), math.nan, True, sensors)
+        self.undecided_ticks = 0
+        return iso

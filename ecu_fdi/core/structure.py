@@ -18,8 +18,11 @@ Detectability and isolability are single-fault and structural (a 1 is "may respo
 * with exoneration (the isolator's column matching): a quiet completed residual also
   rejects the faults it would see, so i is isolable from j when their columns differ.
 
-Everything is computed once, at import (a 7 x 28 matrix), never per tick; the ECU does
-not import this module. ``tests/test_structure.py`` checks it against the residual code
+Everything is computed once, at import (a 7 x 28 matrix), never per tick. The isolator
+(``isolation.SensorIsolator``) reads the sensor columns of :data:`ISOLATION_FSM` and
+:data:`ISOLATION_OFFSET_FSM`: the structural ones without the entries whose weight in the
+code is exactly zero (:data:`NUMERICAL_ZEROS`), for a quiet residual that cannot see a
+channel must not exonerate it. ``tests/test_structure.py`` checks it against the residual code
 and against the Fault Diagnosis Toolbox; ``docs/method.md#structural-analysis-and-sensor-faults``
 gives the tables.
 """
@@ -127,8 +130,29 @@ def sensor_ambiguities(fsm: np.ndarray = EXTENDED_FSM, exoneration: bool = False
     return tuple(out)
 
 
+#: (residual, channel) entries the structure says "may respond" and the code weighs with exactly 0:
+#: Res6 declares the motor torques but gets none of them (checked in tests/test_structure.py).
+NUMERICAL_ZEROS: tuple[tuple[str, str], ...] = tuple(("Res6", ch) for ch in SENSORS if ch.startswith("MotorTorque_"))
+
+
+def _without_zeros(fsm: np.ndarray) -> np.ndarray:
+    from ecu_fdi.contract.names import RESIDUALS
+
+    out = np.array(fsm, dtype=bool)
+    for res, ch in NUMERICAL_ZEROS:
+        out[RESIDUALS.index(res), FAULTS.index(ch)] = False
+    return _readonly(out)
+
+
+#: The matrices the isolator matches with: the structural ones without :data:`NUMERICAL_ZEROS`.
+ISOLATION_FSM: np.ndarray = _without_zeros(EXTENDED_FSM)
+ISOLATION_OFFSET_FSM: np.ndarray = _without_zeros(OFFSET_FSM)
+
 #: Without exoneration (the structural reading) and with it (the isolator's column matching).
 SENSOR_AMBIGUITIES: tuple[SensorAmbiguity, ...] = sensor_ambiguities(EXTENDED_FSM)
 SENSOR_AMBIGUITIES_EXONERATED: tuple[SensorAmbiguity, ...] = sensor_ambiguities(EXTENDED_FSM, exoneration=True)
 #: Constant offsets, with exoneration: each spring-force offset has its corner's damper signature.
 OFFSET_AMBIGUITIES_EXONERATED: tuple[SensorAmbiguity, ...] = sensor_ambiguities(OFFSET_FSM, exoneration=True)
+#: What the isolator can tell apart (with exoneration, the numerical zeros removed): any fault and offsets.
+ISOLATION_AMBIGUITIES: tuple[SensorAmbiguity, ...] = sensor_ambiguities(ISOLATION_FSM, exoneration=True)
+ISOLATION_OFFSET_AMBIGUITIES: tuple[SensorAmbiguity, ...] = sensor_ambiguities(ISOLATION_OFFSET_FSM, exoneration=True)

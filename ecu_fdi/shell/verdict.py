@@ -23,12 +23,12 @@ from ecu_fdi.contract.e2e import E2EStatus, check, e2e_spec
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.contract.uds import CONFIRMED_DTC, PENDING_DTC, TEST_FAILED, status_text
-from ecu_fdi.core.dtc import DTC_TABLE, Kind, dtc_to_str
+from ecu_fdi.core.dtc import DTC_TABLE, Kind, dtc_to_str, is_sensor_dtc
 from ecu_fdi.core.tx import est_not_available, mask_candidates
 
 _MAIN_BITS = TEST_FAILED | PENDING_DTC | CONFIRMED_DTC
-#: C codes of the table that are not a suspension fault (the baseline's own DTCs)
-_NOT_SUSPENSION = frozenset(d.dtc for d in DTC_TABLE if d.kind is Kind.BASELINE)
+#: C codes of the table that are not a suspension fault (the baseline's own DTCs, the sensor signals')
+_NOT_SUSPENSION = frozenset(d.dtc for d in DTC_TABLE if d.kind is Kind.BASELINE or is_sensor_dtc(d.dtc))
 
 
 def is_suspension_fault(dtc: int) -> bool:
@@ -134,7 +134,7 @@ class DtcMonitor:
         return out
 
     def other_dtcs(self) -> list[dict]:
-        """Communication, ECU and baseline episodes (U codes, C1A40-64, C1A41-56)."""
+        """Communication, ECU, baseline and sensor-signal episodes (U codes, C1A40-64, C1A41-56, C1Bxx)."""
         return [
             {
                 "dtc": dtc_to_str(ep.dtc),

@@ -1,0 +1,204 @@
+"""Signal-level sensor monitors: one tick on the decoded values of ``TickInput``.
+
+Pure and fixed-step, like the rest of the core (``docs/method.md#sensor-faults``). What a
+single signal shows about its own sensor, without the model:
+
+* **stuck in range** (DTC C1Bxx-2A): the decoded value stays within ``stuck_band_lsb``
+  LSB (its DBC scale) of where the run started for ``stuck_window_s`` while the car moves
+  (``|BodyVx| >= moving_speed_mps``, BodyVx valid). Every channel watched carries noise of
+  several LSB (``docs/calibration.md``) and moves with the road and the driving, so a live
+  sensor leaves that band within a few samples; one that holds it has frozen. The motor
+  torques are not watched (:data:`ecu_fdi.core.dtc.STUCK_CHANNELS`): a coasting wheel's
+  torque may hold still as long as it coasts. Result per channel: FAILED once the band
+  held for the window; PASSED while the channel left its band within the last window;
+  NOT_COMPLETED otherwise (not moving, the channel invalid, or not yet a window since the
+  monitor was enabled). A failed channel is *convicted*: the residuals that read it are
+  suspended and it is the isolation's candidate.
+* **means of the residuals** (:class:`BiasMonitor`, DTC C1B0x-28 for the spring-force
+  offsets): no component fault gives a residual a mean, a sensor offset does. A constant
+  offset delta on ``SpringForce_i`` shifts the corner's ResX_i by -delta, so Res5..Res7 by
+  -delta times the corner's combination coefficients (FL (1, 1, -1), FR (1, 0, 0),
+  RL (0, 1, 0), RR (0, 0, 1)), and a gain error's static part g Fs_i the same way. An
+  offset already there at the trip's start is not seen: the load estimate takes it for
+  payload (``docs/method.md#sensor-faults``).
+* **invalid / out of range**: a raw value outside the DBC range (a sensor's
+  signal-not-available value) never reaches the core: the receive path rejects its frame,
+  so it shows as the node's invalid-data DTC (U...-81) and suspends the residuals reading
+  the node (``docs/contract.md``). Nothing is repeated here.
+
+Channels in ``ecu_fdi.contract.names.CHANNELS`` order; no I/O, no clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ecu_fdi.contract.names import CHANNEL_INDEX, CHANNELS
+
+_NC, _PASSED, _FAILED = 0, 1, 2  # ecu_fdi.core.dem.TestResult values
+
+
+@dataclass(frozen=True, slots=True)
+class SensorMonitorConfig:
+    """Parameters of the signal-level monitors (defaults documented in docs/method.md#sensor-faults)."""
+
+    stuck_window_s: float = 1.0  # a band held this long while moving is a stuck sensor
+    stuck_band_lsb: float = 1.0  # a change of at most this many LSB is no change (one LSB of dither)
+    moving_speed_mps: float = 2.0  # the enable condition: the car moves at least this fast
+    bias_tau_s: float = 0.5  # time constant of each of the two cascaded exponential means of the residuals
+    bias_threshold_n: float = 100.0  # a damper residual's mean beyond this (N): a sensor fault
+    spring_bias_threshold_mps: float = 0.008  # a spring residual's mean beyond this (m/s): a sensor fault
+    confirm_wait_s: float = 1.0  # a component whose column a sensor's strictly contains is named after this
+
+    def __post_init__(self) -> None:
+        if not 0.05 <= self.stuck_window_s <= 60.0:
+            raise ValueError(f"stuck_window_s: expected 0.05..60 s, got {self.stuck_window_s}")
+        if not 0.0 <= self.stuck_band_lsb <= 100.0:
+            raise ValueError(f"stuck_band_lsb: expected 0..100 LSB, got {self.stuck_band_lsb}")
+        if not self.moving_speed_mps > 0.0:
+            raise ValueError(f"moving_speed_mps: expected > 0, got {self.moving_speed_mps}")
+        if not 0.01 <= self.bias_tau_s <= 60.0:
+            raise ValueError(f"bias_tau_s: expected 0.01..60 s, got {self.bias_tau_s}")
+        if not self.bias_threshold_n > 0.0:
+            raise ValueError(f"bias_threshold_n: expected > 0 N, got {self.bias_threshold_n}")
+        if not self.spring_bias_threshold_mps > 0.0:
+            raise ValueError(f"spring_bias_threshold_mps: expected > 0 m/s, got {self.spring_bias_threshold_mps}")
+        if not 0.0 <= self.confirm_wait_s <= 60.0:
+            raise ValueError(f"confirm_wait_s: expected 0..60 s, got {self.confirm_wait_s}")
+
+
+class SensorMonitor:
+    """The stuck monitor of the watched channels (see the module docstring).
+
+    ``lsb``: (n_channels,) the DBC scale of each channel; ``watched``: channel names the
+    stuck monitor runs on; ``dt``: the tick period.
+    """
+
+    def __init__(
+        self, lsb: np.ndarray, watched: tuple[str, ...], dt: float, cfg: SensorMonitorConfig | None = None
+    ) -> None:
+        self.cfg = cfg or SensorMonitorConfig()
+        lsb = np.asarray(lsb, dtype=float)
+        if lsb.shape != (len(CHANNELS),) or not (lsb > 0).all():
+            raise ValueError(f"lsb: expected {len(CHANNELS)} DBC scales > 0, got {lsb}")
+        unknown = [w for w in watched if w not in CHANNEL_INDEX]
+        if unknown:
+            raise ValueError(f"watched: expected channels of {', '.join(CHANNELS)}, got {unknown}")
+        self.watched = np.zeros(len(CHANNELS), dtype=bool)
+        self.watched[[CHANNEL_INDEX[w] for w in watched]] = True
+        self.band = self.cfg.stuck_band_lsb * lsb + 1e-9 * lsb  # decoded values are multiples of the LSB
+        self.window = max(1, int(round(self.cfg.stuck_window_s / dt)))
+        self._vx = CHANNEL_INDEX["BodyVx"]
+        self.reset()
+
+    def reset(self) -> None:
+        n = len(CHANNELS)
+        self.tick = 0
+        self._lo = np.full(n, np.nan)
+        self._hi = np.full(n, np.nan)
+        self._start = np.zeros(n, dtype=np.int64)  # tick at which the current run began
+        self._moved = np.zeros(n, dtype=bool)  # the run began with a move (not with the enable)
+        self._enabled = np.zeros(n, dtype=bool)
+        #: per channel: ecu_fdi.core.dem.TestResult of the stuck test this tick
+        self.result = np.zeros(n, dtype=np.int8)
+        #: per channel: the stuck test fails (the channel is convicted)
+        self.stuck = np.zeros(n, dtype=bool)
+
+    def step(self, values: np.ndarray, fresh: np.ndarray, valid: np.ndarray) -> None:
+        v = np.asarray(values, dtype=float)
+        ok = np.asarray(valid, dtype=bool) & np.isfinite(v)
+        vx = self._vx
+        moving = bool(ok[vx]) and abs(float(v[vx])) >= self.cfg.moving_speed_mps
+        enabled = self.watched & ok & moving
+        start_run = enabled & ~self._enabled  # enabled this tick: a run starts here
+        upd = enabled & np.asarray(fresh, dtype=bool) & ~start_run
+        lo = np.where(upd, np.fmin(self._lo, v), self._lo)
+        hi = np.where(upd, np.fmax(self._hi, v), self._hi)
+        moved = upd & (hi - lo > self.band)
+        restart = start_run | moved
+        self._lo = np.where(restart, v, lo)
+        self._hi = np.where(restart, v, hi)
+        self._start = np.where(restart, self.tick, self._start)
+        self._moved = np.where(restart, moved, self._moved) & enabled
+        self._enabled = enabled
+        held = enabled & (self.tick - self._start >= self.window)
+        self.stuck = held
+        self.result = np.where(held, _FAILED, np.where(enabled & self._moved, _PASSED, _NC)).astype(np.int8)
+        self.tick += 1
+
+
+#: Res5..Res7 per unit offset (+1 N) of SpringForce_FL, _FR, _RL, _RR (columns): ResX_i = F'_i - Fs_i - Bs_i v_i
+#: combined as Res5 = ResA + ResB, Res6 = ResA + ResC, Res7 = -ResA + ResD.
+OFFSET_DIRECTIONS: np.ndarray = -np.array([[1.0, 1.0, 0.0, 0.0], [1.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 1.0]])
+
+
+class BiasMonitor:
+    """The means of the residuals: a sensor fault's signature that no component fault has.
+
+    A spring change shows in Res_i as theta v_i, a damper change in Res5..Res7 as
+    c Bs_k theta v_k: both have no mean. A sensor offset (or a gain's static part, or a
+    drift) leaves one: WheelSpeedZ_i or BodyVz offsets shift Res_i, a spring-force offset
+    the damper residuals. ``step(r, usable)`` once per tick keeps a mean of each residual
+    while it is usable: two cascaded exponential means of time constant ``bias_tau_s``
+    (a second-order low-pass: a component fault's theta v at the body's 1.5 Hz passes at
+    4 %, at the wheel's 10 Hz at 0.1 %). Settled after 3 ``bias_tau_s`` of usable ticks.
+    After it:
+
+    * ``biased`` (7,): the mean is beyond its threshold (``spring_bias_threshold_mps`` for
+      Res1..Res4, ``bias_threshold_n`` for Res5..Res7) after a full time constant;
+    * ``clear``: every mean within half its threshold after a full time constant (no
+      offset anywhere);
+    * ``convicted`` (4,): the damper residuals' means are one corner's spring-force offset
+      (least squares on :data:`OFFSET_DIRECTIONS`, the rest within half the threshold) and
+      that corner's spring residual has no mean (a WheelSpeedZ_i offset would);
+      ``estimate`` (4,) each corner's fitted offset, N; ``result`` (4,) the TestResult of
+      each corner's bias DTC (C1B0x-28).
+    """
+
+    def __init__(self, dt: float, cfg: SensorMonitorConfig | None = None) -> None:
+        self.cfg = cfg or SensorMonitorConfig()
+        self.alpha = min(1.0, dt / self.cfg.bias_tau_s)
+        self.settle = max(1, int(round(3.0 * self.cfg.bias_tau_s / dt)))  # the cascade's step reaches 80 %
+        self.thr = np.array([self.cfg.spring_bias_threshold_mps] * 4 + [self.cfg.bias_threshold_n] * 3)
+        d = OFFSET_DIRECTIONS
+        self._pinv = d / (d * d).sum(axis=0)  # column-wise least squares: delta_i = d_i . b / |d_i|^2
+        self.reset()
+
+    def reset(self) -> None:
+        self.mean = np.zeros(7)
+        self._stage = np.zeros(7)  # the first of the two cascaded exponential means
+        self.n = np.zeros(7, dtype=np.int64)  # consecutive usable ticks per residual
+        self.biased = np.zeros(7, dtype=bool)
+        self.result = np.zeros(4, dtype=np.int8)
+        self.convicted = np.zeros(4, dtype=bool)
+        self.clear = False
+        self.estimate = np.full(4, np.nan)
+
+    def step(self, r: np.ndarray, usable: np.ndarray) -> None:
+        ok = np.asarray(usable, dtype=bool)
+        x = np.asarray(r, dtype=float)
+        first = ok & (self.n == 0)
+        a = self.alpha
+        self._stage = np.where(first, x, np.where(ok, self._stage + a * (x - self._stage), self._stage))
+        self.mean = np.where(first, x, np.where(ok, self.mean + a * (self._stage - self.mean), self.mean))
+        self.n = np.where(ok, self.n + 1, 0)
+        settled = self.n >= self.settle
+        m = np.abs(self.mean)
+        self.biased = settled & (m > self.thr)
+        small = settled & (m < 0.5 * self.thr)
+        self.clear = bool(small.all())
+        if settled[4:].all():
+            dm = self.mean[4:]
+            delta = dm @ self._pinv  # (4,) the offset of each corner that best explains the damper means
+            rest = np.abs(dm[:, None] - OFFSET_DIRECTIONS * delta[None, :]).max(axis=0)
+            fits = (np.abs(delta) > self.thr[4]) & (rest < 0.5 * self.thr[4]) & small[:4]
+            self.estimate = delta
+            self.convicted = fits
+            damper_clear = bool(small[4:].all())
+            self.result = np.where(fits, _FAILED, np.where(damper_clear, _PASSED, _NC)).astype(np.int8)
+        else:
+            self.estimate = np.full(4, np.nan)
+            self.convicted = np.zeros(4, dtype=bool)
+            self.result = np.zeros(4, dtype=np.int8)

@@ -17,7 +17,7 @@ import pytest
 
 from ecu_fdi.contract.dbc import default_database
 from ecu_fdi.contract.e2e import E2EStatus, Protector, check, e2e_spec
-from ecu_fdi.contract.errors import ConfigError
+from ecu_fdi.contract.errors import ConfigError, FdiError
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import CHANNELS
 from ecu_fdi.contract.uds import dtc_to_str
@@ -479,3 +479,30 @@ def test_sensor_faults_get_their_own_dtc_and_no_component_is_blamed_alone(fault,
     confirmed, _ = ecu_run([fault])
     assert expect in confirmed and confirmed[expect] > 8.0
     assert _component_blamed(confirmed) == []
+
+
+def test_a_dtc_memory_of_the_older_table_is_kept_and_the_sensor_rows_start_cleared():
+    from ecu_fdi.core.dem import Dem
+    from ecu_fdi.core.dtc import DTC_TABLE, MEMORY_LOST
+    from ecu_fdi.shell.memory import upgrade_record
+
+    cal = load_calibration()
+    old_table = DTC_TABLE[: DTC_TABLE.index(MEMORY_LOST) + 1]  # the table before the sensor rows
+    old = Dem(cal.dem, DT, old_table)
+    bs2 = old.slot(old_table[5].dtc)
+    for _ in range(50):
+        results = np.full(old.n, 1, dtype=np.int8)
+        results[bs2] = 2
+        old.process(results, None, None)
+    record = old.to_record()
+    dem = Dem(cal.dem, DT)
+    with pytest.raises(FdiError, match="another DTC table"):
+        dem.restore(record)  # the Dem alone refuses it
+    dem.restore(upgrade_record(record, dem.table))
+    assert dem.status(old_table[5].dtc) & 0x08  # the confirmed damper DTC survived the update
+    assert dem.occurrence[bs2] == 1
+    new = sensor_dtc("BodyVx", "implausible").dtc
+    assert dem.status(new) == 0x50 | 0x40 and dem.occurrence[dem.slot(new)] == 0  # as after a clear, new cycle
+    # another table (not a prefix) is left for the Dem to refuse
+    other = dict(record, dtcs=list(reversed(record["dtcs"])))
+    assert upgrade_record(other, dem.table) is other

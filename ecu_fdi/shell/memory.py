@@ -29,9 +29,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from ecu_fdi.contract.errors import FdiError
+from ecu_fdi.contract.uds import STATUS_AFTER_CLEAR
 from ecu_fdi.core.dcm import BASELINE_BLOCK, DEM_BLOCK, SETTINGS_BLOCK, Write
 from ecu_fdi.core.dem import TestResult
-from ecu_fdi.core.dtc import DtcError
+from ecu_fdi.core.dtc import DTC_TABLE, DtcDef, DtcError
 from ecu_fdi.shell.nvm import Nvm
 
 
@@ -178,11 +179,45 @@ class Restored:
     settings_problem: str | None
 
 
+#: What a slot holds after a clear, per DTC-memory column (Dem.to_record), for the rows a newer table appended.
+_NEW_SLOT = {
+    "status": STATUS_AFTER_CLEAR,
+    "occurrence": 0,
+    "max_fdc": 0,
+    "cycles_since_failed": None,
+    "failed_cycles": 0,
+    "aging": 0,
+    "healing": 0,
+    "snapshots": {},
+}
+
+
+def upgrade_record(record: object, table: tuple[DtcDef, ...] = DTC_TABLE) -> object:
+    """A DTC memory stored by a software whose table this one's extends (new rows are only
+    ever appended, ``ecu_fdi/core/dtc.py``): the stored slots kept, each appended DTC as
+    after a clear. Anything else (another table, a malformed record) is returned as it is,
+    for ``Dem.restore`` to refuse."""
+    if not isinstance(record, dict):
+        return record
+    theirs, ours = record.get("dtcs"), [d.dtc for d in table]
+    if not isinstance(theirs, list) or not 0 < len(theirs) < len(ours) or theirs != ours[: len(theirs)]:
+        return record
+    n_new = len(ours) - len(theirs)
+    out = dict(record, dtcs=ours)
+    for key, value in _NEW_SLOT.items():
+        column = record.get(key)
+        if not isinstance(column, list) or len(column) != len(theirs):
+            return record
+        out[key] = column + [dict(value) if isinstance(value, dict) else value for _ in range(n_new)]
+    return out
+
+
 def restore(ecu, nvm: Nvm) -> Restored:
     """Load the DTC memory and the settings of ``nvm`` into a freshly built ``ecu``.
 
     A DTC memory that exists but cannot be read (both copies broken) or does not fit the
-    DTC table is *not* used: the ECU starts with an empty memory and DTC U3000-44 fails.
+    DTC table is *not* used: the ECU starts with an empty memory and DTC U3000-44 fails. A
+    memory of an older table that this one extends is kept (:func:`upgrade_record`).
     Settings that cannot be used are ignored, and said so.
     """
     dem = ecu.core.diagnostics.dem
@@ -190,7 +225,7 @@ def restore(ecu, nvm: Nvm) -> Restored:
     loaded, problem = False, read.problem
     if read.record is not None:
         try:
-            dem.restore(read.record)
+            dem.restore(upgrade_record(read.record, dem.table))
             loaded = True
         except (DtcError, KeyError, TypeError, ValueError) as exc:
             problem = f"{DEM_BLOCK}: {exc}"

@@ -506,3 +506,96 @@ def test_a_dtc_memory_of_the_older_table_is_kept_and_the_sensor_rows_start_clear
     # another table (not a prefix) is left for the Dem to refuse
     other = dict(record, dtcs=list(reversed(record["dtcs"])))
     assert upgrade_record(other, dem.table) is other
+
+
+# ---- the fleet campaign ------------------------------------------------------------------------
+def _fleet(fraction):
+    from plant_sim.bench.campaign.fleet import load_any_spec
+
+    spec = load_any_spec(Path(__file__).resolve().parent.parent / "campaigns" / "fleet-smoke.toml")
+    import dataclasses
+
+    out = dataclasses.replace(spec, sensor_fault=dataclasses.replace(spec.sensor_fault, fraction=fraction))
+    for name in ("source", "vehicle_params", "cal"):  # set on load, not fields of the TOML
+        object.__setattr__(out, name, getattr(spec, name))
+    return out
+
+
+def test_sensor_faults_are_drawn_on_healthy_trips_only_and_leave_the_other_draws_alone():
+    from plant_sim.bench.campaign.fleet import draw_trip
+
+    none, every = _fleet(0.0), _fleet(1.0)
+    kinds = set()
+    for index in range(none.n_runs):
+        a, b = draw_trip(none, index), draw_trip(every, index)
+        pa, pb = dict(a.params), dict(b.params)
+        sf = pb.pop("sensor_fault")
+        assert pa.pop("sensor_fault") is None and pa == pb  # every other draw as it was
+        assert a.scenario.faults == b.scenario.faults and a.scenario.sensor_faults == ()
+        if pb["component"] is not None:
+            assert sf is None and b.scenario.sensor_faults == ()
+        else:
+            assert sf is not None and len(b.scenario.sensor_faults) == 1
+            (spec,) = b.scenario.sensor_faults
+            assert (spec.signal, spec.kind, spec.size, spec.onset_s) == (
+                sf["signal"],
+                sf["kind"],
+                sf["size"],
+                sf["onset_s"],
+            )
+            assert sf["onset_s"] <= pb["duration_s"] - every.sensor_fault.min_duration_s + 1e-9
+            kinds.add(sf["kind"])
+    assert kinds  # fleet-smoke has healthy trips
+
+
+def _outcome(detections=(), other=(), exposure=90.0):
+    return {
+        "detections": [dict(d) for d in detections],
+        "other_dtcs": [dict(o) for o in other],
+        "false_alarms": [
+            {"t": d["t"], "dtc": d["dtc"], "component": d["component"], "candidates": [d["component"]]}
+            for d in detections
+        ],
+        "exposure_s": exposure,
+    }
+
+
+def test_a_trip_is_scored_against_its_sensor_fault():
+    from plant_sim.bench.campaign.sensor_score import score_trip, sensor_targets, summarise_sensor
+
+    fault = {"signal": "SpringForce_FR", "kind": "offset", "size": 300.0, "onset_s": 40.0, "above_detectable": True}
+    det = [
+        {"t": 10.0, "dtc": "C1A21-92", "component": "Bs2"},  # before the onset: a false alarm
+        {"t": 41.0, "dtc": "C1A30-92", "component": "Bs2"},  # a candidate set with one component: not blame
+        {"t": 45.0, "dtc": "C1A11-92", "component": "Ks2"},  # blame
+    ]
+    other = [
+        {"dtc": "C1B01-28", "detected_s": 41.5, "cleared_s": None},
+        {"dtc": "C1B20-64", "detected_s": 5.0, "cleared_s": 6.0},  # a sensor DTC in healthy driving
+        {"dtc": "U1A10-87", "detected_s": 50.0, "cleared_s": None},  # another node: stays a defect
+    ]
+    o = _outcome(det, other)
+    s = score_trip(o, {"sensor_fault": fault})
+    assert o["exposure_s"] == 40.0 and [a["t"] for a in o["false_alarms"]] == [10.0]
+    assert [d["dtc"] for d in o["other_dtcs"]] == ["U1A10-87"]
+    assert s["detected"] and s["delay_s"] == pytest.approx(1.5)
+    assert s["blamed_alone"] == [{"t": 45.0, "dtc": "C1A11-92", "component": "Ks2"}] and s["candidate_sets"] == 1
+    assert [d["dtc"] for d in s["false_alarms"]] == ["C1B20-64"]
+    # a dropout is detected by its node's invalid-data DTC
+    drop = {"signal": "BodyVz", "kind": "dropout", "size": 0.0, "onset_s": 30.0, "above_detectable": True}
+    o2 = _outcome((), [{"dtc": "U0125-81", "detected_s": 30.2, "cleared_s": None}])
+    s2 = score_trip(o2, {"sensor_fault": drop})
+    assert s2["detected"] and o2["other_dtcs"] == [] and s2["blamed_alone"] == []
+    summary = summarise_sensor(
+        [
+            {"index": 0, "outcome": o},
+            {"index": 1, "outcome": o2},
+            {"index": 2, "outcome": {**_outcome(), "sensor": None}},
+        ]
+    )
+    assert summary["trips"] == 2 and summary["above_detectable"]["k"] == 2
+    assert summary["blamed_alone"]["trips"] == 1
+    rows = {r["key"]: r for r in sensor_targets(summary, {"all": {"events": 1}, "hours": 0.1})}
+    assert (
+        rows["sensor_detected"]["met"] and not rows["sensor_blamed"]["met"] and not rows["sensor_false_alarms"]["met"]
+    )

@@ -116,6 +116,7 @@ from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.core.calibration import Calibration
 from plant_sim import params as plant_params
 from plant_sim import scenario as plant_scenario
+from plant_sim.bench.campaign.sensor_score import SensorFaultDraw, draw_sensor_fault, scenario_fault
 from plant_sim.bench.campaign.spec import SensorDraw, _key, _range, attach, check_components, parse_spec
 from plant_sim.params import VehicleParams
 from plant_sim.scenario import ISO8608_GD0, Scenario, scenario_from_table
@@ -307,6 +308,7 @@ class FleetSpec:
     fault: FleetFault = field(default_factory=FleetFault)
     sensors: SensorDraw = field(default_factory=SensorDraw)
     ecu: EcuOptions = field(default_factory=EcuOptions)
+    sensor_fault: SensorFaultDraw = field(default_factory=SensorFaultDraw)  # sensor_score.py
     source: Path | None = field(default=None, init=False, compare=False)
     vehicle_params: VehicleParams | None = field(default=None, init=False, compare=False)
     cal: Calibration | None = field(default=None, init=False, compare=False)
@@ -785,6 +787,13 @@ def draw_trip(spec: FleetSpec, index: int, car_draw: CarDraw | None = None) -> T
     scenario, drive_desc = build_scenario(
         spec, f"{spec.name}-trip{index}", built.vehicle, drive, road_class, track_seeds, noise_seed, faults, payloads
     )
+    # a sensor fault on some component-healthy trips, from its own random stream (sensor_score.py)
+    sensor = draw_sensor_fault(spec.sensor_fault, spec.seed, car, trip, duration, component is None)
+    if sensor is not None:
+        scenario = dataclasses.replace(
+            scenario, sensor_faults=(plant_scenario.SensorFaultSpec(**scenario_fault(sensor)),)
+        )
+        scenario.validate(scenario.name)
     truth = payload_truth(built.vehicle, payloads)
     params = {
         "car": car,
@@ -804,5 +813,6 @@ def draw_trip(spec: FleetSpec, index: int, car_draw: CarDraw | None = None) -> T
         "steering": {"kind": "+".join(sorted({e["kind"] for e in drive_desc["events"]})) or "cruise"},
         "speed_mps": drive_desc["speed_mps"]["mean"],
         "plant_features": dict(PLANT),
+        "sensor_fault": sensor,
     }
     return TripRun(index, car, trip, seed, scenario, vehicle, params)

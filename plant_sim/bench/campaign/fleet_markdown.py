@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from plant_sim.bench.campaign.fleet import FleetSpec
 from plant_sim.bench.campaign.markdown import _pct, _per_h, _rate_cell, _s, _table, body_lines
+from plant_sim.bench.campaign.sensor_score import sensor_markdown
 
 #: per-trip load rows shown in summary.md (summary.json has all)
 LOAD_ROWS_SHOWN = 40
@@ -65,6 +66,8 @@ def render_fleet(spec: FleetSpec, s: dict, timing: dict | None, plots: list[str]
         "says whether the 95 % Wilson lower bound clears the target too. No data is not met.",
         "",
     ]
+
+    L += sensor_markdown(s.get("sensor_faults"))  # sensor_score.py
 
     L += ["## Learned baseline per car", ""]
     comps = ("Ks1", "Ks2", "Ks3", "Ks4", "Bs1", "Bs2", "Bs3", "Bs4")

@@ -41,6 +41,7 @@ from ecu_fdi.core.tick import TickOutput
 from ecu_fdi.shell.replay import replay
 from plant_sim.bench.campaign.fleet import CarDraw, FleetSpec, TripRun, draw_car, draw_trip
 from plant_sim.bench.campaign.run import _frames, calibration_with_factor, score
+from plant_sim.bench.campaign.sensor_score import score_trip as score_sensor_trip
 from plant_sim.bench.plant import Plant
 from plant_sim.runner import PlantSession
 
@@ -242,6 +243,7 @@ def execute_trip(spec: FleetSpec, index: int, cal: Calibration | None, factors: 
                 outcome["ticks"] = res.ticks
                 outcome["frames_in"] = res.frames_in
                 outcome["load"] = load_error(probe, params["load_truth"])
+                score_sensor_trip(outcome, params)  # sensor_score.py: cuts healthy driving at a sensor fault
                 outcomes.append({"factor": float(factor), **outcome})
             record["outcome"] = next((o for o in outcomes if o["factor"] == 1.0), outcomes[0])
             if len(factors) > 1:

@@ -43,6 +43,7 @@ import numpy as np
 
 from ecu_fdi.contract.names import COMPONENTS
 from plant_sim.bench.campaign.fleet import FleetSpec
+from plant_sim.bench.campaign.sensor_score import sensor_targets, summarise_sensor
 from plant_sim.bench.campaign.summary import _fa_rate, _groups, _quantiles, _rate, summarise
 
 #: |change| bin edges per family (relative to the car as built)
@@ -406,4 +407,7 @@ def summarise_fleet(
         "body": body,
     }
     s["targets"] = targets(s, ok, ok_bd)
+    if spec.sensor_fault.fraction > 0:  # sensor_score.py
+        s["sensor_faults"] = summarise_sensor(ok)
+        s["targets"] += sensor_targets(s["sensor_faults"], s["false_alarms_all_roads"])
     return s

@@ -44,13 +44,13 @@ _NC, _PASSED, _FAILED = 0, 1, 2  # ecu_fdi.core.dem.TestResult values
 class SensorMonitorConfig:
     """Parameters of the signal-level monitors (defaults documented in docs/method.md#sensor-faults)."""
 
-    stuck_window_s: float = 1.0  # a band held this long while moving is a stuck sensor
+    stuck_window_s: float = 0.45  # a band held this long while moving is a stuck sensor (< confirm_wait_s)
     stuck_band_lsb: float = 1.0  # a change of at most this many LSB is no change (one LSB of dither)
     moving_speed_mps: float = 2.0  # the enable condition: the car moves at least this fast
     bias_tau_s: float = 0.5  # time constant of each of the two cascaded exponential means of the residuals
     bias_threshold_n: float = 100.0  # a damper residual's mean beyond this (N): a sensor fault
     spring_bias_threshold_mps: float = 0.008  # a spring residual's mean beyond this (m/s): a sensor fault
-    confirm_wait_s: float = 1.0  # a component whose column a sensor's strictly contains is named after this
+    confirm_wait_s: float = 0.5  # a component whose column a sensor's strictly contains is named after this
 
     def __post_init__(self) -> None:
         if not 0.05 <= self.stuck_window_s <= 60.0:

@@ -252,8 +252,9 @@ def _table() -> tuple[DtcDef, ...]:
                 Severity.MAINTENANCE_ONLY,
                 False,
                 f"{_SENSOR_TEXT[ch]}: signal stuck in range",
-                f"{ch} held within one LSB for [sensor_monitor] stuck_window_s while the car moved (a live "
-                "sensor's noise moves it every sample); the residuals that read it are suspended",
+                f"{ch} held within one LSB for 0.45 s (sensor_monitor.SensorMonitorConfig.stuck_window_s) "
+                "while the car moved (a live sensor's noise moves it every sample); the residuals that read it "
+                "are suspended",
             )
         )
     for ch in CHANNELS:
@@ -281,7 +282,8 @@ def _table() -> tuple[DtcDef, ...]:
                 False,
                 f"{_SENSOR_TEXT[ch]}: signal bias level out of range (zero adjustment)",
                 "the damper residuals carry a mean that an offset of this sensor explains (a damper fault has "
-                "none; [sensor_monitor] bias_threshold_n): the sensor's zero shifted during the trip, or its gain "
+                "none; above 100 N, sensor_monitor.SensorMonitorConfig.bias_threshold_n): the sensor's zero "
+                "shifted during the trip, or its gain "
                 "changed (its static load moves with it); an offset present since the start is taken for payload",
             )
         )

@@ -323,6 +323,7 @@ def test_stuck_monitor_fails_a_held_channel_only_while_moving():
     assert (results[210:399, k] == PASSED).all()  # not yet a window
     assert (results[400:, k] == FAILED).all() and results[399, k] == PASSED  # exactly the window after the last move
     assert (results[:, CHANNEL_INDEX["MotorTorque_FL"]] == NC).all()  # not watched
+    assert mon.stuck.tolist() == [i == k for i in range(len(CHANNELS))]  # the channel is convicted
     # standing still: not completed, even for a held channel
     mon.reset()
     still = signals(rng, 300, speed=0.0)
@@ -444,12 +445,15 @@ def ecu_run(sensor_faults=(), duration=16.0):
     ecu = Ecu(None, DB)
     ticker = FrameTicker(ecu)
     failed: dict[str, float] = {}
+    last = None
     while not plant.done:
         for f in plant.advance():
             for out in ticker.feed(f):
+                last = out
                 for e in out.events:
                     if e.status & 0x08 and dtc_to_str(e.dtc) not in failed:  # confirmed
                         failed[dtc_to_str(e.dtc)] = out.t
+    ecu.last_output = last
     return failed, ecu
 
 
@@ -476,9 +480,12 @@ def test_healthy_drive_confirms_no_dtc_and_the_sensor_tests_pass():
     ],
 )
 def test_sensor_faults_get_their_own_dtc_and_no_component_is_blamed_alone(fault, expect):
-    confirmed, _ = ecu_run([fault])
+    confirmed, ecu = ecu_run([fault])
     assert expect in confirmed and confirmed[expect] > 8.0
     assert _component_blamed(confirmed) == []
+    if fault["kind"] == "stuck":  # the residuals that read a stuck channel are suspended: Res1, Res5..Res7
+        assert ecu.last_output.completed.tolist()[0] is False and not ecu.last_output.completed[4:].any()
+        assert ecu.last_output.completed[1:4].any()
 
 
 def test_a_dtc_memory_of_the_older_table_is_kept_and_the_sensor_rows_start_cleared():

@@ -40,10 +40,32 @@ def run(scenario, noise, seed=None):
     return res, res.dtcs.detections(), res.dtcs.other_dtcs()
 
 
+#: Bs1 shares its column with five body channels (docs/method.md#sensor-faults): its fault is the
+#: not-isolable DTC with Bs1 the only component candidate, beside those channels' implausible DTCs
+BS1_SENSOR_DTCS = {"C1B20-64", "C1B21-64", "C1B25-64", "C1B26-64", "C1B27-64"}
+BS1_ALSO = {f"C1B3{i}-64" for i in range(4)}  # the motor torques, while Res6 lags
+
+
+def _split_bs1(scenario, det, other, lat):
+    """The Bs1 windows judged apart: a C1A30-92 {Bs1} within ``lat`` of the onset, the body channels'
+    DTCs beside it; what is left goes to ``checks`` as before."""
+    injected = injected_of(scenario)
+    for f in [f for f in injected if f["component"] == "Bs1"]:
+        mine = [d for d in det if f["start_s"] <= d["detected_s"] <= f["end_s"] + 1.5 and d["candidates"] == ["Bs1"]]
+        assert mine and all(d["dtc"] == "C1A30-92" for d in mine), (f, det)
+        assert mine[0]["detected_s"] - f["start_s"] <= lat, (f, mine)
+        sensors = {o["dtc"] for o in other if f["start_s"] <= o["detected_s"] <= f["end_s"] + 1.5}
+        assert BS1_SENSOR_DTCS <= sensors <= BS1_SENSOR_DTCS | BS1_ALSO, (f, other)
+        det = [d for d in det if d not in mine]
+        other = [o for o in other if not (f["start_s"] <= o["detected_s"] <= f["end_s"] + 1.5)]
+    return [f for f in injected if f["component"] != "Bs1"], det, other
+
+
 def assert_meets(scenario, noise, seed=None):
     res, det, other = run(scenario, noise, seed)
     lat, clear, est = LIMITS[noise]
-    verdict = checks(injected_of(scenario), det, other, lat, clear, est)
+    injected, det, other = _split_bs1(scenario, det, other, lat)
+    verdict = checks(injected, det, other, lat, clear, est)
     failed = [c for c in verdict if not c["ok"]]
     assert not failed, f"{scenario.name} noise={noise} seed={seed}: {failed}\ndetections: {det}\nother: {other}"
     return res

@@ -606,3 +606,25 @@ def test_a_trip_is_scored_against_its_sensor_fault():
     assert (
         rows["sensor_detected"]["met"] and not rows["sensor_blamed"]["met"] and not rows["sensor_false_alarms"]["met"]
     )
+
+
+def test_the_wait_lasts_only_while_a_superset_sensor_shows_a_first_sign():
+    named = Isolation("Ks2", ("Ks2",), -0.1, True)
+    done = np.ones(7, dtype=bool)
+    quiet_rows = np.zeros(7, dtype=bool)
+    iso = _isolator()
+    out = [iso.step(named, _res(2), done, NO, True, None, quiet_rows, NO) for _ in range(int(0.1 / DT))]
+    first = next(i for i, v in enumerate(out) if v.decided)
+    assert out[first] is named and first == iso.min_wait_ticks  # only the 30 ms every verdict waits
+    still = NO.copy()
+    still[CHANNEL_INDEX["SpringForce_FR"]] = True  # not moving: perhaps stuck
+    iso = _isolator()
+    out = [iso.step(named, _res(2), done, NO, True, None, quiet_rows, still) for _ in range(iso.wait_ticks + 1)]
+    assert not any(v.decided for v in out[:-1]) and out[-1] is named
+    rising = _res(5)  # FR's other residual moves: a first sign; Res2 (the spring's own) would not be one
+    iso = _isolator()
+    out = [iso.step(named, _res(2), done, NO, True, None, rising, NO) for _ in range(iso.wait_ticks)]
+    assert not any(v.decided for v in out)
+    iso = _isolator()
+    out = [iso.step(named, _res(2), done, NO, True, None, _res(2), NO) for _ in range(iso.min_wait_ticks + 1)]
+    assert out[-1] is named

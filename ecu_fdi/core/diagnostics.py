@@ -197,7 +197,7 @@ class Diagnostics:
             ev.version,
         )
         iso = self.sensor_isolator.step(
-            iso, ev.alarms, ev.completed, self._convicted, self.bias.clear, self.bias.biased
+            iso, ev.alarms, ev.completed, self._convicted, self.bias.clear, self.bias.biased, *self._first_signs()
         )
         res = self._results
         dirty = self._outside_dirty  # did any monitor's result change since the last tick?
@@ -330,6 +330,12 @@ class Diagnostics:
         self.bias.step(r, usable)
         self._convicted[self._spring_force] |= self.bias.convicted
         return usable
+
+    def _first_signs(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The monitors' first signs for the isolation's wait (None without the signal monitors: wait always)."""
+        if self.sensor_monitor is None:
+            return None, None
+        return self.bias.rising, self.sensor_monitor.still
 
     def _sensor_results(self, iso: Isolation, completed: np.ndarray) -> bool:
         """The sensor DTCs' results of this tick; True if any changed."""

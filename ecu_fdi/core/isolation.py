@@ -279,10 +279,11 @@ class SensorIsolator:
       ones), even without an alarm.
     * A named component is not blamed alone while a sure candidate remains: the verdict is
       the candidate set (component,) with the sensors (the not-isolable DTC). With only
-      pending ones, or while a sensor whose column strictly contains the component's is not
-      yet exonerated for ``confirm_wait_s`` since the alarms began (its other residuals may
-      respond later), it is undecided (the DTCs not completed), for at most
-      ``isolation_timeout_s``; then the candidate set, or the component once the wait is over.
+      pending ones, or while a sensor whose column strictly contains the component's shows a
+      first sign (still for 50 ms, or a mean rising in a residual of its column that the
+      component does not enter; the first 50 ms of the alarms in any case), for at most
+      ``confirm_wait_s`` since the alarms began (its monitors convict it within that), it is
+      undecided (the DTCs not completed); then the candidate set, or the component.
     * A candidate set gets the sensor candidates too; an undecided verdict stays as it is.
     """
 
@@ -291,6 +292,7 @@ class SensorIsolator:
         self.damper = fsm[fsm.sum(axis=1) > 1].any(axis=0)  # as the Isolator's
         self.timeout_ticks = int(cfg.isolation_timeout_s / dt + 1e-9)
         self.wait_ticks = int(confirm_wait_s / dt + 1e-9)
+        self.min_wait_ticks = int(0.03 / dt + 1e-9)  # the monitors' first signs need 30 ms
         # per component: the sensors whose column strictly contains its own (any fault or offset)
         self.superset_any = _strict_supersets(fsm, SENSOR_ANY)  # (8, 20)
         self.superset_offset = _strict_supersets(fsm, SENSOR_OFFSET)
@@ -354,7 +356,11 @@ class SensorIsolator:
         convicted: np.ndarray,
         offset_clear: bool = False,
         biased: np.ndarray | None = None,
+        rising: np.ndarray | None = None,
+        still: np.ndarray | None = None,
     ) -> Isolation:
+        """This tick's verdict. ``rising`` (7,): a residual's mean starts to move; ``still`` (20,):
+        a channel has not moved for a few samples (the monitors' first signs; None: suspect always)."""
         alarms = np.asarray(alarms, dtype=bool)
         if biased is not None and np.asarray(biased, dtype=bool).any():
             if not alarms.any():
@@ -389,6 +395,12 @@ class SensorIsolator:
             self.undecided_ticks = 0
             return Isolation(None, (named,), math.nan, True, sensors)
         waiting = self.superset_any[k] | (self.superset_offset[k] & ~offset_clear)
+        if rising is not None and still is not None:
+            # wait only on a superset sensor that shows a first sign: still, or a mean rising in a
+            # residual of its column that the component's fault does not enter
+            extra = (SENSOR_ANY | SENSOR_OFFSET) & ~self.fsm[:, k][:, None]
+            sign = np.asarray(still, dtype=bool) | (extra & np.asarray(rising, dtype=bool)[:, None]).any(axis=0)
+            waiting = waiting & (sign | (self.alarm_ticks <= self.min_wait_ticks))
         if pending.any() or (waiting.any() and self.alarm_ticks <= self.wait_ticks):
             self.undecided_ticks += 1
             if self.undecided_ticks <= self.timeout_ticks:

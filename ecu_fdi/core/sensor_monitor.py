@@ -90,6 +90,7 @@ class SensorMonitor:
         self.watched[[CHANNEL_INDEX[w] for w in watched]] = True
         self.band = self.cfg.stuck_band_lsb * lsb + 1e-9 * lsb  # decoded values are multiples of the LSB
         self.window = max(1, int(round(self.cfg.stuck_window_s / dt)))
+        self.still_ticks = max(1, int(round(0.03 / dt)))  # 30 ms
         self._vx = CHANNEL_INDEX["BodyVx"]
         self.reset()
 
@@ -105,6 +106,8 @@ class SensorMonitor:
         self.result = np.zeros(n, dtype=np.int8)
         #: per channel: the stuck test fails (the channel is convicted)
         self.stuck = np.zeros(n, dtype=bool)
+        #: per channel: no change beyond the band for 50 ms while enabled (suspicious, not convicted)
+        self.still = np.zeros(n, dtype=bool)
 
     def step(self, values: np.ndarray, fresh: np.ndarray, valid: np.ndarray) -> None:
         v = np.asarray(values, dtype=float)
@@ -126,6 +129,9 @@ class SensorMonitor:
         held = enabled & (self.tick - self._start >= self.window)
         self.stuck = held
         self.result = np.where(held, _FAILED, np.where(enabled & self._moved, _PASSED, _NC)).astype(np.int8)
+        # still for a few samples: a live channel moves every sample or two, so this is the
+        # first sign of a stuck sensor (the isolation waits on it), long before the window
+        self.still = enabled & (self.tick - self._start >= self.still_ticks)
         self.tick += 1
 
 
@@ -161,6 +167,7 @@ class BiasMonitor:
         self.cfg = cfg or SensorMonitorConfig()
         self.alpha = min(1.0, dt / self.cfg.bias_tau_s)
         self.settle = max(1, int(round(3.0 * self.cfg.bias_tau_s / dt)))  # the cascade's step reaches 80 %
+        self.rise_ticks = max(1, int(round(0.03 / dt)))
         self.thr = np.array([self.cfg.spring_bias_threshold_mps] * 4 + [self.cfg.bias_threshold_n] * 3)
         d = OFFSET_DIRECTIONS
         self._pinv = d / (d * d).sum(axis=0)  # column-wise least squares: delta_i = d_i . b / |d_i|^2
@@ -171,6 +178,7 @@ class BiasMonitor:
         self._stage = np.zeros(7)  # the first of the two cascaded exponential means
         self.n = np.zeros(7, dtype=np.int64)  # consecutive usable ticks per residual
         self.biased = np.zeros(7, dtype=bool)
+        self.rising = np.zeros(7, dtype=bool)
         self.result = np.zeros(4, dtype=np.int8)
         self.convicted = np.zeros(4, dtype=bool)
         self.clear = False
@@ -187,6 +195,9 @@ class BiasMonitor:
         settled = self.n >= self.settle
         m = np.abs(self.mean)
         self.biased = settled & (m > self.thr)
+        # the first stage (one exponential mean) rising beyond a quarter of the threshold: the
+        # first sign of a new offset or gain step, long before the cascade settles
+        self.rising = (self.n >= self.rise_ticks) & (np.abs(self._stage) > self.thr / 6.0)
         small = settled & (m < 0.5 * self.thr)
         self.clear = bool(small.all())
         if settled[4:].all():

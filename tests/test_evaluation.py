@@ -21,7 +21,7 @@ from ecu_fdi.contract.names import COMPONENTS, SENSOR_NODES
 from ecu_fdi.contract.uds import CONFIRMED_DTC, TEST_FAILED, TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE
 from ecu_fdi.core.calibration import load_calibration
 from ecu_fdi.core.diagnostics import Diagnostics
-from ecu_fdi.core.dtc import component_dtc, node_dtc
+from ecu_fdi.core.dtc import NOT_ISOLABLE, component_dtc, is_sensor_dtc, node_dtc
 from ecu_fdi.core.evaluation import Evaluator
 from ecu_fdi.core.signature import FSM
 from ecu_fdi.core.tick import NodeStatus
@@ -147,17 +147,20 @@ def test_single_fault_alarms_its_signature_only_is_isolated_and_identified(comp,
     # alarms only on the residuals of the component's column (docs/method.md#fault-signature-matrix), and on all of them
     assert not out["alarms"][:, ~FSM[:, k]].any()
     assert out["alarms"][(t > 2.0) & (t < 5.0)][:, FSM[:, k]].any(axis=0).all()
-    # the isolation never names another component, and names this one
+    # the isolation never names another component, and names this one; Bs1's column is also that
+    # of five body channels (docs/method.md#sensor-faults): never Bs1 alone but C1A30-92 {Bs1}
     named = {iso.component for iso in out["iso"] if iso.component is not None}
-    assert named == {comp}
+    shared = comp == "Bs1"
+    assert named == (set() if shared else {comp})
     # its DTC is confirmed during the fault, no other suspension DTC ever fails, testFailed heals
-    own = component_dtc(comp).dtc
+    own = NOT_ISOLABLE.dtc if shared else component_dtc(comp).dtc
     confirmed = [
         (tt, e) for tt, e in out["events"] if e.dtc == own and e.status & CONFIRMED_DTC and e.status & TEST_FAILED
     ]
     assert confirmed and 2.0 < confirmed[0][0] < 5.0
     assert confirmed[0][1].candidates == (comp,)
-    assert failed_dtcs(out) == {own}
+    # (beside C1A30-92 {Bs1}, the body channels' candidate DTCs C1Bxx-64)
+    assert {d for d in failed_dtcs(out) if not is_sensor_dtc(d)} == {own}
     assert not out["diag"].dem.status(own) & TEST_FAILED
     # the identified change, as it stood when the fault ended, within 2 percentage points
     est = out["estimates"][np.searchsorted(t, 5.0) - 1, k]
@@ -169,7 +172,8 @@ def test_noise_free_fault_is_identified_closely(comp):
     k = COMPONENTS.index(comp)
     t, r, S, u = scenario(7.0, [(comp, -0.05, 2.0, 5.0)], sigma=None)
     out = run(BASE, t, r, S, u)
-    assert failed_dtcs(out) == {component_dtc(comp).dtc}
+    own = NOT_ISOLABLE.dtc if comp == "Bs1" else component_dtc(comp).dtc  # Bs1: shared by body channels
+    assert {d for d in failed_dtcs(out) if not is_sensor_dtc(d)} == {own}
     assert out["estimates"][np.searchsorted(t, 5.0) - 1, k] == pytest.approx(-0.05, abs=0.005)
 
 
@@ -428,11 +432,12 @@ def test_a_declared_mass_uncertainty_absorbs_a_mass_error_with_a_damper_signatur
     Z = _mass_like_bs1(t, S)
     r = r + Z[:, :, 0] * 0.03  # the car is 3 % heavier than the calibration
     bare = run_uncertain(CAL, t, r, S, u, Z=Z)
-    assert bare["alarms"][:, 4:].any()  # without the bound: a damper alarm
-    assert failed_dtcs(bare) & C_DTCS
+    assert bare["alarms"][:, 4:].any()  # without the bound: a damper alarm (Bs1's signature: C1A30-92 {Bs1})
+    suspension = C_DTCS | {NOT_ISOLABLE.dtc}
+    assert failed_dtcs(bare) & suspension
     told = run_uncertain(CAL, t, r, S, u, Z=Z, delta_body=np.array([0.033, 0.0, 0.0]))
     assert not told["alarms"].any()
-    assert not failed_dtcs(told) & C_DTCS
+    assert not failed_dtcs(told) & suspension
     # the bound on another parameter does not hide it
     other = run_uncertain(CAL, t, r, S, u, Z=Z, delta_body=np.array([0.0, 0.05, 0.05]))
     assert other["alarms"][:, 4:].any()

@@ -46,6 +46,7 @@ import numpy as np
 from ecu_fdi.contract.names import COMPONENTS
 from plant_sim.bench.campaign.fleet import FleetSpec
 from plant_sim.bench.campaign.limit_summary import limit_summary
+from plant_sim.bench.campaign.sensor_score import sensor_targets, summarise_sensor
 from plant_sim.bench.campaign.summary import _fa_rate, _groups, _quantiles, _rate, summarise
 
 #: |change| bin edges per family (relative to the car as built)
@@ -410,4 +411,7 @@ def summarise_fleet(
     }
     s["targets"] = targets(s, ok, ok_bd)
     s["limit"] = limit_summary(ok_bd)
+    if spec.sensor_fault.fraction > 0:  # sensor_score.py
+        s["sensor_faults"] = summarise_sensor(ok)
+        s["targets"] += sensor_targets(s["sensor_faults"], s["false_alarms_all_roads"])
     return s

@@ -85,7 +85,15 @@ N_PARAMS = 86
 
 Corners = tuple[float, float, float, float]
 
+
 #: names of DamperCurve's per-corner fields (a number applies to all four corners)
+def _per_corner(obj, keys) -> None:
+    """A frozen dataclass's per-corner fields ``keys`` as 4-tuples of floats (a scalar applies to all four)."""
+    for k in keys:
+        v = getattr(obj, k)
+        object.__setattr__(obj, k, (float(v),) * 4 if isinstance(v, int | float) else tuple(float(e) for e in v))
+
+
 _DAMPER_CORNER_KEYS = (
     "compression",
     "rebound",
@@ -127,12 +135,7 @@ class DamperCurve:
     temperature_coeff_per_K: float = -0.003
 
     def __post_init__(self) -> None:
-        for k in _DAMPER_CORNER_KEYS:
-            v = getattr(self, k)
-            if isinstance(v, int | float):
-                object.__setattr__(self, k, (float(v),) * 4)
-            else:
-                object.__setattr__(self, k, tuple(float(e) for e in v))
+        _per_corner(self, _DAMPER_CORNER_KEYS)
 
     def validate(self, where: str) -> None:
         key = (lambda k: f"{where}.{k}") if where else (lambda k: k)
@@ -244,12 +247,7 @@ class VehicleParams:
 
     def __post_init__(self) -> None:
         # a scalar unsprung mass or tyre stiffness applies to all four corners
-        for k in ("mu", "Kt"):
-            v = getattr(self, k)
-            if isinstance(v, int | float):
-                object.__setattr__(self, k, (float(v),) * 4)
-            else:
-                object.__setattr__(self, k, tuple(float(e) for e in v))
+        _per_corner(self, ("mu", "Kt"))
 
     def validate(self, where: str) -> None:
         """Range and relation checks (called by ``from_table``); messages say expected/got."""

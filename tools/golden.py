@@ -14,7 +14,7 @@ of the plant never moves them: each file pins one side of the bus.
 
 A change that is meant to move a reference regenerates it, and the commit says why::
 
-    python tools/golden.py regenerate      # or: make golden
+    python tools/golden.py regenerate      # or: make golden (the stored inputs are kept; --inputs rewrites them)
     python tools/golden.py check           # what the test does, with the first difference
 """
 
@@ -89,9 +89,13 @@ def produce() -> dict[str, str]:
     return out
 
 
-def regenerate() -> None:
+def regenerate(inputs: bool = False) -> None:
+    """Rewrite the references; ``inputs``: also the stored ECU inputs, from the plant as it is now
+    (a change meant to move the ECU's side alone keeps them: they pin the plant's side)."""
     INPUTS.mkdir(parents=True, exist_ok=True)
-    for inp, scenario in ECU_REFS.values():
+    for inp, scenario in (
+        ECU_REFS.values() if inputs or not all((INPUTS / i).exists() for i, _ in ECU_REFS.values()) else ()
+    ):
         text = plant_log(scenario).encode("ascii")
         # mtime 0 and no name: the same log gives the same .gz bytes
         with open(INPUTS / inp, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz:
@@ -114,9 +118,14 @@ def check() -> int:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("action", choices=("check", "regenerate"))
+    p.add_argument(
+        "--inputs",
+        action="store_true",
+        help="regenerate: also rewrite the stored ECU inputs from the current plant (default: keep them)",
+    )
     args = p.parse_args(argv)
     if args.action == "regenerate":
-        regenerate()
+        regenerate(args.inputs)
         return 0
     return check()
 

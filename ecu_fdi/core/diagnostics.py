@@ -119,6 +119,7 @@ class Diagnostics:
         self._comp_key: tuple | None = None
         self._nis_cands: tuple[str, ...] | None = None
         self._seq_shared: tuple[str, ...] = ()  # parts the sequential tests decided that a sensor's column shares
+        self._window_named: set[int] = set()  # parts the windows named alone this cycle (sensors weighed)
         self.dem.idle = False
         self._reset_sensor_block()
 
@@ -220,6 +221,7 @@ class Diagnostics:
             est, cands = {}, {}
             if named is not None:
                 k = COMPONENTS.index(named)
+                self._window_named.add(k)  # the windows' isolation weighed the sensors: the part alone
                 slot = int(self._comp_slot[k])
                 res[slot] = _FAILED
                 # The estimate goes out once its identification window is past the onset
@@ -236,11 +238,12 @@ class Diagnostics:
                     if res[slot] == _FAILED:
                         continue
                     # a sensor whose column is the part's explains the same evidence: a candidate
-                    # set, never the part alone (as the windows' verdict, SensorIsolator)
+                    # set, never the part alone (as the windows' verdict, SensorIsolator), unless
+                    # the windows named the part alone this cycle (their isolation weighed the sensors)
                     sure, _ = self.sensor_isolator.candidates(
                         self._comp_rows[k], ev.completed, self._convicted, named=int(k), offset_clear=self.bias.clear
                     )
-                    if sure.any():
+                    if sure.any() and int(k) not in self._window_named:
                         self._seq_shared += (COMPONENTS[k],)
                         continue
                     res[slot] = _FAILED

@@ -49,6 +49,8 @@ completes (no amount of driving tells such a change from the uncertainty).
 **Estimate.** A decided change is sized by least squares over the blocks since its change
 point (the last block at which the deciding CUSUM was 0), at most ``horizon_s`` back, with
 the identification's prior: the four dampers jointly (their rows share Bs1), a spring alone.
+While the latest data favour "no change" (the reverse CUSUM is above 0) it is held: the end
+of a fault must not drag it.
 
 Everything is a pure function of the block features: the same trace gives the same
 decisions, bit for bit. ``docs/method.md#sequential-tests`` gives the reasons.
@@ -300,6 +302,8 @@ class SequentialTests:
         """Least squares of each failed component's change since its change point."""
         dampers = set(self.damper_comp.tolist())
         for k in np.flatnonzero(self.failed):
+            if self.gone[k] > 0.0 and self.est[k] == self.est[k]:
+                continue  # the latest data favour "no change" (the fault may have gone): the estimate is held
             h = self.decided_h[k]
             info, U, A, b = self._since(self.cp[h])
             if int(k) in dampers:

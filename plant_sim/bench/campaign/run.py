@@ -39,6 +39,7 @@ from threadpoolctl import threadpool_limits
 from ecu_fdi.contract.dbc import default_database
 from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.core.calibration import Calibration
+from ecu_fdi.core.dtc import NOT_ISOLABLE
 from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.shell.replay import replay
 from plant_sim.bench.campaign.bound import InfoProbe
@@ -75,7 +76,8 @@ def _judge(out: dict, detections: list[dict], params: dict) -> None:
         return
     out["detected"] = True
     out["delay_s"] = window[0]["detected_s"] - onset
-    named = [d for d in window if d["component"] is not None]
+    # a part named alone: its own DTC (C1A30-92 with one candidate is a candidate set: the part or a sensor)
+    named = [d for d in window if d["component"] is not None and d["dtc"] != NOT_ISOLABLE.code]
     right = [d for d in named if d["component"] == component]
     wrong = [d for d in named if d["component"] != component]
     if right and not wrong:

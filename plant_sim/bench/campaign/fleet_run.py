@@ -36,6 +36,7 @@ from threadpoolctl import threadpool_limits
 from ecu_fdi.contract.dbc import default_database
 from ecu_fdi.contract.names import COMPONENTS
 from ecu_fdi.core.calibration import Calibration
+from ecu_fdi.core.dtc import NOT_ISOLABLE
 from ecu_fdi.core.ecu import Ecu
 from ecu_fdi.core.tick import TickOutput
 from ecu_fdi.shell.replay import replay
@@ -269,8 +270,10 @@ def execute_trip(spec: FleetSpec, index: int, cal: Calibration | None, factors: 
 def _own(failed: list[dict], component: str, since: float = 0.0) -> tuple[float | None, float | None, bool]:
     """(first decision naming ``component`` alone, its first confirmation, another part named
     alone) among the failed episodes opening at or after ``since``."""
-    mine = [d for d in failed if d["detected_s"] >= since and d["component"] == component]
-    wrong = any(d["component"] not in (None, component) for d in failed if d["detected_s"] >= since)
+    # a part named alone: its own DTC (C1A30-92 with one candidate is a candidate set: the part or a sensor)
+    alone = [d for d in failed if d["detected_s"] >= since and d.get("dtc") != NOT_ISOLABLE.code]
+    mine = [d for d in alone if d["component"] == component]
+    wrong = any(d["component"] not in (None, component) for d in alone)
     decided = mine[0]["detected_s"] if mine else None
     confirmed = min((d["confirmed_s"] for d in mine if d["confirmed_s"] is not None), default=None)
     return decided, confirmed, wrong
@@ -329,7 +332,7 @@ def follow_up(spec: FleetSpec, index: int, cal: Calibration, params: dict, outco
 def _failed_of(outcome: dict) -> list[dict]:
     """The failed episodes of a scored outcome, in :func:`_own`'s form."""
     return [
-        {"detected_s": d["t"], "component": d["component"], "confirmed_s": d.get("confirmed_s")}
+        {"detected_s": d["t"], "dtc": d["dtc"], "component": d["component"], "confirmed_s": d.get("confirmed_s")}
         for d in outcome.get("failed_detections", [])
     ]
 

@@ -477,3 +477,32 @@ def test_a_plotted_trip_rerun(tmp_path):
     out = tmp_path / "plot"
     assert main([str(spec_path), "--only", "1", "--plot-runs", "--out", str(out), "-q"]) == 0
     assert (out / "run-1.png").stat().st_size > 10_000
+
+
+def test_a_fault_persists_into_follow_up_drives_with_the_ecus_memory_carried():
+    """[fault] persist_s: a damper trip's fault stays in the car's next drives (their own seeds),
+    the ECU's DTC memory and sequential evidence carried, until confirmed or persist_s of driving."""
+    spec = tiny(
+        fleet={"cars": 1, "trips_per_car": 1, "healthy_fraction": 0.0, "components": ["Bs3"]},
+        trip={"duration_s": [30.0, 30.0], "road_classes": ["B"]},
+        fault={"damper_size": [0.12, 0.12], "persist_s": 60.0},
+    )
+    assert spec.fault.persist_s == 60.0
+    first = fleet_run.draw_follow_up(spec, 0, 1, {"component": "Bs3", "change": -0.12}, 45.0)
+    again = fleet_run.draw_follow_up(spec, 0, 1, {"component": "Bs3", "change": -0.12}, 45.0)
+    assert first.params == again.params  # deterministic, its own stream
+    f = first.scenario.faults[0]
+    assert f.component == "Bs3" and f.change == -0.12 and f.start_s == 0.0  # there from the first instant
+    assert first.params["duration_s"] <= 45.0 and first.params["noise_seed"] != draw_trip(spec, 0).params["noise_seed"]
+    with pytest.raises(ValueError, match="k >= 1"):
+        fleet_run.draw_follow_up(spec, 0, 0, {"component": "Bs3", "change": -0.12}, 45.0)
+    _, cal = fleet_run.learn_car(spec, 0)
+    rec = fleet_run.execute_trip(spec, 0, cal)
+    assert rec["status"] == "ok", rec.get("traceback")
+    ep = rec["outcome"]["episode"]
+    driven = rec["params"]["duration_s"] - rec["params"]["onset_s"]
+    if ep["confirmed_s"] is None:  # not confirmed in the trip: follow-ups until persist_s of driving
+        assert ep["follow_ups"] and ep["driving_s"] >= 60.0 - 1e-6
+    assert ep["drives"] == 1 + len(ep["follow_ups"])
+    assert all(f["evidence_carried"] for f in ep["follow_ups"])
+    assert ep["driving_s"] == pytest.approx(driven + sum(f["duration_s"] for f in ep["follow_ups"]))

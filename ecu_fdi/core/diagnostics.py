@@ -58,8 +58,12 @@ _FAILED, _PASSED, _NC = int(TestResult.FAILED), int(TestResult.PASSED), int(Test
 class Diagnostics:
     """Evaluator + Isolator + Dem for one tick, with the monitor rules of each DTC.
 
-    * component DTC: fails while the isolation names the component; passes while all its
-      residual tests are completed (with it excited) and none alarms; else not completed;
+    * component DTC: fails while the isolation names the component, or while the sequential
+      tests decide it (``ecu_fdi.core.sequential``; reported to the Dem as ``slow``: pending
+      in that cycle, confirmed the next cycle it fails again) unless a sensor's column shares
+      it (then the not-isolable DTC with it as candidate); passes while all its residual
+      tests are completed (with it excited), none alarms, and its sequential test is
+      completed without a decision; else not completed;
     * not-isolable DTC: fails while the isolation reports a (decided) candidate set;
       passes while it is decided otherwise and some test completed;
     * comm DTCs of a node: 0x87 fails while the node is MISSING, 0x81 while INVALID; both

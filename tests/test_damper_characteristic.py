@@ -409,7 +409,8 @@ def test_the_healthy_nonlinear_car_stays_silent_with_its_learned_characteristic_
     frames = _drive(NL, _scenario(tmp_path, 40.0, road_class, speed, seed), seed)
     assert _detections(frames, shaped) == []
     wrong = _detections(frames, best_linear)
-    assert wrong and all(d["dtc"].startswith("C1A2") for d in wrong), wrong
+    # a damper DTC, or Bs1's candidate set (C1A30-92: five body channels share its column)
+    assert wrong and all(d["dtc"].startswith(("C1A2", "C1A30")) for d in wrong), wrong
 
 
 def test_a_damper_worn_by_30_percent_is_found_and_sized(calibrations, tmp_path):

@@ -27,7 +27,7 @@ from ecu_fdi.contract.uds import (
     TEST_FAILED,
     security_key,
 )
-from ecu_fdi.core.dcm import BASELINE_BLOCK, DEM_BLOCK, SETTINGS_BLOCK, Dcm, Identity
+from ecu_fdi.core.dcm import BASELINE_BLOCK, DEM_BLOCK, EVIDENCE_BLOCK, SETTINGS_BLOCK, Dcm, Identity
 from ecu_fdi.core.dtc import component_dtc
 
 BS2 = component_dtc("Bs2").dtc
@@ -264,7 +264,8 @@ def test_extended_data_records(server):
 def test_clear_all_is_durable_first_and_resets_to_0x50(server):
     a = ask(server, "14 FF FF FF")
     assert a.response == b"\x54"
-    assert [w.block for w in a.writes] == [DEM_BLOCK]
+    # the DTC memory, and the sequential tests' evidence erased (a repaired part starts afresh)
+    assert [w.block for w in a.writes] == [DEM_BLOCK, EVIDENCE_BLOCK] and a.writes[1].record is None
     dem = server.dem
     assert all(int(s) == STATUS_AFTER_CLEAR for s in dem.status_bytes)
     assert answer(server, "19 02 08") == "59 02 FF"

@@ -422,9 +422,12 @@ def test_a_damper_worn_by_30_percent_is_found_and_sized(calibrations, tmp_path):
     fault = '[[faults]]\ncomponent = "Bs3"\nchange = -0.3\nstart_s = 10.0\nend_s = 35.0\n'
     frames = _drive(NL, _scenario(tmp_path, 40.0, "C", 20.0, 21, fault), 21)
     det = _detections(frames, shaped)
-    assert det and all(d["dtc"] == "C1A22-92" and d["component"] == "Bs3" for d in det), det
-    assert 10.0 < det[0]["detected_s"] < 13.0
-    est = np.array([d["estimated_change"] for d in det if d["estimated_change"] is not None])
+    # every episode names Bs3: its own DTC, or the candidate set C1A30-92 {Bs3} while a sensor's
+    # column matches (docs/method.md#sensor-faults); the estimates are its own DTC's
+    assert det and all(d["component"] == "Bs3" and d["dtc"] in ("C1A22-92", "C1A30-92") for d in det), det
+    own = [d for d in det if d["dtc"] == "C1A22-92"]
+    assert own and 10.0 < det[0]["detected_s"] < 13.0
+    est = np.array([d["estimated_change"] for d in own if d["estimated_change"] is not None])
     assert len(est) >= 1 and np.all(np.abs(est + 0.3) < 0.06), est
     assert abs(est.mean() + 0.3) < 0.03, est
 
@@ -439,9 +442,10 @@ def test_a_worn_damper_of_another_shape_is_found(calibrations, tmp_path, vehicle
     shaped, _ = calibrations
     frames = _drive(load_vehicle(vehicle), _scenario(tmp_path, 40.0, "C", 20.0, 23), 23)
     det = _detections(frames, shaped)
-    assert det and all(d["dtc"] == dtc and d["component"] == component for d in det), det
-    est = np.array([d["estimated_change"] for d in det if d["estimated_change"] is not None])
-    assert np.all((est < -0.2) & (est > -0.45)), est
+    assert det and all(d["component"] == component and d["dtc"] in (dtc, "C1A30-92") for d in det), det
+    own = [d for d in det if d["dtc"] == dtc]
+    est = np.array([d["estimated_change"] for d in own if d["estimated_change"] is not None])
+    assert own and np.all((est < -0.2) & (est > -0.45)), est
 
 
 def test_hot_dampers_look_like_wear_of_all_four(calibrations, tmp_path):
@@ -456,8 +460,9 @@ def test_hot_dampers_look_like_wear_of_all_four(calibrations, tmp_path):
 
     hot = at(60.0)
     assert hot and all(d["dtc"] in ("C1A20-92", "C1A30-92") for d in hot), hot
-    est = [d["estimated_change"] for d in hot if d["component"] == "Bs1" and d["estimated_change"] is not None]
-    assert est and all(-0.25 < e < -0.08 for e in est), est
+    # Bs1's own DTC sizes it; since the sensor faults it is mostly C1A30-92 {Bs1}, which carries no estimate
+    est = [d["estimated_change"] for d in hot if d["dtc"] == "C1A20-92" and d["estimated_change"] is not None]
+    assert all(-0.25 < e < -0.08 for e in est), est
     assert at(30.0) == []
 
 

@@ -154,7 +154,7 @@ def test_frame_counts_and_rates_per_id_over_the_window(bus_frames):
     now = frames[-1].timestamp + 0.001  # off the 5 ms grid: no frame on the window's edge
     text = _text(state.render(now), 100)
     counts = Counter(f.arbitration_id for f in frames)
-    assert len(counts) == 16  # 9 sensor messages, 7 of the ECU
+    assert len(counts) == 17  # 9 sensor messages, 8 of the ECU (FDI_Evidence among them)
     for fid, n in counts.items():
         msg = DB.get_message_by_frame_id(fid)
         recent = sum(1 for f in frames if f.arbitration_id == fid and now - 1.0 < f.timestamp <= now)

@@ -50,7 +50,7 @@ CONSUMED = frozenset(
 )
 ECU_OUTPUT = {m.frame_id: m for m in DB.messages if ECU_NODE in m.senders and not is_diagnostic(DB, m)}
 REJECT_KEYS = {"crc", "counter", "timeout", "range", "dlc"}
-DETECTION_KEYS = {"component", "candidates", "dtc", "detected_s", "cleared_s", "estimated_change"}
+DETECTION_KEYS = {"component", "candidates", "dtc", "detected_s", "cleared_s", "estimated_change", "decided_by"}
 
 
 def run_cli(args: list[str], capsys) -> tuple[int, str, str]:

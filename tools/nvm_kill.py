@@ -91,7 +91,7 @@ from ecu_fdi.contract.e2e import Protector  # noqa: E402
 from ecu_fdi.contract.logio import read_trace  # noqa: E402
 from ecu_fdi.contract.uds import CONFIRMED_DTC, security_key  # noqa: E402
 from ecu_fdi.core.calibration import Calibration, load_calibration  # noqa: E402
-from ecu_fdi.core.dcm import BASELINE_BLOCK, DEM_BLOCK, Dcm, Identity  # noqa: E402
+from ecu_fdi.core.dcm import BASELINE_BLOCK, DEM_BLOCK, EVIDENCE_BLOCK, Dcm, Identity  # noqa: E402
 from ecu_fdi.core.dtc import dtc_to_str  # noqa: E402
 from ecu_fdi.core.ecu import FrameTicker  # noqa: E402
 from ecu_fdi.core.learnctl import COMMAND_MESSAGE  # noqa: E402
@@ -103,7 +103,7 @@ from ecu_fdi.shell.startup import make_ecu  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 INPUTS = ROOT / "tests" / "golden" / "inputs"
 TRACES = {"fault": "bs2.log.gz", "healthy": "nominal.log.gz"}
-BLOCKS = (DEM_BLOCK, BASELINE_BLOCK)
+BLOCKS = (DEM_BLOCK, BASELINE_BLOCK, EVIDENCE_BLOCK)  # the evidence block: written by a clear (erased)
 SEED_BYTES = b"\x12\x34\x56\x78"  # SecurityAccess seeds of the workload (the key follows from it)
 #: steps after which copy a holds the new record (a kill there must find the new one)
 RENAMED = ("renamed", "dir-synced")

@@ -301,6 +301,7 @@ class SensorIsolator:
     def reset(self) -> None:
         self.undecided_ticks = 0
         self.alarm_ticks = 0  # consecutive ticks with an alarm
+        self.locked: str | None = None  # the component named alone in this alarm episode
 
     def candidates(
         self,
@@ -362,6 +363,25 @@ class SensorIsolator:
         """This tick's verdict. ``rising`` (7,): a residual's mean starts to move; ``still`` (20,):
         a channel has not moved for a few samples (the monitors' first signs; None: suspect always)."""
         alarms = np.asarray(alarms, dtype=bool)
+        if not alarms.any():
+            self.locked = None
+        elif (
+            self.locked is not None
+            and iso.decided
+            and iso.component == self.locked
+            and not np.asarray(convicted, dtype=bool).any()
+        ):
+            # named alone once, with the sensors weighed: it stays so while its alarms last,
+            # unless a monitor convicts a sensor (no flip to a candidate set on later evidence
+            # the component's own fault makes, as a spring's onset transient in the residual means)
+            self.alarm_ticks += 1
+            return iso
+        out = self._step(iso, alarms, completed, convicted, offset_clear, biased, rising, still)
+        if out.decided and out.component is not None and alarms.any():
+            self.locked = out.component
+        return out
+
+    def _step(self, iso, alarms, completed, convicted, offset_clear, biased, rising, still) -> Isolation:
         if biased is not None and np.asarray(biased, dtype=bool).any():
             if not alarms.any():
                 self.undecided_ticks = self.alarm_ticks = 0

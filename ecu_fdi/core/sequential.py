@@ -165,7 +165,6 @@ class SequentialTests:
         self.stat = np.zeros(n)  # max_h S_h / threshold per component
         self.est = np.full(n, np.nan)
         self.est_sigma = np.full(n, np.nan)
-        self.decisions = 0  # components decided since the cycle started (each counts once while failed)
         # cumulative sums for the estimate since a change point (ring of horizon + 1 blocks)
         nd = len(self.damper_comp)
         L = self.horizon + 1
@@ -257,7 +256,6 @@ class SequentialTests:
         for k in np.flatnonzero(decide & ~self.failed):
             self.failed[k] = True
             self.decided_h[k] = best[k]
-            self.decisions += 1
             changed = True
         for k in np.flatnonzero(self.failed):
             h = self.decided_h[k]

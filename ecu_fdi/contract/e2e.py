@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 from cantools.database.can import Database, Message
 
+from ecu_fdi.contract.codec import Layout
 from ecu_fdi.contract.dbc import message_attribute
 from ecu_fdi.contract.errors import ContractError
 
@@ -131,7 +132,7 @@ def check(spec: E2ESpec, data: bytes | bytearray, last_counter: int | None) -> E
 class Protector:
     """Sender side of one message: encodes, stamps the alive counter and the CRC."""
 
-    __slots__ = ("message", "spec", "counter")
+    __slots__ = ("message", "spec", "counter", "_layout", "_to_raw", "_checked")
 
     def __init__(self, db: Database, message: Message | str) -> None:
         self.message = db.get_message_by_name(message) if isinstance(message, str) else message
@@ -140,18 +141,42 @@ class Protector:
             raise ContractError(f"DBC message {self.message.name}: no E2E_DataID, cannot protect it")
         self.spec = spec
         self.counter = 0
+        # the non-strict path packs through the message's precomputed layout, with cantools'
+        # own physical-to-raw conversion per signal: the same bytes (tests/test_codec.py)
+        self._layout = Layout.of(self.message)
+        self._to_raw = {s.name: s.conversion.numeric_scaled_to_raw for s in self.message.signals}
+        self._checked: set[tuple[str, ...]] = set()  # signal sets cantools has accepted once
 
     def encode(self, signals: dict[str, float], strict: bool = True) -> bytes:
         """Encode ``signals`` (physical values, without counter and CRC) into a protected payload.
 
         With ``strict`` (the default), raises cantools' EncodeError if a value is outside
         its DBC range. Senders that saturate values to the DBC ranges themselves pass
-        ``strict=False`` and skip cantools' per-signal checks (about 3x cheaper).
+        ``strict=False``: no range checks, and the payload is packed through the message's
+        :class:`~ecu_fdi.contract.codec.Layout` (the same bytes, several times cheaper). There
+        ``signals`` names exactly the signals cantools would encode (of a multiplexed message
+        the multiplexer and its branch's signals); a missing one raises cantools' error the
+        first time a set of names is seen, an unknown one ValueError.
         """
-        payload = dict(signals)
-        payload[CRC_SIGNAL] = 0
-        payload[COUNTER_SIGNAL] = self.counter
-        data = bytearray(self.message.encode(payload, scaling=True, padding=False, strict=strict))
+        layout = self._layout
+        if strict or layout is None:
+            payload = dict(signals)
+            payload[CRC_SIGNAL] = 0
+            payload[COUNTER_SIGNAL] = self.counter
+            data = bytearray(self.message.encode(payload, scaling=True, padding=False, strict=strict))
+        else:
+            names = tuple(signals)
+            if names not in self._checked:  # a missing signal raises here, as cantools raises it
+                payload = {**signals, CRC_SIGNAL: 0, COUNTER_SIGNAL: 0}
+                self.message.encode(payload, scaling=True, padding=False, strict=False)
+                self._checked.add(names)
+            to_raw = self._to_raw
+            try:
+                raw = {name: to_raw[name](value) for name, value in signals.items()}
+            except KeyError as exc:
+                raise ValueError(f"DBC message {self.message.name}: no signal {exc}") from None
+            raw[COUNTER_SIGNAL] = self.counter  # the CRC's bits stay 0 until it is computed
+            data = bytearray(layout.pack(raw))
         data[0] = self.spec.crc(data)
         self.counter = (self.counter + 1) % COUNTER_MODULO
         return bytes(data)

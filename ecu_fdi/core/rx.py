@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from cantools.database.can import Database, Message, Signal
 
+from ecu_fdi.contract.codec import Layout
 from ecu_fdi.contract.dbc import ECU_NODE, cycle_time_s, is_diagnostic, raw_limits
 from ecu_fdi.contract.e2e import (
     COUNTER_MODULO,
@@ -80,8 +81,10 @@ class _Slot:
         "frame_id",
         "length",
         "spec",
-        "decode",
+        "unpack",
+        "index",
         "ranges",
+        "range_names",
         "chans",
         "channel_idx",
         "node",
@@ -121,13 +124,24 @@ class _Slot:
         self.frame_id = message.frame_id
         self.length = message.length
         self.spec = spec
-        self.decode: Callable[..., dict[str, Any]] = message.decode_simple
-        #: (signal, raw_lo, raw_hi) for every signal with a range, E2E bytes excluded (always in range)
-        self.ranges = tuple(
-            (sig.name, *raw_limits(sig)) for sig in message.signals if sig.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
-        )
-        #: (signal, channel index, scale, offset) for the signals the core consumes
-        self.chans: tuple[tuple[str, int, float, float], ...] = ()
+        #: ``unpack(data)``: the raw integers of every signal, in the DBC's signal order (what
+        #: cantools' decode gives with decode_choices=False, scaling=False), from the message's
+        #: precomputed layout (ecu_fdi.contract.codec); cantools itself for a float signal
+        layout = Layout.of(message)
+        if layout is not None:
+            self.unpack: Callable[[bytes], tuple[Any, ...]] = layout.unpack
+        else:
+            names = tuple(sig.name for sig in message.signals)
+            decode = message.decode_simple
+            self.unpack = lambda data: tuple(decode(data, False, False)[n] for n in names)  # noqa: E731
+        #: signal name -> its position in what unpack returns
+        self.index = {sig.name: i for i, sig in enumerate(message.signals)}
+        ranged = [sig for sig in message.signals if sig.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
+        #: (position, raw_lo, raw_hi) for every signal with a range, E2E bytes excluded (always in range)
+        self.ranges = tuple((self.index[sig.name], *raw_limits(sig)) for sig in ranged)
+        self.range_names = tuple(sig.name for sig in ranged)
+        #: (position, channel index, scale, offset) for the signals the core consumes
+        self.chans: tuple[tuple[int, int, float, float], ...] = ()
         self.channel_idx: tuple[int, ...] = ()
         self.node = node
         self.cycle_s = cycle_s
@@ -143,7 +157,7 @@ class _Slot:
         self.err = 0
         self.n_received = self.n_crc = self.n_counter = self.n_range = self.n_dlc = self.n_timeout = 0
         self.n_gradient = 0
-        self.grad: tuple[tuple[str, float, float], ...] = ()  # (signal, max rate, noise band), raw units
+        self.grad: tuple[tuple[int, float, float], ...] = ()  # (position, max rate, noise band), raw units
         self.ref_t: float | None = None
         self.ref: list[float] = []  # the reference frame's raw values of the gradient-checked signals
         self.ref_counter = 0
@@ -226,7 +240,7 @@ class Receiver:
             sig = signals[name]
             chans.setdefault(found[0], []).append((name, ci, float(sig.scale), float(sig.offset)))
         for slot, entries in chans.items():
-            slot.chans = tuple(entries)
+            slot.chans = tuple((slot.index[name], ci, scale, offset) for name, ci, scale, offset in entries)
             slot.channel_idx = tuple(e[1] for e in entries)
             # gradient limits of the consumed signals whose name starts with a max_rate key, in raw
             # units per second (the check compares raw integers, no scaling per frame); the noise
@@ -236,7 +250,7 @@ class Receiver:
                 rate = next((r for prefix, r in cal_rx.max_rate.items() if name.startswith(prefix) and r > 0), None)
                 if rate is not None:
                     band = cal_rx.rate_band_sigmas * math.sqrt(2.0) * (sensor_sigma or {}).get(name, 0.0)
-                    grad.append((name, rate / abs(scale), band / abs(scale)))
+                    grad.append((slot.index[name], rate / abs(scale), band / abs(scale)))
             slot.grad = tuple(grad)
         for slot in self._slot_list:
             # a consumed message without channels and without a cycle time is a command
@@ -308,15 +322,15 @@ class Receiver:
                 s.n_counter += 1
                 self._n_rejected += 1
                 return
-            raw = s.decode(data, False, False)
-            for name, lo, hi in s.ranges:
-                if not lo <= raw[name] <= hi:
+            raw = s.unpack(data)
+            for i, lo, hi in s.ranges:
+                if not lo <= raw[i] <= hi:
                     s.n_range += 1
                     self._n_rejected += 1
                     return
             s.n_received += 1
             s.last_valid_t = frame.timestamp
-            self._commands.append((s.name, {name: raw[name] for name, _, _ in s.ranges}))
+            self._commands.append((s.name, {name: raw[i] for (i, _, _), name in zip(s.ranges, s.range_names)}))
             return
         if status is _E2E_REPEATED:
             s.n_counter += 1
@@ -328,9 +342,9 @@ class Receiver:
             self._n_rejected += 1
             self._sm_check(s, _P_WRONGSEQ)
             return
-        raw = s.decode(data, False, False)  # raw integers; decode_choices=False, scaling=False
-        for name, lo, hi in s.ranges:
-            if not lo <= raw[name] <= hi:  # written so that a NaN (float signal) fails too
+        raw = s.unpack(data)  # raw integers; as cantools' decode_choices=False, scaling=False
+        for i, lo, hi in s.ranges:
+            if not lo <= raw[i] <= hi:  # written so that a NaN (float signal) fails too
                 s.n_range += 1
                 self._n_rejected += 1
                 self._sm_check(s, _P_ERROR)
@@ -342,7 +356,7 @@ class Receiver:
             # corrupt data the CRC missed (CRC-8 lets about 1 in 200 3-bit errors through).
             t = frame.timestamp
             ref, ref_t = s.ref, s.ref_t
-            values = [raw[name] for name, _, _ in grad]
+            values = [raw[i] for i, _, _ in grad]
             counter = counter_of(data)
             if ref_t is not None:
                 # time since the reference: its stamps, but at least the cycles its alive
@@ -377,8 +391,8 @@ class Receiver:
             publish = self._sm_check(s, _P_OK) == _VALID
         if publish:
             values = self._values
-            for name, ci, scale, offset in s.chans:
-                values[ci] = raw[name] * scale + offset  # DBC linear conversion: physical = raw * factor + offset
+            for i, ci, scale, offset in s.chans:
+                values[ci] = raw[i] * scale + offset  # DBC linear conversion: physical = raw * factor + offset
             s.new = True
 
     def _sm_check(self, s: _Slot, status: int) -> int:

@@ -14,7 +14,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[plant,bench,plot,mdf,cluster,peers,test]'
+	$(BIN)/python -m pip install --quiet -e '.[jit,plant,bench,plot,mdf,cluster,peers,test]'
 	touch $(STAMP)
 
 demo: $(STAMP)

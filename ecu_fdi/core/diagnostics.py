@@ -332,6 +332,8 @@ class Diagnostics:
         self._convicted = np.zeros(len(CHANNELS), dtype=bool)  # stuck or biased: a sure candidate
         self._stuck = np.zeros(len(CHANNELS), dtype=bool)
         self._suspend_left = np.zeros(len(CHANNELS), dtype=np.int64)  # ticks the channel's residuals stay suspended
+        self._suspending = False  # any channel's residuals suspended at the last tick
+        self._implausible_of: dict[tuple, np.ndarray] = {}  # (candidate sensors, completed) -> their results
         self._sensor_key: bytes | None = None
 
     def enable_sensor_monitors(self, lsb: np.ndarray, cfg: SensorMonitorConfig | None = None) -> None:
@@ -357,11 +359,13 @@ class Diagnostics:
         a stuck channel (or one that recovered less than settle_s ago)."""
         left = self._suspend_left
         self._convicted = self._stuck.copy()
-        left[self._stuck] = self._hold_ticks
-        suspended = left > 0
-        left[suspended & ~self._stuck] -= 1
-        if suspended.any():
-            usable = np.asarray(usable, dtype=bool) & ~self._reads[:, suspended].any(axis=1)
+        if self._stuck.any() or self._suspending:  # else nothing is, nor was, suspended: all zero
+            left[self._stuck] = self._hold_ticks
+            suspended = left > 0
+            left[suspended & ~self._stuck] -= 1
+            self._suspending = bool(suspended.any())
+            if self._suspending:
+                usable = np.asarray(usable, dtype=bool) & ~self._reads[:, suspended].any(axis=1)
         self.bias.step(r, usable)
         self._convicted[self._spring_force] |= self.bias.convicted
         return usable
@@ -380,9 +384,14 @@ class Diagnostics:
             res[self._stuck_slot] = mon.result[self._stuck_channels]
         res[self._bias_slot] = self.bias.result
         if iso.decided:
-            cand = np.isin(CHANNELS, iso.sensors)
-            read = self._reads[np.asarray(completed, dtype=bool)].any(axis=0)
-            res[self._implausible_slot] = np.where(cand, _FAILED, np.where(read, _PASSED, _NC))
+            done = np.asarray(completed, dtype=bool)
+            key = (iso.sensors, done.tobytes())
+            value = self._implausible_of.get(key)
+            if value is None:  # a handful of distinct keys in a drive: computed once each
+                cand = np.isin(CHANNELS, iso.sensors)
+                read = self._reads[done].any(axis=0)
+                value = self._implausible_of[key] = np.where(cand, _FAILED, np.where(read, _PASSED, _NC))
+            res[self._implausible_slot] = value
         else:
             res[self._implausible_slot] = _NC
         key = res.tobytes()

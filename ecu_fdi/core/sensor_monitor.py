@@ -31,11 +31,13 @@ Channels in ``ecu_fdi.contract.names.CHANNELS`` order; no I/O, no clock.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ecu_fdi.contract.names import CHANNEL_INDEX, CHANNELS
+from ecu_fdi.core.jit import kernel
 
 _NC, _PASSED, _FAILED = 0, 1, 2  # ecu_fdi.core.dem.TestResult values
 
@@ -110,28 +112,30 @@ class SensorMonitor:
         self.still = np.zeros(n, dtype=bool)
 
     def step(self, values: np.ndarray, fresh: np.ndarray, valid: np.ndarray) -> None:
-        v = np.asarray(values, dtype=float)
-        ok = np.asarray(valid, dtype=bool) & np.isfinite(v)
-        vx = self._vx
-        moving = bool(ok[vx]) and abs(float(v[vx])) >= self.cfg.moving_speed_mps
-        enabled = self.watched & ok & moving
-        start_run = enabled & ~self._enabled  # enabled this tick: a run starts here
-        upd = enabled & np.asarray(fresh, dtype=bool) & ~start_run
-        lo = np.where(upd, np.fmin(self._lo, v), self._lo)
-        hi = np.where(upd, np.fmax(self._hi, v), self._hi)
-        moved = upd & (hi - lo > self.band)
-        restart = start_run | moved
-        self._lo = np.where(restart, v, lo)
-        self._hi = np.where(restart, v, hi)
-        self._start = np.where(restart, self.tick, self._start)
-        self._moved = np.where(restart, moved, self._moved) & enabled
-        self._enabled = enabled
-        held = enabled & (self.tick - self._start >= self.window)
-        self.stuck = held
-        self.result = np.where(held, _FAILED, np.where(enabled & self._moved, _PASSED, _NC)).astype(np.int8)
-        # still for a few samples: a live channel moves every sample or two, so this is the
-        # first sign of a stuck sensor (the isolation waits on it), long before the window
-        self.still = enabled & (self.tick - self._start >= self.still_ticks)
+        n = len(CHANNELS)
+        self.result = np.empty(n, dtype=np.int8)
+        self.stuck = np.empty(n, dtype=bool)
+        self.still = np.empty(n, dtype=bool)
+        _stuck_step(
+            np.asarray(values, dtype=float),
+            np.asarray(fresh, dtype=bool),
+            np.asarray(valid, dtype=bool),
+            self.watched,
+            self.band,
+            self._vx,
+            self.cfg.moving_speed_mps,
+            self.tick,
+            self.window,
+            self.still_ticks,
+            self._lo,
+            self._hi,
+            self._start,
+            self._moved,
+            self._enabled,
+            self.result,
+            self.stuck,
+            self.still,
+        )
         self.tick += 1
 
 
@@ -185,21 +189,29 @@ class BiasMonitor:
         self.estimate = np.full(4, np.nan)
 
     def step(self, r: np.ndarray, usable: np.ndarray) -> None:
-        ok = np.asarray(usable, dtype=bool)
-        x = np.asarray(r, dtype=float)
-        first = ok & (self.n == 0)
-        a = self.alpha
-        self._stage = np.where(first, x, np.where(ok, self._stage + a * (x - self._stage), self._stage))
-        self.mean = np.where(first, x, np.where(ok, self.mean + a * (self._stage - self.mean), self.mean))
-        self.n = np.where(ok, self.n + 1, 0)
-        settled = self.n >= self.settle
-        m = np.abs(self.mean)
-        self.biased = settled & (m > self.thr)
-        # the first stage (one exponential mean) rising beyond a quarter of the threshold: the
-        # first sign of a new offset or gain step, long before the cascade settles
-        self.rising = (self.n >= self.rise_ticks) & (np.abs(self._stage) > self.thr / 6.0)
-        small = settled & (m < 0.5 * self.thr)
-        self.clear = bool(small.all())
+        self.biased = np.empty(7, dtype=bool)
+        self.rising = np.empty(7, dtype=bool)
+        small = np.empty(7, dtype=bool)
+        settled = np.empty(7, dtype=bool)
+        # the two exponential means (new arrays each tick: callers may keep last tick's)
+        self._stage, self.mean, self.n = self._stage.copy(), self.mean.copy(), self.n.copy()
+        self.clear = bool(
+            _bias_step(
+                np.asarray(r, dtype=float),
+                np.asarray(usable, dtype=bool),
+                self.alpha,
+                self.settle,
+                self.rise_ticks,
+                self.thr,
+                self._stage,
+                self.mean,
+                self.n,
+                self.biased,
+                self.rising,
+                small,
+                settled,
+            )
+        )
         if settled[4:].all():
             dm = self.mean[4:]
             delta = dm @ self._pinv  # (4,) the offset of each corner that best explains the damper means
@@ -213,3 +225,68 @@ class BiasMonitor:
             self.estimate = np.full(4, np.nan)
             self.convicted = np.zeros(4, dtype=bool)
             self.result = np.zeros(4, dtype=np.int8)
+
+
+# -- kernels (ecu_fdi.core.jit: compiled by numba where it is there, the same Python elsewhere) --
+
+
+@kernel
+def _stuck_step(
+    v, fresh, valid, watched, band, vx, moving_speed, tick, window, still_ticks, lo, hi, start, moved, enabled,
+    result, stuck, still,
+):  # fmt: skip
+    """SensorMonitor.step on arrays: lo, hi, start, moved, enabled in place; result, stuck, still out."""
+    moving = valid[vx] and math.isfinite(v[vx]) and abs(v[vx]) >= moving_speed
+    for i in range(v.shape[0]):
+        x = v[i]
+        en = watched[i] and valid[i] and math.isfinite(x) and moving
+        start_run = en and not enabled[i]  # enabled this tick: a run starts here
+        upd = en and fresh[i] and not start_run
+        lo_i, hi_i = lo[i], hi[i]
+        if upd:  # fmin / fmax: a NaN bound (no run yet) takes the value
+            lo_i = lo_i if lo_i <= x else x
+            hi_i = hi_i if hi_i >= x else x
+        moved_now = upd and hi_i - lo_i > band[i]
+        if start_run or moved_now:
+            lo[i] = x
+            hi[i] = x
+            start[i] = tick
+            moved[i] = moved_now
+        else:
+            lo[i] = lo_i
+            hi[i] = hi_i
+            moved[i] = moved[i] and en
+        enabled[i] = en
+        held = en and tick - start[i] >= window
+        stuck[i] = held
+        result[i] = _FAILED if held else (_PASSED if en and moved[i] else _NC)
+        # still for a few samples: a live channel moves every sample or two, so this is the
+        # first sign of a stuck sensor (the isolation waits on it), long before the window
+        still[i] = en and tick - start[i] >= still_ticks
+
+
+@kernel
+def _bias_step(x, ok, a, settle, rise_ticks, thr, stage, mean, n, biased, rising, small, settled):
+    """BiasMonitor.step's two exponential means and flags, in place; returns ``clear``."""
+    clear = True
+    for i in range(x.shape[0]):
+        if ok[i]:
+            if n[i] == 0:
+                stage[i] = x[i]
+                mean[i] = x[i]
+            else:
+                stage[i] = stage[i] + a * (x[i] - stage[i])
+                mean[i] = mean[i] + a * (stage[i] - mean[i])
+            n[i] += 1
+        else:
+            n[i] = 0
+        s = n[i] >= settle
+        m = abs(mean[i])
+        settled[i] = s
+        biased[i] = s and m > thr[i]
+        # the first stage (one exponential mean) rising beyond a sixth of the threshold: the
+        # first sign of a new offset or gain step, long before the cascade settles
+        rising[i] = n[i] >= rise_ticks and abs(stage[i]) > thr[i] / 6.0
+        small[i] = s and m < 0.5 * thr[i]
+        clear = clear and small[i]
+    return clear

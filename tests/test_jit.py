@@ -1,0 +1,114 @@
+"""The compiled kernels (ecu_fdi/core/jit.py) give the numbers of their Python, bit for bit.
+
+Each kernel is run compiled and as its own Python (numba keeps it as ``py_func``) on the
+same seeded inputs, outputs compared with ``tobytes`` (so a NaN or a signed zero counts);
+and the whole ECU without the compiler (``ECU_FDI_NO_JIT=1``, in a subprocess) sends the
+golden frames of the damper-fault reference.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ecu_fdi.contract.names import CHANNELS
+from ecu_fdi.core import jit
+from ecu_fdi.core.sensor_monitor import _bias_step, _stuck_step
+
+ROOT = Path(__file__).resolve().parent.parent
+compiled = pytest.mark.skipif(
+    jit.BACKEND != "numba", reason=f"kernels not compiled here ({jit.BACKEND}); pip install 'suspension-fdi[jit]'"
+)
+
+
+def _both(kernel, make_args, steps: int):
+    """Run ``kernel`` compiled and as Python on two copies of the same state, step after step;
+    returns the list of (compiled outputs, Python outputs) byte strings per step."""
+    a, b = make_args(), make_args()
+    out = []
+    for k in range(steps):
+        ra = kernel(*a(k))
+        rb = kernel.py_func(*b(k))
+        out.append(
+            (
+                [np.asarray(x).tobytes() for x in a(k, state=True)] + [repr(None if ra is None else bool(ra))],
+                [np.asarray(x).tobytes() for x in b(k, state=True)] + [repr(None if rb is None else bool(rb))],
+            )
+        )
+    return out
+
+
+@compiled
+def test_the_stuck_kernel_is_its_python():
+    rng = np.random.default_rng(11)
+    n = len(CHANNELS)
+    values = rng.normal(size=(400, n)) * rng.choice([0.0, 0.001, 1.0], size=(400, n))  # held, dithered, live
+    values[:, 8] = np.where(np.arange(400) % 97 < 60, 10.0, 0.5)  # BodyVx: moving, then not
+    values[rng.random((400, n)) < 0.02] = np.nan
+    fresh = rng.random((400, n)) < 0.8
+    valid = rng.random((400, n)) < 0.97
+
+    def make():
+        st = dict(
+            lo=np.full(n, np.nan),
+            hi=np.full(n, np.nan),
+            start=np.zeros(n, np.int64),
+            moved=np.zeros(n, bool),
+            en=np.zeros(n, bool),
+            res=np.zeros(n, np.int8),
+            stuck=np.zeros(n, bool),
+            still=np.zeros(n, bool),
+        )
+        watched = np.ones(n, bool)
+        watched[16:] = False
+        band = np.full(n, 0.0015)
+
+        def args(k, state=False):
+            keys = ("lo", "hi", "start", "moved", "en", "res", "stuck", "still")
+            if state:
+                return [st[x] for x in keys]
+            return (values[k], fresh[k], valid[k], watched, band, 8, 2.0, k, 90, 6, *[st[x] for x in keys])
+
+        return args
+
+    for got, ref in _both(_stuck_step, make, 400):
+        assert got == ref
+
+
+@compiled
+def test_the_bias_kernel_is_its_python():
+    rng = np.random.default_rng(12)
+    r = rng.normal(size=(600, 7)) * np.r_[[0.01] * 4, [200.0] * 3] + np.r_[[0.0] * 4, [150.0, 0.0, -80.0]]
+    ok = rng.random((600, 7)) < 0.95
+    thr = np.r_[[0.008] * 4, [100.0] * 3]
+
+    def make():
+        st = [np.zeros(7), np.zeros(7), np.zeros(7, np.int64)] + [np.zeros(7, bool) for _ in range(4)]
+
+        def args(k, state=False):
+            return st if state else (r[k], ok[k], 0.01, 300, 6, thr, *st)
+
+        return args
+
+    for got, ref in _both(_bias_step, make, 600):
+        assert got == ref
+
+
+def test_without_the_compiler_the_ecu_sends_the_golden_frames():
+    code = (
+        "import sys; sys.path.insert(0, 'tools'); import golden; from ecu_fdi.core import jit; "
+        "print(jit.BACKEND); "
+        "ref = (golden.GOLDEN / 'ecu_fault.log').read_text(encoding='ascii'); "
+        "got = golden.ecu_log(golden.INPUTS / 'bs2.log.gz'); "
+        "print(golden.first_difference(ref, got))"
+    )
+    env = {**os.environ, "ECU_FDI_NO_JIT": "1"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+    backend, diff = out.stdout.strip().splitlines()
+    assert backend.startswith("python (ECU_FDI_NO_JIT")
+    assert diff == "None"

@@ -18,7 +18,7 @@ import pytest
 
 from ecu_fdi.contract.names import CHANNELS
 from ecu_fdi.core import jit
-from ecu_fdi.core.sensor_monitor import _bias_step, _stuck_step
+from ecu_fdi.core.sensor_monitor import OFFSET_DIRECTIONS, _bias_fit, _bias_step, _stuck_step
 
 ROOT = Path(__file__).resolve().parent.parent
 compiled = pytest.mark.skipif(
@@ -97,6 +97,23 @@ def test_the_bias_kernel_is_its_python():
 
     for got, ref in _both(_bias_step, make, 600):
         assert got == ref
+
+
+@compiled
+def test_the_bias_fit_kernel_is_its_python():
+    rng = np.random.default_rng(13)
+    for k in range(500):
+        delta = rng.normal(size=4) * 200.0
+        dm = OFFSET_DIRECTIONS @ (delta * (rng.random(4) < 0.3)) + rng.normal(size=3) * rng.choice([1.0, 60.0])
+        if k % 50 == 0:
+            dm[k % 3] = np.nan
+        small = rng.random(7) < 0.8
+        outs = []
+        for fn in (_bias_fit, _bias_fit.py_func):
+            conv, res = np.zeros(4, bool), np.zeros(4, np.int8)
+            fn(dm, delta, OFFSET_DIRECTIONS, 100.0, small, conv, res)
+            outs.append((conv.tobytes(), res.tobytes()))
+        assert outs[0] == outs[1]
 
 
 def test_without_the_compiler_the_ecu_sends_the_golden_frames():

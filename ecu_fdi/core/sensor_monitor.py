@@ -215,12 +215,10 @@ class BiasMonitor:
         if settled[4:].all():
             dm = self.mean[4:]
             delta = dm @ self._pinv  # (4,) the offset of each corner that best explains the damper means
-            rest = np.abs(dm[:, None] - OFFSET_DIRECTIONS * delta[None, :]).max(axis=0)
-            fits = (np.abs(delta) > self.thr[4]) & (rest < 0.5 * self.thr[4]) & small[:4]
             self.estimate = delta
-            self.convicted = fits
-            damper_clear = bool(small[4:].all())
-            self.result = np.where(fits, _FAILED, np.where(damper_clear, _PASSED, _NC)).astype(np.int8)
+            self.convicted = np.empty(4, dtype=bool)
+            self.result = np.empty(4, dtype=np.int8)
+            _bias_fit(dm, delta, OFFSET_DIRECTIONS, float(self.thr[4]), small, self.convicted, self.result)
         else:
             self.estimate = np.full(4, np.nan)
             self.convicted = np.zeros(4, dtype=bool)
@@ -290,3 +288,19 @@ def _bias_step(x, ok, a, settle, rise_ticks, thr, stage, mean, n, biased, rising
         small[i] = s and m < 0.5 * thr[i]
         clear = clear and small[i]
     return clear
+
+
+@kernel
+def _bias_fit(dm, delta, directions, thr, small, convicted, result):
+    """Which corner's spring-force offset the damper means are (BiasMonitor.step, once settled)."""
+    damper_clear = small[4] and small[5] and small[6]
+    for c in range(delta.shape[0]):
+        # the largest misfit |dm_j - d_jc delta_c| over the damper residuals (NaN: no fit)
+        rest = 0.0
+        for j in range(dm.shape[0]):
+            e = abs(dm[j] - directions[j, c] * delta[c])
+            if e > rest or e != e:
+                rest = e
+        fits = abs(delta[c]) > thr and rest < 0.5 * thr and small[c]
+        convicted[c] = fits
+        result[c] = _FAILED if fits else (_PASSED if damper_clear else _NC)

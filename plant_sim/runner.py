@@ -188,8 +188,9 @@ class PlantSession:
         )  # state at sample self.k (x0 before the first)
         self._chunk: dict[str, np.ndarray] | None = None
         self._chunk_k0 = 0  # sample index of chunk row 0
-        self._chunk_rows: list[list[float]] = []
+        self._chunk_frames: list[list[Frame]] = []  # the frames of each row of the chunk
         self._pos = 0  # next row of the chunk to emit
+        self._sent = 0  # rows of the chunk counted as sent by the sensor model (mark_sent)
         self._truth_parts: list[dict[str, np.ndarray]] = []
         self._bench_log: list[tuple[float, int, float, bool]] = []
 
@@ -209,6 +210,7 @@ class PlantSession:
 
     @property
     def frames_sent(self) -> dict[str, int]:
+        self._mark_sent()
         return dict(self.sensors.frames_sent)
 
     @property
@@ -239,14 +241,14 @@ class PlantSession:
         """
         if self.done:
             return []
-        if self._chunk is None or self._pos >= len(self._chunk_rows):
+        if self._chunk is None or self._pos >= len(self._chunk_frames):
             self._commit_truth()
             self._compute_chunk()
         j = self._pos
         self._pos += 1
         self.k = self._chunk_k0 + j
         self._x_last = self._chunk["x"][j]
-        return self.sensors.frames(self.k, self.time_of(self.k), self._chunk_rows[j])
+        return self._chunk_frames[j]
 
     def run(self) -> int:
         """Advance to the end without a bus; returns the number of frames emitted."""
@@ -305,9 +307,16 @@ class PlantSession:
         exact = self.sensors.exact_matrix(out, n)
         measured = self.sensors.measure(exact, k_first)
         self._chunk = {"t": t, "x": x, "u": u, "out": out, "measured": measured, "road_speed": road_speed}
-        self._chunk_rows = measured.tolist()
+        self._chunk_frames = self.sensors.chunk_frames(k_first, measured)
         self._chunk_k0 = k_first
         self._pos = 0
+        self._sent = 0
+
+    def _mark_sent(self) -> None:
+        """Tell the sensor model which of the chunk's frames went out (its alive counters move on)."""
+        if self._pos > self._sent:
+            self.sensors.mark_sent(self._chunk_k0 + self._sent, self._pos - self._sent)
+            self._sent = self._pos
 
     # ---- bench commands -------------------------------------------------------------------
     def handle_frame(self, frame: Frame) -> bool:
@@ -426,13 +435,16 @@ class PlantSession:
         """Forget the precomputed samples after the last emitted one (inputs changed)."""
         if self._chunk is not None:
             self._commit_truth()
+            self._mark_sent()
             self._chunk = None
-            self._chunk_rows = []
+            self._chunk_frames = []
             self._pos = 0
+            self._sent = 0
 
     # ---- truth ----------------------------------------------------------------------------
     def _commit_truth(self) -> None:
         """Keep the emitted rows of the current chunk for the truth record."""
+        self._mark_sent()
         if not self.record_truth or self._chunk is None or self._pos == 0:
             return
         n = self._pos
@@ -452,9 +464,10 @@ class PlantSession:
             **{key: c[key][n:] for key in ("t", "x", "u", "measured", "road_speed")},
             "out": {k: v[n:] for k, v in c["out"].items()},
         }
-        self._chunk_rows = self._chunk_rows[n:]
+        self._chunk_frames = self._chunk_frames[n:]
         self._chunk_k0 += n
         self._pos = 0
+        self._sent = 0
 
     def truth(self) -> Truth:
         """The ground truth of every sample emitted so far (needs ``record_truth=True``)."""

@@ -54,10 +54,11 @@ import numpy as np
 from cantools.database.can import Database, Message
 
 from ecu_fdi.contract.dbc import cycle_time_s, raw_limits
-from ecu_fdi.contract.e2e import COUNTER_SIGNAL, CRC_SIGNAL, Protector
+from ecu_fdi.contract.e2e import COUNTER_MODULO, COUNTER_SIGNAL, CRC_SIGNAL, Protector
 from ecu_fdi.contract.errors import ConfigError, ContractError
 from ecu_fdi.contract.frame import Frame
 from ecu_fdi.contract.names import SENSOR_NODES
+from plant_sim.packing import ChunkPacker, pack_layout
 
 _E2E_SIGNALS = (CRC_SIGNAL, COUNTER_SIGNAL)
 _NOISE_BLOCK = 512  # rows of standard normals drawn at a time
@@ -220,6 +221,19 @@ class SensorModel:
         self._faults: tuple[SensorFault, ...] = ()
         self._held: dict[SensorFault, tuple[int, float]] = {}  # stuck: (first sample, raw value held)
         self.set_faults(faults)
+        layout = pack_layout(
+            messages,
+            [p.protector.spec for p in plans],
+            [p.divisor for p in plans],
+            [p.columns for p in plans],
+            [p.signals for p in plans],
+        )
+        #: the compiled packer of :meth:`chunk_frames` (None: a DBC layout it does not support, cantools then)
+        self.packer = (
+            None
+            if layout is None
+            else ChunkPacker(layout, [p.frame_id for p in plans], [p.is_extended_id for p in plans], base_ms)
+        )
 
     # ---- faults --------------------------------------------------------------------------
     @property
@@ -317,7 +331,11 @@ class SensorModel:
 
     # ---- frames --------------------------------------------------------------------------
     def frames(self, k: int, t: float, row: list[float]) -> list[Frame]:
-        """The frames due at sample ``k`` (time ``t``), encoded from one row of measurements."""
+        """The frames due at sample ``k`` (time ``t``), encoded from one row of measurements.
+
+        The reference encoder (cantools and the E2E protector, one frame at a time); it counts
+        the frames as sent. :meth:`chunk_frames` gives the same frames for a block of samples.
+        """
         out = []
         for plan in self.messages:
             if k % plan.divisor:
@@ -329,3 +347,33 @@ class SensorModel:
             out.append(Frame(t, plan.frame_id, data, plan.is_extended_id))
             self.frames_sent[plan.name] += 1
         return out
+
+    def chunk_frames(self, k0: int, measured: np.ndarray) -> list[list[Frame]]:
+        """The frames due at each of the samples k0..k0+n-1 of ``measured`` (n, n_signals), as
+        :meth:`frames` would encode them one sample after the other from now on.
+
+        Nothing is counted as sent: the alive counters continue from the protectors' and stay
+        there until :meth:`mark_sent` says how many of the samples went out (a chunk may be
+        cut short by a bench command).
+        """
+        if self.packer is not None:
+            return self.packer.frames(measured, k0, [p.protector.counter for p in self.messages])
+        counters = [p.protector.counter for p in self.messages]
+        sent = dict(self.frames_sent)
+        rows = measured.tolist()
+        try:
+            return [self.frames(k, k * self.base_period_ms / 1000.0, rows[k - k0]) for k in range(k0, k0 + len(rows))]
+        finally:
+            for p, c in zip(self.messages, counters, strict=True):
+                p.protector.counter = c
+            self.frames_sent = sent
+
+    def mark_sent(self, k0: int, n: int) -> None:
+        """Count the frames of samples k0..k0+n-1 as sent (alive counters and :attr:`frames_sent`)."""
+        if n <= 0:
+            return
+        for p in self.messages:
+            d = p.divisor
+            count = (k0 + n - 1) // d - (k0 - 1) // d  # multiples of d in [k0, k0 + n - 1]
+            p.protector.counter = (p.protector.counter + count) % COUNTER_MODULO
+            self.frames_sent[p.name] += count

@@ -325,6 +325,19 @@ class InputSchedule:
             u[:, self.col_driver] = self.driver(t)
         return u
 
+    def resample(self, u_rows: np.ndarray, uniform: tuple[float, float]) -> np.ndarray:
+        """``evaluate(t, bench, uniform)`` from rows ``u_rows`` that :meth:`evaluate` gave at the same times ``t``
+        with the same ``bench`` (a subset of an RK4 table's rows, on another grid).
+
+        Every column but the time roads is an elementwise function of t, so it is taken over;
+        the time roads are evaluated on ``uniform = (t0, h)``, as :meth:`evaluate` does.
+        """
+        u = np.array(u_rows, dtype=float)
+        n = len(u)
+        for col, road in zip(self.col_road, self.roads, strict=True):
+            u[:, col] = road.height_uniform(uniform[0], uniform[1], n)
+        return u
+
     def fill_roads(self, u: np.ndarray, path: np.ndarray) -> np.ndarray:
         """Road speed of every wheel (len(path), 4) after writing the distance roads' heights into ``u``.
 

@@ -293,10 +293,13 @@ class PlantSession:
         x = np.concatenate(x_rows) if len(x_rows) > 1 else np.ascontiguousarray(x_rows[0])
         k_idx = np.arange(k_first, k_first + n)
         t = k_idx * self.sensors.base_period_ms / 1000.0  # frame timestamps, as time_of(k)
-        # inputs at the sample instants, on the same half-step grid as the u_table rows
-        u = self.inputs.evaluate(
-            (2 * sps * k_idx) * (0.5 * self.dt), self.bench, uniform=(k_first * sps * self.dt, sps * self.dt)
-        )
+        # inputs at the sample instants, on the same half-step grid as the u_table rows (they are its
+        # rows 2 sps k - 2 step0; only the time roads are evaluated again, on the sample grid)
+        uniform = (k_first * sps * self.dt, sps * self.dt)
+        if n_int > 0:
+            u = self.inputs.resample(u_table[2 * sps * k_idx - 2 * step0], uniform)
+        else:
+            u = self.inputs.evaluate((2 * sps * k_idx) * (0.5 * self.dt), self.bench, uniform=uniform)
         road_speed = self.inputs.road_speed(t)
         if self.inputs.tracks.active:
             slope = self.inputs.fill_roads(u, x[:, model.IPATH])

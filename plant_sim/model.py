@@ -30,6 +30,7 @@ reacts on the body about y exactly like a motor torque.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numba import njit
@@ -697,7 +698,43 @@ EXTRA_OUTPUTS: tuple[str, ...] = (
 )
 
 
-def outputs(x: np.ndarray, u: np.ndarray, params: VehicleParams | np.ndarray) -> dict[str, np.ndarray | float]:
+#: where each output comes from, in the order of ``outputs``: (name, source, column). Sources:
+#: "X" state, "XD" its derivative, "AUX" the RHS auxiliaries, "U" input (columns), "XD3"/"AUX3"
+#: 3-vectors from the column on, "corner" Z_i, "wheelz" Z_i + sd_i, "ksrate" Ks_eff_i sd_i.
+_OUTPUT_SOURCES: tuple[tuple[str, str, int], ...] = (
+    *((f"SpringForce_{c}", "AUX", A_FS + i) for i, c in enumerate(CORNERS)),
+    *((f"WheelSpeedZ_{c}", "wheelz", i) for i, c in enumerate(CORNERS)),
+    ("BodyVx", "X", IVX),
+    ("BodyVy", "X", IVY),
+    ("BodyVz", "X", IVZ),
+    ("BodyRateX", "X", IWX),
+    ("BodyRateY", "X", IWY),
+    ("BodyRateZ", "X", IWZ),
+    ("BodyRoll", "X", IPHI),
+    ("BodyPitch", "X", ITHETA),
+    *((f"MotorTorque_{c}", "AUX", A_T + i) for i, c in enumerate(CORNERS)),  # motor plus driver model
+    ("SteerAngle", "U", IU_DELTA),
+    *((f"SpringForceRate_{c}", "ksrate", i) for i, c in enumerate(CORNERS)),
+    *((f"CompressionSpeed_{c}", "X", ISD + i) for i, c in enumerate(CORNERS)),
+    *((f"CornerSpeedZ_{c}", "corner", i) for i, c in enumerate(CORNERS)),
+    *((f"DamperForce_{c}", "AUX", A_FD + i) for i, c in enumerate(CORNERS)),
+    *((f"TyreLoad_{c}", "AUX", A_FZ + i) for i, c in enumerate(CORNERS)),
+    *((f"TyreForceLong_{c}", "AUX", A_FLONG + i) for i, c in enumerate(CORNERS)),
+    *((f"TyreForceLat_{c}", "AUX", A_FLAT + i) for i, c in enumerate(CORNERS)),
+    *((f"WheelSpin_{c}", "X", IOM + i) for i, c in enumerate(CORNERS)),
+    ("BodyYaw", "X", IPSI),
+    ("AeroForceX", "AUX", A_FAERO),
+    ("BodyAccel", "XD3", IVX),  # (vx', vy', vz'), time derivative of the body-frame components
+    ("BodyAngAccel", "XD3", IWX),
+    ("GravityBody", "AUX3", A_GB),
+    ("PathLength", "X", IPATH),
+    ("PathSpeed", "XD", IPATH),
+)
+
+
+def outputs(
+    x: np.ndarray, u: np.ndarray, params: VehicleParams | np.ndarray, names: Sequence[str] | None = None
+) -> dict[str, np.ndarray | float]:
     """Exact (noise-free) measured signals and extras, named as the DBC signals.
 
     ``x`` (24,) with ``u`` (17,) gives floats (3-vectors for BodyAccel, BodyAngAccel,
@@ -705,6 +742,7 @@ def outputs(x: np.ndarray, u: np.ndarray, params: VehicleParams | np.ndarray) ->
     (N,) arrays ((N, 3) for the vectors). WheelSpeedZ_i = vz + wx y_i - wy x_i + sd_i (wheel centre along body z);
     CornerSpeedZ_i = vz + wx y_i - wy x_i; SpringForceRate_i = Ks_i (1 + ks_change_i) sd_i;
     MotorTorque_i is the torque the wheel gets (T_i plus the driver model's), as the RHS applies it.
+    ``names``: only these outputs (the same values; the plant's sensors need only the DBC signals).
     """
     p = _params_array(params)
     X = np.asarray(x, dtype=np.float64)
@@ -722,54 +760,32 @@ def outputs(x: np.ndarray, u: np.ndarray, params: VehicleParams | np.ndarray) ->
     AUX = np.empty((n, N_AUX))
     _batch(X, U, p, XD, AUX)
 
-    xc = p[P_XC : P_XC + 4]
-    yc = p[P_YC : P_YC + 4]
-    vz, wx, wy = X[:, IVZ], X[:, IWX], X[:, IWY]
+    if names is None:
+        wanted = _OUTPUT_SOURCES
+    else:
+        keep = set(names)
+        wanted = [e for e in _OUTPUT_SOURCES if e[0] in keep]
+    kinds = {e[1] for e in wanted}
+    # the columns, transposed once: each output is then a contiguous row of these
+    cols = {k: a.T.copy() for k, a in (("X", X), ("XD", XD), ("AUX", AUX), ("U", U)) if k in kinds}
     sd = X[:, ISD : ISD + 4]
-    corner = vz[:, None] + wx[:, None] * yc[None, :] - wy[:, None] * xc[None, :]  # Z_i
-    ks_eff = p[P_KS : P_KS + 4][None, :] * (1.0 + U[:, IU_KS : IU_KS + 4])
+    if kinds & {"corner", "wheelz"}:
+        xc = p[P_XC : P_XC + 4]
+        yc = p[P_YC : P_YC + 4]
+        vz, wx, wy = X[:, IVZ], X[:, IWX], X[:, IWY]
+        corner = vz[:, None] + wx[:, None] * yc[None, :] - wy[:, None] * xc[None, :]  # Z_i
+        cols["corner"] = corner.T.copy()
+        cols["wheelz"] = (corner + sd).T.copy()
+    if "ksrate" in kinds:
+        ks_eff = p[P_KS : P_KS + 4][None, :] * (1.0 + U[:, IU_KS : IU_KS + 4])
+        cols["ksrate"] = (ks_eff * sd).T.copy()
+    vectors = {"XD3": XD, "AUX3": AUX}
     out: dict[str, np.ndarray] = {}
-    for i, c in enumerate(CORNERS):
-        out[f"SpringForce_{c}"] = AUX[:, A_FS + i]
-    for i, c in enumerate(CORNERS):
-        out[f"WheelSpeedZ_{c}"] = corner[:, i] + sd[:, i]
-    for name, j in (
-        ("BodyVx", IVX),
-        ("BodyVy", IVY),
-        ("BodyVz", IVZ),
-        ("BodyRateX", IWX),
-        ("BodyRateY", IWY),
-        ("BodyRateZ", IWZ),
-    ):
-        out[name] = X[:, j]
-    out["BodyRoll"] = X[:, IPHI]
-    out["BodyPitch"] = X[:, ITHETA]
-    for i, c in enumerate(CORNERS):
-        out[f"MotorTorque_{c}"] = AUX[:, A_T + i]  # what the wheel gets: motor plus driver model
-    out["SteerAngle"] = U[:, IU_DELTA]
-    for i, c in enumerate(CORNERS):
-        out[f"SpringForceRate_{c}"] = ks_eff[:, i] * sd[:, i]
-    for i, c in enumerate(CORNERS):
-        out[f"CompressionSpeed_{c}"] = sd[:, i]
-    for i, c in enumerate(CORNERS):
-        out[f"CornerSpeedZ_{c}"] = corner[:, i]
-    for i, c in enumerate(CORNERS):
-        out[f"DamperForce_{c}"] = AUX[:, A_FD + i]
-    for i, c in enumerate(CORNERS):
-        out[f"TyreLoad_{c}"] = AUX[:, A_FZ + i]
-    for i, c in enumerate(CORNERS):
-        out[f"TyreForceLong_{c}"] = AUX[:, A_FLONG + i]
-    for i, c in enumerate(CORNERS):
-        out[f"TyreForceLat_{c}"] = AUX[:, A_FLAT + i]
-    for i, c in enumerate(CORNERS):
-        out[f"WheelSpin_{c}"] = X[:, IOM + i]
-    out["BodyYaw"] = X[:, IPSI]
-    out["AeroForceX"] = AUX[:, A_FAERO]
-    out["BodyAccel"] = XD[:, IVX : IVX + 3]
-    out["BodyAngAccel"] = XD[:, IWX : IWX + 3]
-    out["GravityBody"] = AUX[:, A_GB : A_GB + 3]
-    out["PathLength"] = X[:, IPATH]
-    out["PathSpeed"] = XD[:, IPATH]
+    for name, kind, j in wanted:
+        if kind in vectors:
+            out[name] = np.ascontiguousarray(vectors[kind][:, j : j + 3])
+        else:
+            out[name] = cols[kind][j]
     if single:
         return {k: (v[0].copy() if v.ndim == 2 else float(v[0])) for k, v in out.items()}
-    return {k: np.ascontiguousarray(v) for k, v in out.items()}
+    return out

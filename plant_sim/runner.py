@@ -300,13 +300,17 @@ class PlantSession:
             u = self.inputs.resample(u_table[2 * sps * k_idx - 2 * step0], uniform)
         else:
             u = self.inputs.evaluate((2 * sps * k_idx) * (0.5 * self.dt), self.bench, uniform=uniform)
-        road_speed = self.inputs.road_speed(t)
         if self.inputs.tracks.active:
             slope = self.inputs.fill_roads(u, x[:, model.IPATH])
-        out = model.outputs(x, u, self._p)
-        if self.inputs.tracks.active:
-            on_track = self.inputs.tracks.wheel_track >= 0
-            road_speed[:, on_track] = slope[:, on_track] * out["PathSpeed"][:, None]
+        if self.record_truth:
+            out = model.outputs(x, u, self._p)
+            road_speed = self.inputs.road_speed(t)
+            if self.inputs.tracks.active:
+                on_track = self.inputs.tracks.wheel_track >= 0
+                road_speed[:, on_track] = slope[:, on_track] * out["PathSpeed"][:, None]
+        else:  # the sensors' signals only; the road speeds and the extras are for the truth record
+            out = model.outputs(x, u, self._p, self.sensors.signal_names)
+            road_speed = None
         exact = self.sensors.exact_matrix(out, n)
         measured = self.sensors.measure(exact, k_first)
         self._chunk = {"t": t, "x": x, "u": u, "out": out, "measured": measured, "road_speed": road_speed}

@@ -256,6 +256,15 @@ class InputSchedule:
         self.fault_change = np.array([w[1] for w in windows], dtype=float)
         self.fault_start = np.array([w[2] for w in windows], dtype=float)
         self.fault_end = np.array([w[3] for w in windows], dtype=float)
+        self._windows = list(
+            zip(
+                self.fault_comp.tolist(),
+                self.fault_change.tolist(),
+                self.fault_start.tolist(),
+                self.fault_end.tolist(),
+                strict=True,
+            )
+        )
 
     def torque(self, t: np.ndarray) -> np.ndarray:
         """Motor torque (len(t), 4), N m: piecewise-linear interpolation, held at the ends."""
@@ -296,7 +305,12 @@ class InputSchedule:
     def scenario_faults(self, t: np.ndarray) -> np.ndarray:
         """Relative change per component (len(t), 8) from the scenario windows [start, end)."""
         out = np.zeros((len(t), len(COMPONENTS)))
-        for comp, change, start, end in zip(self.fault_comp, self.fault_change, self.fault_start, self.fault_end):
+        if not len(t) or not self._windows:
+            return out
+        t_lo, t_hi = float(t.min()), float(t.max())
+        for comp, change, start, end in self._windows:
+            if t_hi < start or t_lo >= end:
+                continue  # no time of t in the window: it would add 0.0 everywhere
             out[:, comp] += np.where((t >= start) & (t < end), change, 0.0)
         return out
 
@@ -316,7 +330,8 @@ class InputSchedule:
             u[:, self.col_road] = self.road_height(t)
         else:
             for col, road in zip(self.col_road, self.roads, strict=True):
-                u[:, col] = road.height_uniform(uniform[0], uniform[1], len(t))
+                if road.kind != "zero":  # a zero road's column stays 0
+                    u[:, col] = road.height_uniform(uniform[0], uniform[1], len(t))
         faults = self.scenario_faults(t)
         if bench is not None:
             faults += bench  # run-time bench faults add to the scenario's (documented precedence)
@@ -335,7 +350,8 @@ class InputSchedule:
         u = np.array(u_rows, dtype=float)
         n = len(u)
         for col, road in zip(self.col_road, self.roads, strict=True):
-            u[:, col] = road.height_uniform(uniform[0], uniform[1], n)
+            if road.kind != "zero":  # 0 in the rows already
+                u[:, col] = road.height_uniform(uniform[0], uniform[1], n)
         return u
 
     def fill_roads(self, u: np.ndarray, path: np.ndarray) -> np.ndarray:

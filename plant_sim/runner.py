@@ -159,6 +159,7 @@ class PlantSession:
             raise ValueError(f"chunk_samples: expected >= 1, got {chunk_samples}")
         self.chunk_samples = int(chunk_samples)
         self.inputs = InputSchedule(sc, model.INPUT_NAMES, wheelbase=self.vehicle.wheelbase)
+        self._tracks_active = self.inputs.tracks.active  # distance roads (fixed by the scenario)
         self.record_truth = record_truth
 
         # bench side
@@ -276,7 +277,7 @@ class PlantSession:
                 half_step_times(step0, self.dt, n_steps), self.bench, uniform=(step0 * self.dt, 0.5 * self.dt)
             )
             tracks = self.inputs.tracks
-            if tracks.active:
+            if self._tracks_active:
                 # the distance the chunk can reach: at most 15 m/s^2 of acceleration (1.5 g), plus a margin;
                 # beyond the window the compiled step sums the waves exactly, so the bound only costs speed
                 span = n_steps * self.dt
@@ -300,12 +301,12 @@ class PlantSession:
             u = self.inputs.resample(u_table[2 * sps * k_idx - 2 * step0], uniform)
         else:
             u = self.inputs.evaluate((2 * sps * k_idx) * (0.5 * self.dt), self.bench, uniform=uniform)
-        if self.inputs.tracks.active:
+        if self._tracks_active:
             slope = self.inputs.fill_roads(u, x[:, model.IPATH])
         if self.record_truth:
             out = model.outputs(x, u, self._p)
             road_speed = self.inputs.road_speed(t)
-            if self.inputs.tracks.active:
+            if self._tracks_active:
                 on_track = self.inputs.tracks.wheel_track >= 0
                 road_speed[:, on_track] = slope[:, on_track] * out["PathSpeed"][:, None]
         else:  # the sensors' signals only; the road speeds and the extras are for the truth record

@@ -12,11 +12,17 @@ Peer, in the same run: CommonRoad's multi-body model
 a Python loop, driven through the same steering manoeuvre (as a steering rate) with a
 constant acceleration. The peer emits no frames; it gets the integrator only.
 
-numba compile (or cache-load) time is measured separately, printed, and excluded.
-Targets (docs/architecture.md#performance-targets): ours >= 20x real time and >= 2x the peer.
+numba's first-run cost (compile, or load from its cache: the kernels are ``cache=True``) is
+measured separately before the timed runs, printed with how many kernels came from the
+cache, and excluded; ``--cold-compile`` also times a first run with an empty numba cache
+in a subprocess (what a fresh checkout pays once).
+
+Targets: ours >= 20x CommonRoad MB (the ratio of the real-time factors, both measured in
+this run; issue "Speed", item 2) and ours >= 20x real time. Figures vary with the load of
+the machine; the ratio, measured in one run, much less than either factor.
 
     .venv/bin/python tools/bench_plant.py [--scenario PATH] [--peer-duration S] [--bus virtual] [--repeat N]
-                                          [--json PATH]
+                                          [--cold-compile] [--json PATH]
 """
 
 from __future__ import annotations
@@ -25,7 +31,10 @@ import argparse
 import importlib.util
 import json
 import math
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -33,6 +42,54 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SCENARIO = ROOT / "scenarios" / "paper_fig16.toml"
+#: targets: ours / CommonRoad MB, and ours in x real time
+TARGET_RATIO = 20.0
+TARGET_RTF = 20.0
+
+
+def numba_cache_counts() -> tuple[int, int]:
+    """(kernel specialisations loaded from numba's cache, compiled) so far in this process, over the plant's kernels."""
+    from plant_sim import model, packing
+
+    hits = misses = 0
+    for mod in (model, packing):
+        for obj in vars(mod).values():
+            stats = getattr(obj, "stats", None)
+            if stats is not None and hasattr(obj, "signatures"):
+                hits += sum(stats.cache_hits.values())
+                misses += sum(stats.cache_misses.values())
+    return hits, misses
+
+
+def warm_up(scenario_path: Path) -> float:
+    """Time the numba compile / cache-load: a session's first chunks, both RK4 kernels' and the packer's."""
+    from plant_sim.runner import PlantSession
+
+    t0 = time.perf_counter()
+    for path in (scenario_path, ROOT / "scenarios" / "iso8608_c.toml"):  # the plain and the distance-road RK4
+        warm = PlantSession(path)
+        for _ in range(2 * warm.chunk_samples + 1):
+            warm.advance()
+    return time.perf_counter() - t0
+
+
+def cold_compile(scenario_path: Path) -> float:
+    """The first-run cost with an empty numba cache, in a subprocess (s)."""
+    with tempfile.TemporaryDirectory(prefix="bench_plant_numba_") as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONPATH": str(ROOT)}
+        code = (
+            "import sys; from pathlib import Path; sys.path.insert(0, sys.argv[2]); "
+            "import bench_plant as b; import plant_sim.runner; print(b.warm_up(Path(sys.argv[1])))"
+        )
+        out = subprocess.run(
+            [sys.executable, "-c", code, str(scenario_path), str(Path(__file__).resolve().parent)],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    return float(out.stdout.strip().splitlines()[-1])
 
 
 def bench_ours(scenario_path: Path, bus_name: str | None, repeat: int) -> dict:
@@ -41,11 +98,10 @@ def bench_ours(scenario_path: Path, bus_name: str | None, repeat: int) -> dict:
 
     scenario = load_scenario(scenario_path)
     # compile / cache-load of the numba code, outside the measurement
-    t0 = time.perf_counter()
-    warm = PlantSession(scenario)
-    for _ in range(2 * warm.chunk_samples + 1):
-        warm.advance()
-    compile_s = time.perf_counter() - t0
+    import plant_sim.packing  # noqa: F401  (imported, not yet compiled: the warm-up alone is timed)
+
+    compile_s = warm_up(scenario_path)
+    cache_hits, cache_misses = numba_cache_counts()
 
     bus = send = None
     if bus_name:
@@ -79,6 +135,8 @@ def bench_ours(scenario_path: Path, bus_name: str | None, repeat: int) -> dict:
         "rtf": scenario.duration_s / best,
         "frames": frames,
         "compile_s": compile_s,
+        "numba_cache_hits": cache_hits,
+        "numba_compiled": cache_misses,
         "dt": session.dt,
         "name": scenario.name,
         "steering": scenario.inputs.steering_profile,
@@ -129,25 +187,41 @@ PEER_MISSING = "peer not installed: pip install '.[bench]'"
 
 
 def rows(ours: dict, peer: dict | None) -> tuple[list[dict], list[dict]]:
-    """Table rows and checks for tools/bench_all.py."""
-    row = {
-        "figure": "plant real-time factor vs CommonRoad MB",
+    """Table rows and checks for tools/bench_all.py: the ratio to CommonRoad MB, the real-time factor."""
+    versus = {
+        "figure": "plant (frames on) vs CommonRoad MB, same RK4 1 kHz",
         "unit": "x real time",
         "ours": ours["rtf"],
         "peer": None,
         "ratio": None,
-        "target": ">= 20x RT, >= 2x the peer",
+        "target": f">= {TARGET_RATIO:g}x CommonRoad MB",
         "met": None,
     }
     if peer is None:
-        row["peer_missing"] = PEER_MISSING
+        versus["peer_missing"] = PEER_MISSING
     else:
-        row.update(
-            peer=peer["rtf"],
-            ratio=ours["rtf"] / peer["rtf"],
-            met=ours["rtf"] >= 20.0 and ours["rtf"] / peer["rtf"] >= 2.0,
-        )
-    return [row], []
+        ratio = ours["rtf"] / peer["rtf"]
+        versus.update(peer=peer["rtf"], ratio=ratio, met=ratio >= TARGET_RATIO)
+    realtime = {
+        "figure": "plant real-time factor, frame emission on",
+        "unit": "x real time",
+        "ours": ours["rtf"],
+        "peer": None,
+        "ratio": None,
+        "target": f">= {TARGET_RTF:g}x real time",
+        "met": ours["rtf"] >= TARGET_RTF,
+    }
+    first = {
+        "figure": "plant numba first run (excluded above)",
+        "unit": "s",
+        "ours": ours["compile_s"],
+        "peer": None,
+        "ratio": None,
+        "target": "—",
+        "met": None,
+        "note": f"{ours['numba_compiled']} compiled, {ours['numba_cache_hits']} from the cache",
+    }
+    return [versus, realtime, first], []
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,11 +230,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--peer-duration", type=float, default=10.0, help="simulated seconds of the peer (default 10)")
     parser.add_argument("--bus", choices=("virtual",), help="also send every frame on a python-can bus")
     parser.add_argument("--repeat", type=int, default=3, help="runs of ours; the best is reported (default 3)")
+    parser.add_argument(
+        "--cold-compile", action="store_true", help="also time a first run with an empty numba cache (a subprocess)"
+    )
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON to PATH")
     args = parser.parse_args(argv)
 
     ours = bench_ours(args.scenario, args.bus, max(1, args.repeat))
-    print(f"numba compile/cache-load (excluded): {ours['compile_s']:.2f} s")
+    print(
+        f"numba first run (excluded): {ours['compile_s']:.2f} s, {ours['numba_compiled']} kernel(s) compiled, "
+        f"{ours['numba_cache_hits']} loaded from the cache"
+    )
+    if args.cold_compile:
+        ours["cold_compile_s"] = cold_compile(args.scenario)
+        print(f"numba first run with an empty cache (excluded): {ours['cold_compile_s']:.2f} s")
     print(
         f"ours : {ours['name']}, {ours['sim_s']:g} s simulated in {ours['wall_s']:.3f} s wall, "
         f"RK4 dt {ours['dt'] * 1e3:g} ms, {ours['frames']} frames emitted"
@@ -170,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     if importlib.util.find_spec("vehiclemodels") is None:  # the bench extra is not installed
         print(f"peer : {PEER_MISSING}")
         print(
-            f"target (>= 20x real time): {'met' if ours['rtf'] >= 20.0 else 'NOT met'}; the peer ratio is not measured"
+            f"target (>= {TARGET_RTF:g}x real time): {'met' if ours['rtf'] >= TARGET_RTF else 'NOT met'}; "
+            "the ratio to CommonRoad MB is not measured"
         )
     else:
         peer = bench_peer(args.peer_duration, ours["steering"], ours["dt"])
@@ -179,9 +263,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{peer['sim_s']:g} s simulated in {peer['wall_s']:.3f} s wall: {peer['rtf']:.1f}x real time"
         )
         ratio = ours["rtf"] / peer["rtf"]
-        print(f"ratio: ours / peer = {ratio:.2f}")
-        ok = ours["rtf"] >= 20.0 and ratio >= 2.0
-        print(f"targets (>= 20x real time, >= 2x the peer): {'met' if ok else 'NOT met'}")
+        print(f"ratio: ours / CommonRoad MB = {ratio:.2f}")
+        print(f"target >= {TARGET_RATIO:g}x CommonRoad MB: {'met' if ratio >= TARGET_RATIO else 'NOT met'}")
+        print(f"target >= {TARGET_RTF:g}x real time: {'met' if ours['rtf'] >= TARGET_RTF else 'NOT met'}")
     if args.json:
         table, checks = rows(ours, peer)
         raw = {k: v for k, v in ours.items() if k != "steering"}

@@ -324,14 +324,15 @@ class InputSchedule:
         """
         t = np.asarray(t, dtype=float)
         u = np.zeros((len(t), self.n_u))
-        u[:, self.col_torque] = self.torque(t)
+        if len(self.torque_t) == 1:
+            u[:, self.col_torque] = self.torque_nm[0]  # held: torque(t)'s rows, without building them
+        else:
+            u[:, self.col_torque] = self.torque(t)
         u[:, self.col_steer] = self.steering(t)
         if uniform is None:
             u[:, self.col_road] = self.road_height(t)
         else:
-            for col, road in zip(self.col_road, self.roads, strict=True):
-                if road.kind != "zero":  # a zero road's column stays 0
-                    u[:, col] = road.height_uniform(uniform[0], uniform[1], len(t))
+            self._time_roads(u, uniform, len(t))
         faults = self.scenario_faults(t)
         if bench is not None:
             faults += bench  # run-time bench faults add to the scenario's (documented precedence)
@@ -348,11 +349,18 @@ class InputSchedule:
         the time roads are evaluated on ``uniform = (t0, h)``, as :meth:`evaluate` does.
         """
         u = np.array(u_rows, dtype=float)
-        n = len(u)
-        for col, road in zip(self.col_road, self.roads, strict=True):
-            if road.kind != "zero":  # 0 in the rows already
-                u[:, col] = road.height_uniform(uniform[0], uniform[1], n)
+        self._time_roads(u, uniform, len(u))
         return u
+
+    def _time_roads(self, u: np.ndarray, uniform: tuple[float, float], n: int) -> None:
+        """Write the time roads' heights on the grid ``uniform = (t0, h)`` into ``u``; a zero road's
+        column is left as it is (0 in :meth:`evaluate`'s rows)."""
+        grid = None
+        for col, road in zip(self.col_road, self.roads, strict=True):
+            if road.kind != "zero":
+                if grid is None:
+                    grid = uniform[0] + uniform[1] * np.arange(n)  # _Road.height_uniform's grid, built once
+                u[:, col] = road.height(grid)
 
     def fill_roads(self, u: np.ndarray, path: np.ndarray) -> np.ndarray:
         """Road speed of every wheel (len(path), 4) after writing the distance roads' heights into ``u``.

@@ -7,9 +7,11 @@ time. It does no I/O; the ``plant-sim`` command and the bench (``plant_sim.bench
 the bus and the clock.
 
 How it stays fast. The numba RK4 (``plant_sim.model.integrate``) runs over *chunks* of
-several sample instants at once (``chunk_samples``, 20 x 5 ms by default), and the
-outputs, noise and quantisation of a chunk are computed vectorised; per sample the
-Python work is only the E2E encoding of the due frames. A bench command received
+several sample instants at once (``chunk_samples``, 20 x 5 ms by default), the
+outputs, noise and quantisation of a chunk are computed vectorised, and every frame of the
+chunk is packed in one compiled call (``plant_sim.packing``, E2E counter and CRC
+included); per sample :meth:`PlantSession.advance` only hands out the chunk's frames
+(``docs/plant.md#speed-the-frame-path``). A bench command received
 through :meth:`PlantSession.handle_frame` discards the rest of the chunk and the next
 chunk restarts from the state of the last emitted sample, so a run-time fault takes
 effect at the instant it is received, exactly as if the plant stepped one sample at a

@@ -256,6 +256,15 @@ class InputSchedule:
         self.fault_change = np.array([w[1] for w in windows], dtype=float)
         self.fault_start = np.array([w[2] for w in windows], dtype=float)
         self.fault_end = np.array([w[3] for w in windows], dtype=float)
+        self._windows = list(
+            zip(
+                self.fault_comp.tolist(),
+                self.fault_change.tolist(),
+                self.fault_start.tolist(),
+                self.fault_end.tolist(),
+                strict=True,
+            )
+        )
 
     def torque(self, t: np.ndarray) -> np.ndarray:
         """Motor torque (len(t), 4), N m: piecewise-linear interpolation, held at the ends."""
@@ -296,7 +305,12 @@ class InputSchedule:
     def scenario_faults(self, t: np.ndarray) -> np.ndarray:
         """Relative change per component (len(t), 8) from the scenario windows [start, end)."""
         out = np.zeros((len(t), len(COMPONENTS)))
-        for comp, change, start, end in zip(self.fault_comp, self.fault_change, self.fault_start, self.fault_end):
+        if not len(t) or not self._windows:
+            return out
+        t_lo, t_hi = float(t.min()), float(t.max())
+        for comp, change, start, end in self._windows:
+            if t_hi < start or t_lo >= end:
+                continue  # no time of t in the window: it would add 0.0 everywhere
             out[:, comp] += np.where((t >= start) & (t < end), change, 0.0)
         return out
 
@@ -310,13 +324,15 @@ class InputSchedule:
         """
         t = np.asarray(t, dtype=float)
         u = np.zeros((len(t), self.n_u))
-        u[:, self.col_torque] = self.torque(t)
+        if len(self.torque_t) == 1:
+            u[:, self.col_torque] = self.torque_nm[0]  # held: torque(t)'s rows, without building them
+        else:
+            u[:, self.col_torque] = self.torque(t)
         u[:, self.col_steer] = self.steering(t)
         if uniform is None:
             u[:, self.col_road] = self.road_height(t)
         else:
-            for col, road in zip(self.col_road, self.roads, strict=True):
-                u[:, col] = road.height_uniform(uniform[0], uniform[1], len(t))
+            self._time_roads(u, uniform, len(t))
         faults = self.scenario_faults(t)
         if bench is not None:
             faults += bench  # run-time bench faults add to the scenario's (documented precedence)
@@ -324,6 +340,27 @@ class InputSchedule:
         if self.speed_profile is not None:
             u[:, self.col_driver] = self.driver(t)
         return u
+
+    def resample(self, u_rows: np.ndarray, uniform: tuple[float, float]) -> np.ndarray:
+        """``evaluate(t, bench, uniform)`` from rows ``u_rows`` that :meth:`evaluate` gave at the same times ``t``
+        with the same ``bench`` (a subset of an RK4 table's rows, on another grid).
+
+        Every column but the time roads is an elementwise function of t, so it is taken over;
+        the time roads are evaluated on ``uniform = (t0, h)``, as :meth:`evaluate` does.
+        """
+        u = np.array(u_rows, dtype=float)
+        self._time_roads(u, uniform, len(u))
+        return u
+
+    def _time_roads(self, u: np.ndarray, uniform: tuple[float, float], n: int) -> None:
+        """Write the time roads' heights on the grid ``uniform = (t0, h)`` into ``u``; a zero road's
+        column is left as it is (0 in :meth:`evaluate`'s rows)."""
+        grid = None
+        for col, road in zip(self.col_road, self.roads, strict=True):
+            if road.kind != "zero":
+                if grid is None:
+                    grid = uniform[0] + uniform[1] * np.arange(n)  # _Road.height_uniform's grid, built once
+                u[:, col] = road.height(grid)
 
     def fill_roads(self, u: np.ndarray, path: np.ndarray) -> np.ndarray:
         """Road speed of every wheel (len(path), 4) after writing the distance roads' heights into ``u``.

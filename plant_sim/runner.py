@@ -7,9 +7,11 @@ time. It does no I/O; the ``plant-sim`` command and the bench (``plant_sim.bench
 the bus and the clock.
 
 How it stays fast. The numba RK4 (``plant_sim.model.integrate``) runs over *chunks* of
-several sample instants at once (``chunk_samples``, 20 x 5 ms by default), and the
-outputs, noise and quantisation of a chunk are computed vectorised; per sample the
-Python work is only the E2E encoding of the due frames. A bench command received
+several sample instants at once (``chunk_samples``, 20 x 5 ms by default), the
+outputs, noise and quantisation of a chunk are computed vectorised, and every frame of the
+chunk is packed in one compiled call (``plant_sim.packing``, E2E counter and CRC
+included); per sample :meth:`PlantSession.advance` only hands out the chunk's frames
+(``docs/plant.md#speed-the-frame-path``). A bench command received
 through :meth:`PlantSession.handle_frame` discards the rest of the chunk and the next
 chunk restarts from the state of the last emitted sample, so a run-time fault takes
 effect at the instant it is received, exactly as if the plant stepped one sample at a
@@ -159,6 +161,7 @@ class PlantSession:
             raise ValueError(f"chunk_samples: expected >= 1, got {chunk_samples}")
         self.chunk_samples = int(chunk_samples)
         self.inputs = InputSchedule(sc, model.INPUT_NAMES, wheelbase=self.vehicle.wheelbase)
+        self._tracks_active = self.inputs.tracks.active  # distance roads (fixed by the scenario)
         self.record_truth = record_truth
 
         # bench side
@@ -188,8 +191,9 @@ class PlantSession:
         )  # state at sample self.k (x0 before the first)
         self._chunk: dict[str, np.ndarray] | None = None
         self._chunk_k0 = 0  # sample index of chunk row 0
-        self._chunk_rows: list[list[float]] = []
+        self._chunk_frames: list[list[Frame]] = []  # the frames of each row of the chunk
         self._pos = 0  # next row of the chunk to emit
+        self._sent = 0  # rows of the chunk counted as sent by the sensor model (mark_sent)
         self._truth_parts: list[dict[str, np.ndarray]] = []
         self._bench_log: list[tuple[float, int, float, bool]] = []
 
@@ -209,6 +213,7 @@ class PlantSession:
 
     @property
     def frames_sent(self) -> dict[str, int]:
+        self._mark_sent()
         return dict(self.sensors.frames_sent)
 
     @property
@@ -239,14 +244,14 @@ class PlantSession:
         """
         if self.done:
             return []
-        if self._chunk is None or self._pos >= len(self._chunk_rows):
+        if self._chunk is None or self._pos >= len(self._chunk_frames):
             self._commit_truth()
             self._compute_chunk()
         j = self._pos
         self._pos += 1
         self.k = self._chunk_k0 + j
         self._x_last = self._chunk["x"][j]
-        return self.sensors.frames(self.k, self.time_of(self.k), self._chunk_rows[j])
+        return self._chunk_frames[j]
 
     def run(self) -> int:
         """Advance to the end without a bus; returns the number of frames emitted."""
@@ -274,7 +279,7 @@ class PlantSession:
                 half_step_times(step0, self.dt, n_steps), self.bench, uniform=(step0 * self.dt, 0.5 * self.dt)
             )
             tracks = self.inputs.tracks
-            if tracks.active:
+            if self._tracks_active:
                 # the distance the chunk can reach: at most 15 m/s^2 of acceleration (1.5 g), plus a margin;
                 # beyond the window the compiled step sums the waves exactly, so the bound only costs speed
                 span = n_steps * self.dt
@@ -291,23 +296,37 @@ class PlantSession:
         x = np.concatenate(x_rows) if len(x_rows) > 1 else np.ascontiguousarray(x_rows[0])
         k_idx = np.arange(k_first, k_first + n)
         t = k_idx * self.sensors.base_period_ms / 1000.0  # frame timestamps, as time_of(k)
-        # inputs at the sample instants, on the same half-step grid as the u_table rows
-        u = self.inputs.evaluate(
-            (2 * sps * k_idx) * (0.5 * self.dt), self.bench, uniform=(k_first * sps * self.dt, sps * self.dt)
-        )
-        road_speed = self.inputs.road_speed(t)
-        if self.inputs.tracks.active:
+        # inputs at the sample instants, on the same half-step grid as the u_table rows (they are its
+        # rows 2 sps k - 2 step0; only the time roads are evaluated again, on the sample grid)
+        uniform = (k_first * sps * self.dt, sps * self.dt)
+        if n_int > 0:
+            u = self.inputs.resample(u_table[2 * sps * k_idx - 2 * step0], uniform)
+        else:
+            u = self.inputs.evaluate((2 * sps * k_idx) * (0.5 * self.dt), self.bench, uniform=uniform)
+        if self._tracks_active:
             slope = self.inputs.fill_roads(u, x[:, model.IPATH])
-        out = model.outputs(x, u, self._p)
-        if self.inputs.tracks.active:
-            on_track = self.inputs.tracks.wheel_track >= 0
-            road_speed[:, on_track] = slope[:, on_track] * out["PathSpeed"][:, None]
+        if self.record_truth:
+            out = model.outputs(x, u, self._p)
+            road_speed = self.inputs.road_speed(t)
+            if self._tracks_active:
+                on_track = self.inputs.tracks.wheel_track >= 0
+                road_speed[:, on_track] = slope[:, on_track] * out["PathSpeed"][:, None]
+        else:  # the sensors' signals only; the road speeds and the extras are for the truth record
+            out = model.outputs(x, u, self._p, self.sensors.signal_names)
+            road_speed = None
         exact = self.sensors.exact_matrix(out, n)
         measured = self.sensors.measure(exact, k_first)
         self._chunk = {"t": t, "x": x, "u": u, "out": out, "measured": measured, "road_speed": road_speed}
-        self._chunk_rows = measured.tolist()
+        self._chunk_frames = self.sensors.chunk_frames(k_first, measured)
         self._chunk_k0 = k_first
         self._pos = 0
+        self._sent = 0
+
+    def _mark_sent(self) -> None:
+        """Tell the sensor model which of the chunk's frames went out (its alive counters move on)."""
+        if self._pos > self._sent:
+            self.sensors.mark_sent(self._chunk_k0 + self._sent, self._pos - self._sent)
+            self._sent = self._pos
 
     # ---- bench commands -------------------------------------------------------------------
     def handle_frame(self, frame: Frame) -> bool:
@@ -426,13 +445,16 @@ class PlantSession:
         """Forget the precomputed samples after the last emitted one (inputs changed)."""
         if self._chunk is not None:
             self._commit_truth()
+            self._mark_sent()
             self._chunk = None
-            self._chunk_rows = []
+            self._chunk_frames = []
             self._pos = 0
+            self._sent = 0
 
     # ---- truth ----------------------------------------------------------------------------
     def _commit_truth(self) -> None:
         """Keep the emitted rows of the current chunk for the truth record."""
+        self._mark_sent()
         if not self.record_truth or self._chunk is None or self._pos == 0:
             return
         n = self._pos
@@ -452,9 +474,10 @@ class PlantSession:
             **{key: c[key][n:] for key in ("t", "x", "u", "measured", "road_speed")},
             "out": {k: v[n:] for k, v in c["out"].items()},
         }
-        self._chunk_rows = self._chunk_rows[n:]
+        self._chunk_frames = self._chunk_frames[n:]
         self._chunk_k0 += n
         self._pos = 0
+        self._sent = 0
 
     def truth(self) -> Truth:
         """The ground truth of every sample emitted so far (needs ``record_truth=True``)."""

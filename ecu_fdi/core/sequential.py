@@ -107,6 +107,11 @@ class SequentialTests:
         np.fill_diagonal(share, False)
         self.other = share[self.h_comp][:, self.h_comp]
         self._rivals = np.flatnonzero(self.other.any(axis=1))  # hypotheses with competitors (the dampers')
+        # The pairwise CUSUMs are kept among the rivals only: no other pair is ever read (a
+        # margin looks at the pairs of `other`, which are all among them, and the record keeps them)
+        self._other_r = self.other[np.ix_(self._rivals, self._rivals)]
+        self._rival_pos = np.full(len(self.h_theta), -1, dtype=np.intp)
+        self._rival_pos[self._rivals] = np.arange(len(self._rivals))
         self.arl0_blocks = cfg.arl0_h * 3600.0 / block_s
         self.h_det = math.log(self.n_hyp * self.arl0_blocks)
         self.h_iso = cfg.isolation_llr
@@ -150,7 +155,7 @@ class SequentialTests:
         n = self.n_comp
         n_all = len(self.h_theta)
         self.S = np.zeros(n_all)
-        self.P = np.zeros((n_all, n_all))
+        self.P = np.zeros((len(self._rivals), len(self._rivals)))  # P[a, b]: rival a over rival b
         self.cp = np.zeros(n_all, dtype=np.int64)  # change point: block after S was last 0
         self.block = 0
         self.info = np.zeros(n)  # information since the cycle started
@@ -211,13 +216,14 @@ class SequentialTests:
         self.S = S
         self.block += 1
         P = self.P
-        P += llr[:, None] - llr[None, :]
+        llr_r = llr[self._rivals]
+        P += llr_r[:, None] - llr_r[None, :]
         np.maximum(P, 0.0, out=P)
         held = self.hold_until > self.block
         if held.any():  # just released: the end of a fault (and its filters' transient) is no evidence
             own = held[self.h_comp]
             S[own] = 0.0
-            P[own] = 0.0
+            P[own[self._rivals]] = 0.0
         self.cp = np.where(S <= 0.0, self.block, self.cp)
         self.info += info
         self.info_total += info
@@ -239,7 +245,9 @@ class SequentialTests:
         Sc = np.where(self.h_decide, S, -1.0).reshape(self.n_comp, -1)
         best = Sc.argmax(axis=1) + np.arange(self.n_comp) * Sc.shape[1]
         self.stat = Sc.max(axis=1) / self.h_det
-        margin = np.where(self.other[best], P[best], np.inf).min(axis=1)
+        pos = self._rival_pos[best]  # -1: a hypothesis without competitors, whose margin is infinite
+        rows = np.maximum(pos, 0)
+        margin = np.where(pos >= 0, np.where(self._other_r[rows], P[rows], np.inf).min(axis=1), np.inf)
         decide = (S[best] >= self.h_det) & (margin >= self.h_iso)
         if decide.any() and self.delta_body.any():
             # the uncertain body: a constant error of m, Ixx, Iyy within its bound biases the
@@ -270,7 +278,7 @@ class SequentialTests:
                 self.est[k] = self.est_sigma[k] = np.nan
                 own = self.h_comp == k
                 S[own] = 0.0
-                P[own] = 0.0
+                P[own[self._rivals]] = 0.0
                 self.cp[own] = self.block
                 self.hold_until[k] = self.block + self.n_hold
                 changed = True
@@ -320,12 +328,11 @@ class SequentialTests:
     def to_record(self) -> dict:
         """The evidence that outlives an operation cycle (JSON-able): every CUSUM, and the
         pairwise CUSUMs of the hypotheses that have competitors (the dampers')."""
-        r = self._rivals
         return {
             "version": 1,
             "hypotheses": [float(x) for x in self.h_theta],
             "S": [float(x) for x in self.S],
-            "P": [float(x) for x in self.P[np.ix_(r, r)].ravel()],
+            "P": [float(x) for x in self.P.ravel()],
         }
 
     def restore(self, record: dict) -> None:
@@ -356,7 +363,7 @@ class SequentialTests:
         ):
             raise ValueError("sequential evidence: the record is of other hypotheses or damaged")
         self.S = np.minimum(S, max(self.h_det - self.h_iso, 0.0))
-        self.P[np.ix_(r, r)] = P.reshape(len(r), len(r))
+        self.P[:] = P.reshape(len(r), len(r))
 
     # -- what the bench's bound needs ----------------------------------------------------
 

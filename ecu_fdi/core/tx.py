@@ -220,6 +220,11 @@ class Transmitter:
         self.load_states = value_table(db, "FDI_Load", "LoadState")
         self._rr_dtc = 0
         self._rr_res = 0
+        # signal names, spelled once (the frames of every tick look them up)
+        self._fault_names = tuple(f"Fault_{name}" for name in COMPONENTS)
+        self._alarm_names = tuple((f"ResAlarm_{j + 1}", f"ResNotCompleted_{j + 1}") for j in range(len(RESIDUALS)))
+        self._comm_names = tuple(f"CommLost_{node}" for node in SENSOR_NODES)
+        self._res_names = tuple((f"Res{j + 1}_Value", f"Res{j + 1}_Threshold") for j in range(len(RESIDUALS)))
 
     def status_due(self, tick: int) -> bool:
         """True if the FDI_Status frame goes out at ``tick``."""
@@ -296,22 +301,22 @@ class Transmitter:
                 "OverrunCount": float(min(overrun_count, 255)),
                 "ActiveDtcCount": float(len(active)),
             }
-            for name, flag in zip(COMPONENTS, component_flags, strict=True):
-                sig[f"Fault_{name}"] = float(flag)
-            for j in range(len(RESIDUALS)):
-                sig[f"ResAlarm_{j + 1}"] = float(bool(alarms[j]))
-                sig[f"ResNotCompleted_{j + 1}"] = float(not completed[j])
-            for k, node in enumerate(SENSOR_NODES):
-                sig[f"CommLost_{node}"] = float(node_status[k] != NodeStatus.OK)
+            for name, flag in zip(self._fault_names, component_flags, strict=True):
+                sig[name] = float(flag)
+            for j, (alarm, not_completed) in enumerate(self._alarm_names):
+                sig[alarm] = float(bool(alarms[j]))
+                sig[not_completed] = float(not completed[j])
+            for k, name in enumerate(self._comm_names):
+                sig[name] = float(node_status[k] != NodeStatus.OK)
             frames.append(self._frame(self._status, t, self._clip_status(sig)))
         if tick % self._res_every == 0:
             j = self._rr_res
             self._rr_res = (j + 1) % len(RESIDUALS)
-            n = j + 1
+            value, threshold = self._res_names[j]
             sig = {
-                "ResIndex": float(n),
-                f"Res{n}_Value": float(residuals[j]),
-                f"Res{n}_Threshold": float(thresholds[j]),
+                "ResIndex": float(j + 1),
+                value: float(residuals[j]),
+                threshold: float(thresholds[j]),
                 "Res_TestStat": float(stats[j]) if np.isfinite(stats[j]) else 0.0,
                 "Res_Alarm": float(bool(alarms[j])),
                 "Res_NotCompleted": float(not completed[j]),

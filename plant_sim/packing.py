@@ -21,8 +21,7 @@ cantools path. ``tests/test_plant_fastpath.py`` checks the bytes against the ref
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -134,37 +133,6 @@ def _pack(
     return out
 
 
-_FRAME_FIELDS = (
-    ("timestamp", dataclasses.MISSING),
-    ("arbitration_id", dataclasses.MISSING),
-    ("data", dataclasses.MISSING),
-    ("is_extended_id", False),
-    ("is_remote_frame", False),
-    ("is_error_frame", False),
-    ("channel", None),
-    ("is_fd", False),
-)
-
-
-def _slot_setters() -> tuple[Callable, ...] | None:
-    """The slot setters of :class:`Frame`'s fields, if it is the frozen slotted dataclass of
-    ``_FRAME_FIELDS`` without a ``__post_init__`` (None otherwise: then frames are built by ``Frame()``).
-
-    Setting the slots of ``object.__new__(Frame)`` gives the object ``Frame(t, id, data, ext)``
-    builds, without the Python call of the dataclass ``__init__`` and its eight
-    ``object.__setattr__`` (about half the cost of a frame here).
-    """
-    if not dataclasses.is_dataclass(Frame) or "__post_init__" in vars(Frame) or "__slots__" not in vars(Frame):
-        return None
-    got = tuple((f.name, f.default) for f in dataclasses.fields(Frame))
-    if got != _FRAME_FIELDS or not Frame.__dataclass_params__.frozen:
-        return None
-    return tuple(vars(Frame)[name].__set__ for name, _ in _FRAME_FIELDS)
-
-
-_SETTERS = _slot_setters()
-
-
 class ChunkPacker:
     """Frames of the sensor messages for a chunk of samples (see the module docstring).
 
@@ -212,31 +180,11 @@ class ChunkPacker:
         phases, period, base = self._phases, self._period, self.base_period_ms
         out = []
         f = 0
-        if _SETTERS is None:
-            for k in range(k0, k0 + len(measured)):
-                t = k * base / 1000.0
-                row = []
-                for fid, ext, dlc in phases[k % period]:
-                    row.append(Frame(t, fid, blob[f : f + dlc], ext))
-                    f += 8
-                out.append(row)
-            return out
-        new, frame_cls = object.__new__, Frame
-        s_t, s_id, s_data, s_ext, s_rtr, s_err, s_ch, s_fd = _SETTERS
         for k in range(k0, k0 + len(measured)):
             t = k * base / 1000.0
             row = []
             for fid, ext, dlc in phases[k % period]:
-                fr = new(frame_cls)  # Frame(t, fid, data, ext), see _slot_setters
-                s_t(fr, t)
-                s_id(fr, fid)
-                s_data(fr, blob[f : f + dlc])
-                s_ext(fr, ext)
-                s_rtr(fr, False)
-                s_err(fr, False)
-                s_ch(fr, None)
-                s_fd(fr, False)
-                row.append(fr)
+                row.append(Frame(t, fid, blob[f : f + dlc], ext))
                 f += 8
             out.append(row)
         return out

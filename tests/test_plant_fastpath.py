@@ -13,7 +13,6 @@ import pytest
 from ecu_fdi.contract.dbc import default_database
 from ecu_fdi.contract.e2e import Protector
 from ecu_fdi.contract.frame import Frame
-from plant_sim import packing
 from plant_sim.packing import pack_layout
 from plant_sim.runner import PlantSession
 from plant_sim.scenario import scenario_from_table
@@ -115,16 +114,6 @@ def test_the_counters_stay_right_when_bench_commands_cut_chunks_short():
     assert sum(e.applied for e in session.bench_events) == 2
     assert sum(e.applied for e in session.sensor_events) == 4
     assert got == reference_frames(session)
-
-
-def test_frames_built_by_their_slots_are_frames_built_by_frame(monkeypatch):
-    sc = scenario(duration=0.8)
-    assert packing._SETTERS is not None  # Frame is the frozen slotted dataclass the packer knows
-    by_slots = run(PlantSession(sc))
-    monkeypatch.setattr(packing, "_SETTERS", None)
-    by_init = run(PlantSession(sc))
-    assert by_slots == by_init
-    assert all(type(f) is Frame and repr(f) == repr(g) and hash(f) == hash(g) for f, g in zip(by_slots, by_init))
 
 
 def test_the_cantools_path_is_kept_for_a_layout_the_packer_does_not_know(monkeypatch):

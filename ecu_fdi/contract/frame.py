@@ -6,14 +6,20 @@ edges (bus and log I/O), through :func:`from_message` and :func:`to_message`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import can
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, init=False)
 class Frame:
-    """One CAN frame: timestamp (s), id, payload and flags (``is_fd``: a CAN FD frame)."""
+    """One CAN frame: timestamp (s), id, payload and flags (``is_fd``: a CAN FD frame).
+
+    Immutable (frozen), compared and hashed by value, ``dataclasses.replace``-able. Its
+    ``__init__`` (below the class) fills the slots through their descriptors: the frozen
+    dataclass's own goes through ``object.__setattr__`` per field, twice the cost, and every
+    frame the plant sends and the ECU reads is built once.
+    """
 
     timestamp: float
     arbitration_id: int
@@ -27,6 +33,38 @@ class Frame:
     @property
     def dlc(self) -> int:
         return len(self.data)
+
+
+def _frame_init():
+    set_ts, set_id, set_data, set_ext, set_rtr, set_err, set_ch, set_fd = (
+        Frame.__dict__[f.name].__set__ for f in fields(Frame)
+    )
+
+    def __init__(  # noqa: N807 - Frame's constructor
+        self,
+        timestamp: float,
+        arbitration_id: int,
+        data: bytes,
+        is_extended_id: bool = False,
+        is_remote_frame: bool = False,
+        is_error_frame: bool = False,
+        channel: str | None = None,
+        is_fd: bool = False,
+    ) -> None:
+        set_ts(self, timestamp)
+        set_id(self, arbitration_id)
+        set_data(self, data)
+        set_ext(self, is_extended_id)
+        set_rtr(self, is_remote_frame)
+        set_err(self, is_error_frame)
+        set_ch(self, channel)
+        set_fd(self, is_fd)
+
+    __init__.__qualname__ = "Frame.__init__"
+    return __init__
+
+
+Frame.__init__ = _frame_init()  # type: ignore[method-assign]
 
 
 def from_message(msg: can.Message) -> Frame:

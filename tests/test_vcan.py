@@ -481,6 +481,8 @@ def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
     assert env["MY_SETTING"] == "x y" and env["HOME"] == "/home/u"
     assert not {"DISPLAY", "TMPDIR", "SSH_AUTH_SOCK", "MAKEFLAGS", "BASH_FUNC_f%%"} & env.keys()
     assert env[vm.MARKER_ENV] == "1" and env["PATH"].endswith("/usr/bin:/bin")
+    assert env["ECU_FDI_NO_JIT"] == "1"  # the kernels' Python twins in the emulator, unless the host says 0
+    assert with_vcan.guest_env({**host, "ECU_FDI_NO_JIT": "0"}, vm.PROJECT_ROOT)["ECU_FDI_NO_JIT"] == "0"
     assert "NO_COLOR" not in env
     assert with_vcan.guest_env(host, vm.PROJECT_ROOT, host_tty=False)["NO_COLOR"] == "1"  # a log, not a terminal
     assert "NO_COLOR" not in with_vcan.guest_env({**host, "FORCE_COLOR": "1"}, vm.PROJECT_ROOT, host_tty=False)

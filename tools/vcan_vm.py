@@ -734,6 +734,11 @@ def guest_environment(
     env["XDG_CACHE_HOME"] = "/tmp/.cache"
     env["MPLCONFIGDIR"] = "/tmp/.matplotlib"
     env["PYTHONUNBUFFERED"] = "1"
+    # the ECU's kernels run as their Python twins in the emulator (the same frames,
+    # ecu_fdi/core/jit.py): numba compiles them afresh for the emulated CPU in every new
+    # cache, seconds of work 20x slowed that would stall an ECU's first ticks;
+    # ECU_FDI_NO_JIT=0 on the host keeps them compiled
+    env["ECU_FDI_NO_JIT"] = host_env.get("ECU_FDI_NO_JIT", "1")
     env[MARKER_ENV] = "1"
     env.update(extra or {})
     return env

@@ -95,6 +95,7 @@ class SensorMonitor:
         self.still_ticks = max(1, int(round(0.03 / dt)))  # 30 ms
         self._vx = CHANNEL_INDEX["BodyVx"]
         self.reset()
+        warm()  # the kernels compiled (or loaded from their cache) now, not at a live tick
 
     def reset(self) -> None:
         n = len(CHANNELS)
@@ -176,6 +177,7 @@ class BiasMonitor:
         d = OFFSET_DIRECTIONS
         self._pinv = d / (d * d).sum(axis=0)  # column-wise least squares: delta_i = d_i . b / |d_i|^2
         self.reset()
+        warm()  # the kernels compiled (or loaded from their cache) now, not at a live tick
 
     def reset(self) -> None:
         self.mean = np.zeros(7)
@@ -304,3 +306,41 @@ def _bias_fit(dm, delta, directions, thr, small, convicted, result):
         fits = abs(delta[c]) > thr and rest < 0.5 * thr and small[c]
         convicted[c] = fits
         result[c] = _FAILED if fits else (_PASSED if damper_clear else _NC)
+
+
+_warm = False
+
+
+def warm() -> None:
+    """Compile (or load from the cache) this module's kernels once per process, on throwaway
+    arrays of the types the monitors pass: a live ECU builds its monitors before its schedule
+    starts, and the first call of a numba kernel can take seconds (much more in an emulator)."""
+    global _warm
+    if _warm:
+        return
+    _warm = True
+    n = len(CHANNELS)
+    f, b, i = np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=np.int64)
+    _stuck_step(
+        f,
+        b,
+        b,
+        b,
+        f,
+        0,
+        1.0,
+        0,
+        1,
+        1,
+        f.copy(),
+        f.copy(),
+        i,
+        b.copy(),
+        b.copy(),
+        np.zeros(n, np.int8),
+        b.copy(),
+        b.copy(),
+    )
+    x, m, k = np.zeros(7), np.zeros(7, dtype=bool), np.zeros(7, dtype=np.int64)
+    _bias_step(x, m, 0.1, 1, 1, np.ones(7), x.copy(), x.copy(), k, m.copy(), m.copy(), m.copy(), m.copy())
+    _bias_fit(np.zeros(3), np.zeros(4), OFFSET_DIRECTIONS, 1.0, m, np.zeros(4, dtype=bool), np.zeros(4, dtype=np.int8))

@@ -53,7 +53,9 @@ examples:
 
 DIR gets summary.md (read it first), summary.json, runs.jsonl (one line per run: parameters,
 seed, outcome), for a fleet cars.jsonl (one line per car: tolerance, learned vs true) and PNG
-plots (with matplotlib: pip install '.[plot]').
+plots (with matplotlib: pip install '.[plot]'). At the end it prints the campaign's throughput:
+the driving time the plant simulated (runs that completed, a fleet's learning drives and
+follow-up drives included), the wall time, simulated hours per wall hour, and the workers.
 
 exit status: 0 all runs completed (whatever their verdicts), 1 some runs failed (listed in
 summary.md), 2 bad input (spec, options, output folder, unreachable scheduler), 130 interrupted
@@ -176,6 +178,50 @@ def _rerun_command(spec_arg: str, index: int) -> str:
     return f"fdi-campaign {spec_arg} --only {index} --out rerun-{index}"
 
 
+def simulated_seconds(records: list[dict], spec=None, cars: list[dict] | None = None) -> float:
+    """Driving time the plant simulated for these records, in simulated seconds.
+
+    A campaign run that completed simulated the spec's ``duration_s``; a fleet trip its own
+    ``params["duration_s"]`` plus its follow-up drives (``outcome["episode"]["follow_ups"]``);
+    a fleet car learned with ``[learn] method = "ecu"`` its learning drive
+    (``params["learn_drive"]["duration_s"]``, also when the learning did not adopt a baseline;
+    ``"truth"`` and ``"nominal"`` drive nothing). A run that failed counts nothing: how far
+    its plant got is not recorded. With ``--sweep`` the plant drives each run once (its frames
+    are replayed into one ECU per factor): counted once.
+    """
+    total = 0.0
+    for r in records:
+        if r.get("status") != "ok":
+            continue
+        params = r.get("params") or {}
+        duration = params.get("duration_s", getattr(spec, "duration_s", None))
+        if duration is None:
+            raise ValueError(f"run {r.get('index')}: no duration (give the campaign spec)")
+        total += float(duration)
+        episode = (r.get("outcome") or {}).get("episode") or {}
+        total += sum(float(f["duration_s"]) for f in episode.get("follow_ups", []))
+    for c in cars or []:
+        if c.get("status") in ("ok", "not_learned") and (c.get("learn") or {}).get("method") == "ecu":
+            total += float(c["params"]["learn_drive"]["duration_s"])
+    return total
+
+
+def throughput_line(sim_s: float, wall_s: float, workers: int | None, scheduler: str | None) -> str:
+    """The run's throughput: simulated driving hours per wall hour, and where it ran."""
+    from plant_sim.bench.campaign.execute import default_workers
+
+    where = (
+        f"Dask scheduler {scheduler}"
+        if scheduler
+        else f"{workers} worker{'s' if workers != 1 else ''} on {default_workers()} CPU(s)"
+    )
+    rate = f"{sim_s / wall_s:.1f}" if wall_s > 0 else "—"
+    return (
+        f"fdi-campaign: throughput: {sim_s:.1f} s = {sim_s / 3600.0:.4f} h simulated driving in {wall_s:.1f} s = "
+        f"{wall_s / 3600.0:.4f} h wall: {rate} sim-h per wall-h ({where})"
+    )
+
+
 def _main(args: argparse.Namespace) -> int:
     require_extra("fdi-campaign", "bench", "numba", "tqdm", "threadpoolctl")
     from plant_sim.bench.campaign.execute import default_workers, run_campaign
@@ -279,6 +325,7 @@ def _main(args: argparse.Namespace) -> int:
         f"{failures} failed; report: {out / 'summary.md'}",
         file=sys.stderr,
     )
+    print(throughput_line(simulated_seconds(records, spec), wall, timing["workers"], args.scheduler), file=sys.stderr)
     for name in result.get("files", []):
         print(f"  {name}", file=sys.stderr)
     if args.plot_runs and not interrupted:
@@ -394,6 +441,10 @@ def _fleet_main(args, spec, indices, factors, workers, out: Path, runs_path: Pat
         f"fdi-campaign: {len(cars)} cars and {len(records)} trips in {wall:.1f} s "
         f"(learning {'—' if learn_s is None else f'{learn_s:.1f} s'}), {failures} trips failed; "
         f"report: {out / 'summary.md'}",
+        file=sys.stderr,
+    )
+    print(
+        throughput_line(simulated_seconds(records, spec, cars), wall, timing["workers"], args.scheduler),
         file=sys.stderr,
     )
     for name in [*result.get("files", []), str(cars_path)]:

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Benchmark: campaign throughput in runs per minute, with 1 and 2 workers.
+"""Benchmark: campaign throughput in runs per minute and simulated hours per wall hour, with 1 and 2 workers.
 
 Runs the same runs of a campaign spec (default ``campaigns/smoke.toml``; ``--runs N``: its
 first N indices) twice through :func:`plant_sim.bench.campaign.execute.run_campaign`: with
@@ -12,7 +12,10 @@ process pool). Each figure is the wall time of the whole ``run_campaign`` call:
   and forking the two workers), as a user of ``fdi-campaign --workers 2`` pays it.
 
 Scaling = runs/min with 2 workers over runs/min with 1 (target >= 1.8x on 2 cores, see
-docs/architecture.md#performance-targets). On a shared machine others' load caps it, so the
+docs/architecture.md#performance-targets). Throughput = the driving time the runs simulated
+(``fdi-campaign``'s count: :func:`plant_sim.bench.campaign.cli.simulated_seconds`, the runs
+that completed) over the wall time, in simulated hours per wall hour (target >= 200 with
+2 workers on 2 cores); it is also printed for 1 worker. On a shared machine others' load caps it, so the
 machine's own 2-process scaling (two CPU-bound loops at once against one) is measured just
 before and just after the 2-worker run and printed next to it. The two executions must
 give identical records (``json.dumps(.., sort_keys=True)`` equal) and no run may fail:
@@ -34,6 +37,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SPEC = ROOT / "campaigns" / "smoke.toml"
 TARGET_SCALING = 1.8
+#: simulated driving hours per wall hour with 2 workers on 2 cores
+TARGET_SIM_H = 200.0
 #: iterations of the parallel-ceiling probe (about 0.3 s of pure Python)
 BURN_LOOPS = 6_000_000
 
@@ -72,6 +77,7 @@ def timed_campaign(spec, indices: list[int], workers: int) -> tuple[float, list[
 
 
 def bench(spec_path: Path, runs: int | None) -> dict:
+    from plant_sim.bench.campaign.cli import simulated_seconds
     from plant_sim.bench.campaign.execute import default_workers
     from plant_sim.bench.campaign.run import execute
     from plant_sim.bench.campaign.spec import load_spec
@@ -94,6 +100,7 @@ def bench(spec_path: Path, runs: int | None) -> dict:
         if r["status"] != "ok":
             failed.setdefault(r["index"], r)  # a run that fails in both executions counts once
     errors = [failed[i] for i in sorted(failed)]
+    sim_1, sim_2 = simulated_seconds(rec1, spec), simulated_seconds(rec2, spec)
     return {
         "spec": str(spec_path),
         "name": spec.name,
@@ -106,6 +113,10 @@ def bench(spec_path: Path, runs: int | None) -> dict:
         "rpm_1": 60.0 * n / t1,
         "rpm_2": 60.0 * n / t2,
         "scaling": t1 / t2,
+        "sim_s_1": sim_1,
+        "sim_s_2": sim_2,
+        "sim_h_per_h_1": sim_1 / t1,
+        "sim_h_per_h_2": sim_2 / t2,
         "ceiling_before": ceiling[0],
         "ceiling_after": ceiling[1],
         "load_start": load0,
@@ -137,6 +148,17 @@ def rows(r: dict) -> tuple[list[dict], list[dict]]:
             "note": f"machine ceiling {min(r['ceiling_before'], r['ceiling_after']):.2f}.."
             f"{max(r['ceiling_before'], r['ceiling_after']):.2f}x",
         },
+        {
+            "figure": "campaign, simulated hours per wall hour, 2 cores",
+            "unit": "sim-h/wall-h",
+            "ours": r["sim_h_per_h_2"],
+            "peer": None,
+            "ratio": r["sim_h_per_h_2"] / TARGET_SIM_H,
+            "target": f">= {TARGET_SIM_H:g}" + ("" if r["cpus"] >= 2 else f" (here {r['cpus']} CPU)"),
+            "met": r["sim_h_per_h_2"] >= TARGET_SIM_H,
+            "note": f"ratio to the target; {r['name']}, {r['runs']} runs of {r['duration_s']:g} s; "
+            f"1 worker {r['sim_h_per_h_1']:.1f}",
+        },
     ]
     checks = [
         {
@@ -163,20 +185,27 @@ def main(argv: list[str] | None = None) -> int:
     except (FdiError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    sim = r["runs"] * r["duration_s"]
     print(
         f"spec: {r['spec']} ({r['name']}), runs 0..{r['runs'] - 1} of {r['duration_s']:g} s each; "
         f"{r['cpus']} CPU(s) available"
     )
     print(f"warm-up run in this process (imports, numba cache-load; excluded): {r['warmup_s']:.2f} s")
-    print(f"1 worker : {r['wall_1']:7.2f} s wall, {r['rpm_1']:7.1f} runs/min ({sim / r['wall_1']:.1f}x real time)")
     print(
-        f"2 workers: {r['wall_2']:7.2f} s wall, {r['rpm_2']:7.1f} runs/min ({sim / r['wall_2']:.1f}x real time), "
-        "pool start-up included"
+        f"1 worker : {r['wall_1']:7.2f} s wall, {r['rpm_1']:7.1f} runs/min, {r['sim_h_per_h_1']:6.1f} sim-h per "
+        f"wall-h ({r['sim_s_1']:g} s simulated)"
+    )
+    print(
+        f"2 workers: {r['wall_2']:7.2f} s wall, {r['rpm_2']:7.1f} runs/min, {r['sim_h_per_h_2']:6.1f} sim-h per "
+        f"wall-h ({r['sim_s_2']:g} s simulated), pool start-up included"
     )
     print(
         f"scaling  : {r['scaling']:.2f}x (target >= {TARGET_SCALING}x on 2 cores: "
         f"{'met' if r['scaling'] >= TARGET_SCALING else 'NOT met'})"
+    )
+    print(
+        f"throughput: {r['sim_h_per_h_2']:.1f} sim-h per wall-h with 2 workers (target >= {TARGET_SIM_H:g} on 2 "
+        f"cores: {'met' if r['sim_h_per_h_2'] >= TARGET_SIM_H else 'NOT met'}; "
+        f"{r['sim_h_per_h_2'] / TARGET_SIM_H:.2f}x the target)"
     )
     print(
         f"machine  : 2 CPU-bound processes vs 1 scale {r['ceiling_before']:.2f}x just before the 2-worker run, "

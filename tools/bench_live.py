@@ -19,8 +19,8 @@ computes many times slower). The figures:
   (the VM), then scaled to native by the emulator's **slowdown**: the CPU time of the same
   CPU-bound reference, the ECU's offline replay (``ecu_fdi.shell.replay``, in-process) of
   tests/golden/plant_short.log (2 s, 400 ticks), inside (once just before the live run,
-  once just after: their mean) over natively on this machine (median of 3, just before
-  the VM boots). Native share = VM share / slowdown; target <= 5 %
+  once just after: their mean) over natively on this machine (the median of 3 just
+  before the VM boots and 3 just after it ends). Native share = VM share / slowdown; target <= 5 %
   (docs/architecture.md#performance-targets). Where vcan0 is native the slowdown is
   measured too (about 1). A second estimate scales the ECU's system time apart, by the
   slowdown of a kernel-bound reference (AF_UNIX datagrams sent and received in-process):
@@ -396,6 +396,14 @@ def host(args: argparse.Namespace) -> int:
     )
     with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
         res, why = run_inside(args, Path(tmp))
+    if res is not None:  # the host's load moves while the VM runs: the native reference again, after it
+        native += reference_cpu_s(args.repeat)
+        native_sys += [syscall_reference_cpu_s() for _ in range(args.repeat)]
+        print(
+            f"host: reference natively after the VM: {', '.join(f'{t:.3f}' for t in native[args.repeat :])} s CPU; "
+            f"median of all {statistics.median(native):.3f} s",
+            flush=True,
+        )
     r = figures(native, native_sys, res, why)
     if "native_share_pct" in r:
         live = r["live"]

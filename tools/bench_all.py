@@ -8,17 +8,26 @@ Runs, each as a subprocess (so numba, the GC and the pool of one do not colour a
   replay    tools/bench_replay.py    ecu-fdi replay all-in vs a bare can.LogReader loop
   kalman    tools/bench_kalman.py    the ECU's vectorised Kalman bank vs filterpy's KalmanFilter
                                      over the same 20 channels (estimates checked equal)
-  campaign  tools/bench_campaign.py  campaign runs/min with 1 and 2 workers (records checked equal)
+  campaign  tools/bench_campaign.py  campaign runs/min with 1 and 2 workers (records checked equal),
+                                     and simulated driving hours per wall hour with 2 workers
+  live      tools/bench_live.py      the live ECU's CPU share of one core at 200 Hz on vcan0 with the
+                                     plant's full frame load: measured through tools/with-vcan (in
+                                     the emulated kernel here), scaled to native by the emulator's
+                                     measured slowdown (both shown)
 
 Each benchmark's own lines are shown as it runs; at the end one table gives, per figure,
 ours, the peer, the ratio, the target and whether it is met. Ratio: ours' speed over the
-peer's (> 1: ours is faster; for the campaign, the scaling from 1 to 2 workers). A peer
-that is not installed (the `bench` extra: pip install '.[bench]') is reported in its row.
+peer's (> 1: ours is faster; for the campaign, the scaling from 1 to 2 workers); a figure
+with no peer (campaign sim-h per wall-h, live ECU CPU share) has its ratio to the target,
+>= 1 when met. A peer that is not installed (the `bench` extra: pip install '.[bench]') is
+reported in its row, as is a live ECU figure with no vcan0 to be had.
 
-About 1.5 minutes on the idle 2-core reference machine (--quick: about 30 s). Figures vary
-with the machine's load. Exit status: 0 when every benchmark ran (a target not met is a
-figure, not a failure); 1 when a benchmark crashed or one of its correctness checks
-failed (a speed compared against a different answer is not a figure).
+About 1.5 minutes on the idle 2-core reference machine without live (--quick: about 30 s);
+live adds a few minutes in the emulated kernel (VM boot, imports over 9p, an 80 s run at
+--time-scale 20; --quick: a 2 s scenario). Figures vary with the machine's load. Exit
+status: 0 when every benchmark ran (a target not met is a figure, not a failure; nor is a
+figure that cannot be had here); 1 when a benchmark crashed or one of its correctness
+checks failed (a speed compared against a different answer is not a figure).
 
     .venv/bin/python tools/bench_all.py [--quick] [--only NAME ...]
 """
@@ -43,6 +52,7 @@ BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "replay": ("bench_replay.py", [], ["--repeat", "1"]),
     "kalman": ("bench_kalman.py", [], ["--steps", "1000", "--repeat", "1"]),
     "campaign": ("bench_campaign.py", [], ["--runs", "12"]),
+    "live": ("bench_live.py", [], ["--quick"]),
 }
 HEADER = ("figure", "unit", "ours", "peer", "ratio", "target", "result")
 
@@ -129,7 +139,9 @@ def print_table(rows: list[tuple[str, ...]]) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
-        "--quick", action="store_true", help="smaller sizes (fewer repeats, a shorter peer run, 12 campaign runs)"
+        "--quick",
+        action="store_true",
+        help="smaller sizes (fewer repeats, a shorter peer run, 12 campaign runs, a 2 s live run)",
     )
     ap.add_argument(
         "--only",
@@ -159,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(
         f"All figures ({time.perf_counter() - t0:.0f} s; ratio = ours' speed / the peer's, "
-        "> 1: ours faster; campaign: 2 workers / 1):"
+        "> 1: ours faster; campaign: 2 workers / 1; no peer: figure vs target, >= 1 met):"
     )
     print_table(table_rows(results))
     checks = [c for res in results for c in res["checks"]]

@@ -203,6 +203,12 @@ def live_run(scenario: Path, scale: float, tmp: Path) -> dict:
             share_at_scale_pct=100.0 * cpu / wall,  # of one core, at --time-scale X
             share_200hz_pct=100.0 * cpu / ticks / DT,  # of one core, were it to keep 200 Hz real time here
         )
+        # steady? the CPU per tick of each half of the window (a start-up cost that leaked in,
+        # numba's cache-load at the first tick for one, shows as a first half dearer than the second)
+        start, end = stamp0 + SKIP_START_S * scale, stamp0 + (duration - SKIP_END_S) * scale
+        halves = [window(samples, start, (start + end) / 2), window(samples, (start + end) / 2, end)]
+        if all(h is not None and h[0] > 0 for h in halves):
+            out["halves_cpu_per_tick_ms"] = [1e3 * (h[1] + h[2]) / (h[0] / (DT * scale)) for h in halves]
     return out
 
 
@@ -258,6 +264,9 @@ def show_live(live: dict) -> None:
         f"{live['share_at_scale_pct']:.1f} % of one core at --time-scale {live['time_scale']:g}, "
         f"{live['share_200hz_pct']:.1f} % at 200 Hz real time"
     )
+    if "halves_cpu_per_tick_ms" in live:
+        first, second = live["halves_cpu_per_tick_ms"]
+        print(f"inside: CPU per tick in the window's first half {first:.3f} ms, second half {second:.3f} ms")
 
 
 # =========================================================================================
@@ -337,7 +346,12 @@ def rows(r: dict) -> tuple[list[dict], list[dict]]:
                 "target": "—",
                 "met": None,
                 "note": f"{live['window_ticks']:.0f} ticks at --time-scale {live['time_scale']:g}, "
-                f"{live['ecu_overruns']} overruns; emulator slowdown {r['slowdown']:.1f}x",
+                f"{live['ecu_overruns']} overruns; emulator slowdown {r['slowdown']:.1f}x"
+                + (
+                    "; ms per tick, window halves {:.1f}, {:.1f}".format(*live["halves_cpu_per_tick_ms"])
+                    if "halves_cpu_per_tick_ms" in live
+                    else ""
+                ),
             }
         )
     if "native_share_pct" not in r:

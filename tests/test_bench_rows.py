@@ -120,3 +120,30 @@ def test_a_process_cpu_time_is_read_and_a_gone_process_has_none():
     child = subprocess.Popen([sys.executable, "-c", "pass"])
     child.wait()
     assert bench_live.proc_cpu_s(child.pid) is None
+
+
+def _samples(rate_of, t_end: float, step: float = 0.25) -> list[tuple[float, float, float]]:
+    """CPU samples of a process using ``rate_of(t)`` of a core (90 % user, 10 % system)."""
+    out, cpu, t = [], 0.0, 0.0
+    while t <= t_end + 1e-9:
+        out.append((t, 0.9 * cpu, 0.1 * cpu))
+        cpu += rate_of(t) * step
+        t += step
+    return out
+
+
+def test_a_steady_window_is_taken_whole():
+    # --time-scale 20: one tick is 0.1 s wall; 30 % of a core = 30 ms per tick
+    f = bench_live.steady_figures(_samples(lambda t: 0.3, 100.0), 0.0, 4.0, 20.0)
+    assert f["window_from"] == "whole" and f["window_start_ecu_s"] == pytest.approx(bench_live.SKIP_START_S)
+    assert f["cpu_per_tick_ms"] == pytest.approx(30.0)
+    assert f["share_200hz_pct"] == pytest.approx(600.0) and f["share_at_scale_pct"] == pytest.approx(30.0)
+    assert f["halves_cpu_per_tick_ms"] == pytest.approx([30.0, 30.0])
+
+
+def test_a_start_up_cost_leaking_into_the_window_leaves_its_second_half():
+    # a core's worth until 30 s wall (ECU time 1.5 s: numba's cache-load at the first tick), then 30 %
+    f = bench_live.steady_figures(_samples(lambda t: 1.0 if t < 30.0 else 0.3, 100.0), 0.0, 4.0, 20.0)
+    assert f["window_from"] == "second half"
+    assert f["halves_cpu_per_tick_ms"][0] > bench_live.UNSTEADY_FACTOR * f["halves_cpu_per_tick_ms"][1]
+    assert f["cpu_per_tick_ms"] == pytest.approx(30.0)

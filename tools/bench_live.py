@@ -10,11 +10,13 @@ computes many times slower). The figures:
 
 * **CPU per tick**: the ECU process's user + system time (``/proc/PID/stat``, every thread:
   the loop, the receive Notifier, the UDS server) sampled every 0.25 s, over a window of
-  ECU time from 0.5 s after the plant's first frame to 0.25 s before its last (start-up,
-  imports and the report at the end excluded), divided by the ticks in that window (its
-  length over ``dt * X`` at ``--time-scale X``; the report's overruns say whether any was
-  skipped). In the emulated kernel the plant cannot keep real time, so both run X times
-  slower (default X = 20, as tests/test_hil_vcan.py): the frame load per tick is the same.
+  ECU time from 1 s after the plant's first frame to 0.25 s before its last (start-up,
+  imports and the report at the end excluded; its second half alone when its first half
+  costs more than 1.25x per tick: a start-up cost leaking in, see :func:`steady_figures`),
+  divided by the ticks in that window (its length over ``dt * X`` at ``--time-scale X``;
+  the report's overruns say whether any was skipped). In the emulated kernel the plant
+  cannot keep real time, so both run X times slower (default X = 20, as
+  tests/test_hil_vcan.py): the frame load per tick is the same.
 * **share of one core at 200 Hz** = CPU per tick / 5 ms, first as measured where it ran
   (the VM), then scaled to native by the emulator's **slowdown**: the CPU time of the same
   CPU-bound reference, the ECU's offline replay (``ecu_fdi.shell.replay``, in-process) of
@@ -56,12 +58,12 @@ CHANNEL = "vcan0"
 DT = 0.005  # the ECU's step (calibration ecu.dt): 200 Hz
 TARGET_PCT = 5.0  # of one core, native
 SCENARIO = ROOT / "tests" / "files" / "vcan_hil.toml"  # 4 s of the plant's full frame set
-QUICK_SCENARIO = ROOT / "scenarios" / "short.toml"  # 2 s
 REFERENCE = ROOT / "tests" / "golden" / "plant_short.log"
 IN_VM = os.environ.get("FDI_VCAN_VM") == "1"
 WITH_VCAN = ROOT / "tools" / "with-vcan"
 EXIT_NO_VCAN = 69  # tools/with-vcan: no vcan0 to be had here
-SKIP_START_S = 0.5  # ECU time skipped after the plant's first frame
+SKIP_START_S = 1.0  # ECU time skipped after the plant's first frame
+UNSTEADY_FACTOR = 1.25  # a first half of the window this much dearer per tick than the second: not steady
 SKIP_END_S = 0.25  # ... and before its last
 SAMPLE_S = 0.25  # wall time between two samples of the ECU's CPU time
 SYSCALL_PAIRS = 20_000  # datagrams of the kernel-bound reference
@@ -137,7 +139,7 @@ def live_run(scenario: Path, scale: float, tmp: Path) -> dict:
 
     duration = load_scenario(scenario).duration_s
     if duration - SKIP_START_S - SKIP_END_S < 1.0:
-        raise SystemExit(f"bench_live: error: {scenario}: expected a scenario of >= 1.75 s, got {duration:g} s")
+        raise SystemExit(f"bench_live: error: {scenario}: expected a scenario of >= 2.25 s, got {duration:g} s")
     ns = SimpleNamespace(interface="socketcan", channel=CHANNEL, time_scale=scale, calibration=None)
     report = tmp / "ecu.json"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -168,11 +170,6 @@ def live_run(scenario: Path, scale: float, tmp: Path) -> dict:
         raise SystemExit(f"bench_live: error: the ECU wrote no report: {ecu_text}")
     rep = json.loads(report.read_text())
     stamp0 = rep.get("stamp0")  # epoch time of ECU time 0: the plant's first frame (kernel stamp)
-    w = (
-        None
-        if stamp0 is None
-        else window(samples, stamp0 + SKIP_START_S * scale, stamp0 + (duration - SKIP_END_S) * scale)
-    )
     out = {
         "scenario": str(scenario.relative_to(ROOT) if scenario.is_relative_to(ROOT) else scenario),
         "duration_s": duration,
@@ -189,26 +186,44 @@ def live_run(scenario: Path, scale: float, tmp: Path) -> dict:
         ),
         "window_wall_s": None,
     }
-    if w is not None:
-        wall, user, system = w
-        cpu = user + system
-        ticks = wall / (DT * scale)
-        out.update(
-            window_wall_s=wall,
-            window_cpu_s=cpu,
-            window_user_s=user,
-            window_sys_s=system,
-            window_ticks=ticks,
-            cpu_per_tick_ms=1e3 * cpu / ticks,
-            share_at_scale_pct=100.0 * cpu / wall,  # of one core, at --time-scale X
-            share_200hz_pct=100.0 * cpu / ticks / DT,  # of one core, were it to keep 200 Hz real time here
-        )
-        # steady? the CPU per tick of each half of the window (a start-up cost that leaked in,
-        # numba's cache-load at the first tick for one, shows as a first half dearer than the second)
-        start, end = stamp0 + SKIP_START_S * scale, stamp0 + (duration - SKIP_END_S) * scale
-        halves = [window(samples, start, (start + end) / 2), window(samples, (start + end) / 2, end)]
-        if all(h is not None and h[0] > 0 for h in halves):
-            out["halves_cpu_per_tick_ms"] = [1e3 * (h[1] + h[2]) / (h[0] / (DT * scale)) for h in halves]
+    if stamp0 is not None:
+        out.update(steady_figures(samples, stamp0, duration, scale))
+    return out
+
+
+def steady_figures(samples: list[tuple[float, float, float]], stamp0: float, duration: float, scale: float) -> dict:
+    """The ECU's CPU over its steady window (ECU time ``SKIP_START_S .. duration - SKIP_END_S``).
+
+    Steady? The CPU per tick of each half of that window is compared: a start-up cost that
+    leaked in (numba's cache-load at the first tick takes many seconds in the emulated
+    kernel) makes the first half dearer. When it is dearer by more than
+    :data:`UNSTEADY_FACTOR`, the window is its second half alone (``window_from``)."""
+    start, end = stamp0 + SKIP_START_S * scale, stamp0 + (duration - SKIP_END_S) * scale
+    mid = (start + end) / 2
+    halves = [window(samples, start, mid), window(samples, mid, end)]
+    out: dict = {"window_from": "whole"}
+    if all(h is not None and h[0] > 0 for h in halves):
+        per_tick = [1e3 * (h[1] + h[2]) / (h[0] / (DT * scale)) for h in halves]
+        out["halves_cpu_per_tick_ms"] = per_tick
+        if per_tick[0] > UNSTEADY_FACTOR * per_tick[1]:
+            start, out["window_from"] = mid, "second half"
+    w = window(samples, start, end)
+    if w is None:
+        return out
+    wall, user, system = w
+    cpu = user + system
+    ticks = wall / (DT * scale)
+    out.update(
+        window_start_ecu_s=(start - stamp0) / scale,
+        window_wall_s=wall,
+        window_cpu_s=cpu,
+        window_user_s=user,
+        window_sys_s=system,
+        window_ticks=ticks,
+        cpu_per_tick_ms=1e3 * cpu / ticks,
+        share_at_scale_pct=100.0 * cpu / wall,  # of one core, at --time-scale X
+        share_200hz_pct=100.0 * cpu / ticks / DT,  # of one core, were it to keep 200 Hz real time here
+    )
     return out
 
 
@@ -258,7 +273,8 @@ def show_live(live: dict) -> None:
         print("inside: no window of samples (the run too short for the sampling?)")
         return
     print(
-        f"inside: window {live['window_wall_s']:.1f} s wall = {live['window_ticks']:.0f} ticks: "
+        f"inside: window ({live['window_from']}, from ECU time {live['window_start_ecu_s']:.2f} s) "
+        f"{live['window_wall_s']:.1f} s wall = {live['window_ticks']:.0f} ticks: "
         f"{live['window_cpu_s']:.2f} s CPU (user {live['window_user_s']:.2f}, system {live['window_sys_s']:.2f}) = "
         f"{live['cpu_per_tick_ms']:.3f} ms per tick; "
         f"{live['share_at_scale_pct']:.1f} % of one core at --time-scale {live['time_scale']:g}, "
@@ -266,7 +282,7 @@ def show_live(live: dict) -> None:
     )
     if "halves_cpu_per_tick_ms" in live:
         first, second = live["halves_cpu_per_tick_ms"]
-        print(f"inside: CPU per tick in the window's first half {first:.3f} ms, second half {second:.3f} ms")
+        print(f"inside: CPU per tick in the first half of the whole window {first:.3f} ms, second half {second:.3f} ms")
 
 
 # =========================================================================================
@@ -348,7 +364,9 @@ def rows(r: dict) -> tuple[list[dict], list[dict]]:
                 "note": f"{live['window_ticks']:.0f} ticks at --time-scale {live['time_scale']:g}, "
                 f"{live['ecu_overruns']} overruns; emulator slowdown {r['slowdown']:.1f}x"
                 + (
-                    "; ms per tick, window halves {:.1f}, {:.1f}".format(*live["halves_cpu_per_tick_ms"])
+                    "; ms per tick in its halves {:.1f}, {:.1f} (window: {})".format(
+                        *live["halves_cpu_per_tick_ms"], live["window_from"]
+                    )
                     if "halves_cpu_per_tick_ms" in live
                     else ""
                 ),
@@ -451,7 +469,7 @@ def host(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", type=Path, default=SCENARIO, help=f"the plant's scenario (default {SCENARIO.name})")
-    ap.add_argument("--quick", action="store_true", help=f"{QUICK_SCENARIO.name} (2 s) and 1 native reference run")
+    ap.add_argument("--quick", action="store_true", help="1 native reference run before the VM and 1 after")
     ap.add_argument(
         "--time-scale",
         type=float,
@@ -468,7 +486,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeat < 1:
         ap.error(f"--repeat: expected at least 1, got {args.repeat}")
     if args.quick:
-        args.scenario, args.repeat = QUICK_SCENARIO, 1
+        args.repeat = 1
     return inside(args) if args.inside else host(args)
 
 

@@ -23,8 +23,8 @@ with no peer (campaign sim-h per wall-h, live ECU CPU share) has its ratio to th
 reported in its row, as is a live ECU figure with no vcan0 to be had.
 
 About 1.5 minutes on the idle 2-core reference machine without live (--quick: about 30 s);
-live adds a few minutes in the emulated kernel (VM boot, imports over 9p, an 80 s run at
---time-scale 20; --quick: a 2 s scenario). Figures vary with the machine's load. Exit
+live adds several minutes in the emulated kernel (VM boot, imports over 9p, an 80 s run at
+--time-scale 20), --quick or not. Figures vary with the machine's load. Exit
 status: 0 when every benchmark ran (a target not met is a figure, not a failure; nor is a
 figure that cannot be had here); 1 when a benchmark crashed or one of its correctness
 checks failed (a speed compared against a different answer is not a figure).
@@ -52,7 +52,7 @@ BENCHES: dict[str, tuple[str, list[str], list[str]]] = {
     "replay": ("bench_replay.py", [], ["--repeat", "1"]),
     "kalman": ("bench_kalman.py", [], ["--steps", "1000", "--repeat", "1"]),
     "campaign": ("bench_campaign.py", [], ["--runs", "12"]),
-    "live": ("bench_live.py", [], ["--quick"]),
+    "live": ("bench_live.py", [], ["--quick"]),  # the VM's minutes are its boot and imports, not its size
 }
 HEADER = ("figure", "unit", "ours", "peer", "ratio", "target", "result")
 
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--quick",
         action="store_true",
-        help="smaller sizes (fewer repeats, a shorter peer run, 12 campaign runs, a 2 s live run)",
+        help="smaller sizes (fewer repeats, a shorter peer run, 12 campaign runs, fewer native live references)",
     )
     ap.add_argument(
         "--only",

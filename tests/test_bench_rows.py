@@ -147,3 +147,14 @@ def test_a_start_up_cost_leaking_into_the_window_leaves_its_second_half():
     assert f["window_from"] == "second half"
     assert f["halves_cpu_per_tick_ms"][0] > bench_live.UNSTEADY_FACTOR * f["halves_cpu_per_tick_ms"][1]
     assert f["cpu_per_tick_ms"] == pytest.approx(30.0)
+
+
+def test_with_vcans_refusal_is_said_in_short():
+    line = (
+        "with-vcan: error: cannot get vcan0: this kernel has no SocketCAN (AF_CAN socket: errno 97); the kernel "
+        "has no vcan module; and the VM is not prepared in /x/.vcan-vm. To get vcan0, either create it natively"
+    )
+    assert bench_live.no_vcan_reason(["booting", line]) == (
+        "no vcan0 here (this kernel has no SocketCAN (AF_CAN socket: errno 97)), "
+        "and the VM is not prepared in /x/.vcan-vm"
+    )

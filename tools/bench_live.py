@@ -307,11 +307,20 @@ def run_inside(args: argparse.Namespace, tmp: Path) -> tuple[dict | None, str]:
                 tail = (tail + [line.strip()])[-3:]
         rc = proc.wait()
     if rc == EXIT_NO_VCAN:
-        why = next((ln for ln in reversed(tail) if "cannot get" in ln), tail[-1] if tail else "")
-        return None, f"not measured: no {CHANNEL} here ({why.split(': ', 1)[-1][:120]})"
+        return None, f"not measured: {no_vcan_reason(tail)}"
     if rc != 0 or not out.exists():
         return None, f"not measured: tools/with-vcan exit {rc}: {tail[-1][:120] if tail else 'no output'}"
     return json.loads(out.read_text()), ""
+
+
+def no_vcan_reason(lines: list[str]) -> str:
+    """tools/with-vcan's refusal in short: why there is no vcan0 natively, and why not in the VM."""
+    text = next((ln for ln in reversed(lines) if "cannot get" in ln), lines[-1] if lines else "")
+    text = text.split(f"cannot get {CHANNEL}: ", 1)[-1].split(". To get", 1)[0]
+    native, _, vm = text.rpartition("; and ")
+    return (
+        f"no {CHANNEL} here ({native.split(';')[0][:80]}), and {vm[:120]}" if native else f"no {CHANNEL}: {text[:160]}"
+    )
 
 
 def figures(native_ref: list[float], native_sys: list[float], res: dict | None, why: str) -> dict:

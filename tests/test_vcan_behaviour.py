@@ -51,7 +51,7 @@ from ecu_fdi.contract.dbc import cycle_time_s, default_database, is_diagnostic
 from ecu_fdi.contract.logio import read_trace
 from ecu_fdi.contract.names import SENSOR_NODES
 from ecu_fdi.core.calibration import load_calibration
-from ecu_fdi.core.dtc import OVERRUN, node_dtc
+from ecu_fdi.core.dtc import NOT_ISOLABLE, OVERRUN, dtc_to_str, node_dtc
 from plant_sim.bench import processes
 
 FILES = Path(__file__).resolve().parent / "files"
@@ -343,11 +343,16 @@ def test_a_killed_and_restarted_ecu_resynchronises_and_its_dtcs_follow_the_fault
     print(f"detections {dets}; silent beyond the timeout: {sorted(silent) or 'none'}")
     assert {d["component"] for d in dets} <= {"Ks1"}, dets
     if not silent_nodes(s.frames, FAULT[0] - CAL.kalman.settle_s, FAULT[1] + 1.5):
-        assert [d["component"] for d in dets] == ["Ks1"], dets
-        d = dets[0]
-        # confirmed after the onset, within the bench's detection window (fdi-hil --max-latency)
-        assert FAULT[0] <= d["detected_s"] <= FAULT[0] + 1.0
-        assert d["cleared_s"] is not None and FAULT[1] < d["cleared_s"] <= FAULT[1] + 1.5
+        # Ks1 named alone once; before it, the sequential tests may have decided it first, while
+        # the restarted ECU's windows still filled: a sensor shares its column, so that shows as
+        # the candidate set {Ks1} (C1A30-92, docs/method.md#sequential-tests), of the same fault
+        alone = [d for d in dets if d["dtc"] != dtc_to_str(NOT_ISOLABLE.dtc)]
+        assert [d["component"] for d in alone] == ["Ks1"], dets
+        assert all(d["candidates"] == ["Ks1"] and d["detected_s"] <= alone[0]["detected_s"] for d in dets), dets
+        for d in dets:
+            # confirmed after the onset, within the bench's detection window (fdi-hil --max-latency)
+            assert FAULT[0] <= d["detected_s"] <= FAULT[0] + 1.0
+            assert d["cleared_s"] is not None and FAULT[1] < d["cleared_s"] <= FAULT[1] + 1.5
     # no lost communication either, unless the plant really went silent (an overrun,
     # U3000-48, says the machine stalled the ECU, not what the bus did)
     lost = [e for e in s.dtcs.other_dtcs() if restart < e["detected_s"] < at["kill_plant"] and e["dtc"] != OVERRUN.code]

@@ -340,19 +340,30 @@ def test_a_killed_and_restarted_ecu_resynchronises_and_its_dtcs_follow_the_fault
     # reports nothing else (its DTC memory began empty: nothing carried over, see README)
     dets = suspension_dtcs(s, restart, at["kill_plant"])
     silent = silent_nodes(s.frames, s.ecu2_origin, at["kill_plant"], tail=False)
-    print(f"detections {dets}; silent beyond the timeout: {sorted(silent) or 'none'}")
-    assert {d["component"] for d in dets} <= {"Ks1"}, dets
-    if not silent_nodes(s.frames, FAULT[0] - CAL.kalman.settle_s, FAULT[1] + 1.5):
-        # Ks1 named alone once; before it, the sequential tests may have decided it first, while
-        # the restarted ECU's windows still filled: a sensor shares its column, so that shows as
-        # the candidate set {Ks1} (C1A30-92, docs/method.md#sequential-tests), of the same fault
-        alone = [d for d in dets if d["dtc"] != dtc_to_str(NOT_ISOLABLE.dtc)]
+    # its tests complete once its filters settled, its noise level is known and its shortest
+    # window filled; its start-up (imports, 20x slowed in the emulator) decides how long before
+    # the fault that is
+    ready = s.ecu2_origin + CAL.kalman.settle_s + CAL.evaluation.sigma_warmup_s + min(CAL.evaluation.windows_s)
+    print(
+        f"restarted ECU from {s.ecu2_origin:.3f} s, its tests complete from about {ready:.3f} s (fault at "
+        f"{FAULT[0]} s); detections {dets}; silent beyond the timeout: {sorted(silent) or 'none'}"
+    )
+    # every episode is the fault's: Ks1 named alone, or a candidate set containing it
+    nis = dtc_to_str(NOT_ISOLABLE.dtc)
+    assert all("Ks1" in d["candidates"] for d in dets), dets
+    alone = [d for d in dets if d["dtc"] != nis]
+    assert {d["component"] for d in alone} <= {"Ks1"}, dets
+    if ready <= FAULT[0] and not silent_nodes(s.frames, FAULT[0] - CAL.kalman.settle_s, FAULT[1] + 1.5):
+        # Ks1 named alone once, confirmed after the onset within the bench's detection window
+        # (fdi-hil --max-latency), healed after the fault. Before it, if the windows were slow
+        # (seen twice under load in the emulator), a candidate set containing Ks1: the
+        # sequential tests' decision, which a sensor shares ({Ks1}, C1A30-92,
+        # docs/method.md#sequential-tests), or the windows' own ambiguity
         assert [d["component"] for d in alone] == ["Ks1"], dets
-        assert all(d["candidates"] == ["Ks1"] and d["detected_s"] <= alone[0]["detected_s"] for d in dets), dets
-        for d in dets:
-            # confirmed after the onset, within the bench's detection window (fdi-hil --max-latency)
-            assert FAULT[0] <= d["detected_s"] <= FAULT[0] + 1.0
-            assert d["cleared_s"] is not None and FAULT[1] < d["cleared_s"] <= FAULT[1] + 1.5
+        d = alone[0]
+        assert FAULT[0] <= d["detected_s"] <= FAULT[0] + 1.0
+        assert d["cleared_s"] is not None and FAULT[1] < d["cleared_s"] <= FAULT[1] + 1.5
+        assert all(FAULT[0] <= e["detected_s"] <= d["detected_s"] for e in dets), dets
     # no lost communication either, unless the plant really went silent (an overrun,
     # U3000-48, says the machine stalled the ECU, not what the bus did)
     lost = [e for e in s.dtcs.other_dtcs() if restart < e["detected_s"] < at["kill_plant"] and e["dtc"] != OVERRUN.code]

@@ -160,7 +160,6 @@ def main(argv: list[str] | None = None) -> int:
         first_line = next(fh)
     one = work / "one.log"
     one.write_text(first_line)
-    duration_s = None
 
     def bare():
         for _m in can.LogReader(str(trace)):

@@ -33,13 +33,12 @@ __all__ = ["Layout"]
 class Layout:
     """The bit layout of one message (see the module docstring); build it with :meth:`of`."""
 
-    __slots__ = ("name", "length", "names", "index", "_fields", "unpack")
+    __slots__ = ("name", "length", "names", "_fields", "unpack")
 
     def __init__(self, message: Message) -> None:
         self.name = message.name
         self.length = message.length
         self.names: tuple[str, ...] = tuple(s.name for s in message.signals)
-        self.index: dict[str, int] = {n: i for i, n in enumerate(self.names)}
         bits = 8 * message.length
         fields: dict[str, tuple[bool, int, int, int, int, int]] = {}
         exprs = []
@@ -59,9 +58,11 @@ class Layout:
             e = f"({'b' if big else 'w'} >> {shift} & {mask})"
             exprs.append(f"(({e} ^ {sign}) - {sign})" if sign else e)
         self._fields = fields
-        need = [w for w, used in (("w", "w >>" in "".join(exprs)), ("b", "b >>" in "".join(exprs))) if used]
         src = ["def unpack(data, _int=int.from_bytes):"]
-        src += [f"    {w} = _int(data, {'big' if w == 'b' else 'little'!r})" for w in need]
+        if any(not f[0] for f in fields.values()):
+            src.append("    w = _int(data, 'little')")
+        if any(f[0] for f in fields.values()):
+            src.append("    b = _int(data, 'big')")
         src.append(f"    return ({', '.join(exprs)}{',' if exprs else ''})")
         namespace: dict[str, object] = {}
         exec("\n".join(src), namespace)  # noqa: S102 - code built above from the DBC's integers only

@@ -6,7 +6,8 @@ over arrays and compiled by numba (``@kernel``). Where numba is not installed (i
 optional dependency of the ECU: the ``jit`` extra), or ``ECU_FDI_NO_JIT=1`` is set, the same
 functions run as Python: slower, and identical, since the kernels use only IEEE operations
 in a fixed order (numba's default, no ``fastmath``: no reassociation, no contraction into
-fused multiply-adds). ``tests/test_jit.py`` replays the golden traces both ways.
+fused multiply-adds). ``tests/test_jit.py`` compares each kernel with its Python on seeded
+inputs, and replays the golden damper-fault trace without the compiler.
 
 Compiled code is cached beside the source (``cache=True``, ``__pycache__``); the first
 process after an install compiles, which ``tools/bench_replay.py`` measures and prints.

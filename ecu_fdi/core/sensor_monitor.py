@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ecu_fdi.contract.names import CHANNEL_INDEX, CHANNELS
-from ecu_fdi.core.jit import kernel
+from ecu_fdi.core.jit import BACKEND, kernel
 
 _NC, _PASSED, _FAILED = 0, 1, 2  # ecu_fdi.core.dem.TestResult values
 
@@ -195,9 +195,7 @@ class BiasMonitor:
         self.rising = np.empty(7, dtype=bool)
         small = np.empty(7, dtype=bool)
         settled = np.empty(7, dtype=bool)
-        # the two exponential means (new arrays each tick: callers may keep last tick's)
-        self._stage, self.mean, self.n = self._stage.copy(), self.mean.copy(), self.n.copy()
-        self.clear = bool(
+        self.clear = bool(  # the two exponential means move on in place
             _bias_step(
                 np.asarray(r, dtype=float),
                 np.asarray(usable, dtype=bool),
@@ -316,7 +314,7 @@ def warm() -> None:
     arrays of the types the monitors pass: a live ECU builds its monitors before its schedule
     starts, and the first call of a numba kernel can take seconds (much more in an emulator)."""
     global _warm
-    if _warm:
+    if _warm or BACKEND != "numba":  # as Python there is nothing to prepare
         return
     _warm = True
     n = len(CHANNELS)

@@ -48,7 +48,8 @@ This file uses the standard library only and does not import the project, so CI 
 it with the system Python before the project's venv exists. Its errors are
 :class:`VmError` (printed as ``error: ...``, exit 2), not the project's ``FdiError``.
 
-Python in the guest computes about 8x slower than on the host (TCG emulation), and each
+Python in the guest computes 10-30x slower than on the host (TCG emulation; 15x measured
+idle by tools/bench_live.py, more beside other work), and each
 file it opens over 9p costs milliseconds, so imports take seconds: keep what runs there
 short, and in few processes.
 """
@@ -707,14 +708,32 @@ class RunResult:
         return "\n".join(line for line in text.splitlines()[-lines:])
 
 
+def guest_numba_cache(workdir: Path, vm_dir: Path = DEFAULT_DIR) -> str:
+    """Where the guest's numba keeps its compiled kernels: ``VM_DIR/numba-cache`` when the VM
+    folder lies in the (writable) work folder, so that it outlives the boot, else the guest's
+    tmpfs. Never the sources' ``__pycache__``: those are the host's, shared writable over 9p,
+    and a guest writing its own entries (compiled for the emulated CPU) into an index the host
+    reads at the same time gave the host an empty index (``EOFError`` in numba's cache load,
+    seen once with ``make test-vcan`` beside the host suite)."""
+    try:
+        Path(vm_dir).resolve().relative_to(Path(workdir).resolve())
+    except ValueError:
+        return "/tmp/.cache/numba"
+    return str(Path(vm_dir).resolve() / "numba-cache")
+
+
 def guest_environment(
-    host_env: Mapping[str, str] | None = None, workdir: Path = PROJECT_ROOT, extra: Mapping[str, str] | None = None
+    host_env: Mapping[str, str] | None = None,
+    workdir: Path = PROJECT_ROOT,
+    extra: Mapping[str, str] | None = None,
+    vm_dir: Path = DEFAULT_DIR,
 ) -> dict[str, str]:
     """The guest command's environment: the host's essentials, the venv on PATH, ``FDI_VCAN_VM=1``.
 
     PATH gets the bin folder of the running venv (if this runs in one) and of
     ``WORKDIR/.venv`` (if it exists) in front, unless they are on it already. Caches go to
-    the guest's tmpfs, since the host root (and so HOME) is read-only there.
+    the guest's tmpfs, since the host root (and so HOME) is read-only there; numba's to
+    :func:`guest_numba_cache`.
     """
     host_env = os.environ if host_env is None else host_env
     env = {k: host_env[k] for k in FORWARDED_ENV if k in host_env}
@@ -739,6 +758,7 @@ def guest_environment(
     # cache, seconds of work 20x slowed that would stall an ECU's first ticks;
     # ECU_FDI_NO_JIT=0 on the host keeps them compiled
     env["ECU_FDI_NO_JIT"] = host_env.get("ECU_FDI_NO_JIT", "1")
+    env["NUMBA_CACHE_DIR"] = guest_numba_cache(workdir, vm_dir)
     env[MARKER_ENV] = "1"
     env.update(extra or {})
     return env

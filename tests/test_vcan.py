@@ -2,7 +2,7 @@
 
 The ``vcan`` tests run on a real kernel CAN stack: natively where ``vcan0`` exists, else
 inside the emulated kernel of ``tools/vcan_vm.py`` (see ``tests/vcan_gate.py``), else they
-are skipped with how to enable them. Python in the emulated kernel is about 8x slower,
+are skipped with how to enable them. Python in the emulated kernel is 10-30x slower,
 so they are short (a 256-frame burst, a 0.5 s scenario).
 
 The other tests check the VM tool's parts against independent readers (``cpio``) and
@@ -25,6 +25,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -237,6 +238,61 @@ def test_gate_decision_follows_what_the_machine_has():
     assert skip.mode == "skip" and skip.reason.startswith(hint) and "qemu" in skip.reason
     real_hint = vcan_gate.enable_hint(vm)
     assert "tools/vcan_vm.py prepare" in real_hint and "ip link add dev vcan0 type vcan" in real_hint
+
+
+class _FakeItem:
+    def __init__(self, name: str, vcan: bool) -> None:
+        self.nodeid = name
+        self._vcan = vcan
+
+    def get_closest_marker(self, name: str):
+        return object() if (name == vcan_gate.MARK and self._vcan) else None
+
+
+class _FakeConfig:
+    def __init__(self, **options) -> None:
+        self.options = {"vcan_serial": False, "collectonly": False, **options}
+
+    def getoption(self, name: str):
+        return self.options[name]
+
+    class pluginmanager:  # noqa: N801 - the attribute pytest's Config has
+        @staticmethod
+        def get_plugin(name: str):
+            return None
+
+
+def _vm_gate(config: _FakeConfig, started: list[str]):
+    gate = object.__new__(vcan_gate.VcanGate)  # without __init__'s probe of this machine
+    gate.config = config
+    gate.decision = vcan_gate.Decision("vm", "test")
+    gate.vm_items, gate.batch, gate._thread, gate._started, gate._details_shown_by = [], None, None, None, None
+
+    def run_batch():
+        started.append(threading.current_thread().name)
+        return vcan_gate.Batch(returncode=0)
+
+    gate._run_batch = run_batch
+    return gate
+
+
+def test_gate_runs_the_vm_beside_the_host_tests_and_relays_its_items_last():
+    items = [_FakeItem("a", False), _FakeItem("v1", True), _FakeItem("b", False), _FakeItem("v2", True)]
+    started: list[str] = []
+    gate = _vm_gate(_FakeConfig(), started)
+    gate.pytest_collection_modifyitems(items)
+    assert [it.nodeid for it in items] == ["a", "b", "v1", "v2"]  # host tests first, in their order
+    gate.pytest_collection_finish(session=None)
+    assert gate._thread is not None
+    gate._thread.join(timeout=10)
+    assert started == ["vcan-vm"] and gate.batch.returncode == 0  # the VM ran in its own thread
+
+    serial_items = [_FakeItem("a", False), _FakeItem("v1", True), _FakeItem("b", False)]
+    started = []
+    gate = _vm_gate(_FakeConfig(vcan_serial=True), started)
+    gate.pytest_collection_modifyitems(serial_items)
+    gate.pytest_collection_finish(session=None)
+    assert [it.nodeid for it in serial_items] == ["a", "v1", "b"] and gate._thread is None and started == []
 
 
 def test_load_order_puts_every_dependency_first():
@@ -483,6 +539,12 @@ def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
     assert env[vm.MARKER_ENV] == "1" and env["PATH"].endswith("/usr/bin:/bin")
     assert env["ECU_FDI_NO_JIT"] == "1"  # the kernels' Python twins in the emulator, unless the host says 0
     assert with_vcan.guest_env({**host, "ECU_FDI_NO_JIT": "0"}, vm.PROJECT_ROOT)["ECU_FDI_NO_JIT"] == "0"
+    # numba's cache of the guest is its own, never the host's __pycache__ (shared writable over 9p)
+    assert with_vcan.guest_env({**host, "NUMBA_CACHE_DIR": "/x"}, vm.PROJECT_ROOT)["NUMBA_CACHE_DIR"] != "/x"
+    assert vm.guest_numba_cache(vm.PROJECT_ROOT, vm.PROJECT_ROOT / ".vcan-vm") == str(
+        (vm.PROJECT_ROOT / ".vcan-vm" / "numba-cache").resolve()
+    )
+    assert vm.guest_numba_cache(vm.PROJECT_ROOT, Path("/var/cache/vcan-vm")) == "/tmp/.cache/numba"
     assert "NO_COLOR" not in env
     assert with_vcan.guest_env(host, vm.PROJECT_ROOT, host_tty=False)["NO_COLOR"] == "1"  # a log, not a terminal
     assert "NO_COLOR" not in with_vcan.guest_env({**host, "FORCE_COLOR": "1"}, vm.PROJECT_ROOT, host_tty=False)

@@ -43,6 +43,7 @@ import json
 import os
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -138,6 +139,12 @@ def add_options(parser: pytest.Parser) -> None:
         help="fail the vcan tests instead of skipping them where vcan0 cannot be had (CI)",
     )
     group.addoption(
+        "--vcan-serial",
+        action="store_true",
+        help="in the emulated kernel, boot the VM at the first vcan test and wait for it, instead of "
+        "running it beside the host's tests from the start of the session",
+    )
+    group.addoption(
         "--vcan-report",
         metavar="PATH",
         default=None,
@@ -185,12 +192,15 @@ class VcanGate:
             self.decision = Decision("broken", f"--vcan-required, but {self.decision.reason}")
         self.vm_items: list[pytest.Item] = []
         self.batch: Batch | None = None
+        self._thread: threading.Thread | None = None  # the VM run beside the host's tests
+        self._started: float | None = None
         self._details_shown_by: str | None = None
 
     # ------------------------------------------------------------------ hooks
     def pytest_report_header(self) -> str:
         return f"vcan: {self.decision.mode} ({self.decision.reason})"
 
+    @pytest.hookimpl(trylast=True)  # after -m / -k have deselected
     def pytest_collection_modifyitems(self, items: list[pytest.Item]) -> None:
         vcan_items = [item for item in items if item.get_closest_marker(MARK) is not None]
         if self.decision.mode == "skip":
@@ -198,6 +208,33 @@ class VcanGate:
                 item.add_marker(pytest.mark.skip(reason=self.decision.reason))
         elif self.decision.mode == "vm":
             self.vm_items = vcan_items
+            if vcan_items and not self.config.getoption("vcan_serial"):
+                # the host's tests first, the vcan items (relayed from the VM) last
+                vcan = set(map(id, vcan_items))
+                items[:] = [it for it in items if id(it) not in vcan] + vcan_items
+
+    def pytest_collection_finish(self, session: pytest.Session) -> None:
+        if self.decision.mode != "vm" or not self.vm_items or self.config.getoption("vcan_serial"):
+            return
+        if self.config.getoption("collectonly"):
+            return
+        self._announce(beside=True)
+        self._thread = threading.Thread(target=self._batch_in_thread, name="vcan-vm", daemon=True)
+        self._thread.start()
+
+    def _announce(self, beside: bool) -> None:
+        tr = self.config.pluginmanager.get_plugin("terminalreporter")
+        if tr is not None:
+            how = ", beside the host's tests" if beside else ""
+            n = len(self.vm_items)
+            tr.write_line(f"vcan: booting the emulated kernel for {n} tests (tools/vcan_vm.py){how} ...")
+        self._started = time.monotonic()
+
+    def _batch_in_thread(self) -> None:
+        try:
+            self.batch = self._run_batch()
+        except Exception:  # noqa: BLE001 - a bug here must fail the vcan tests, not the session
+            self.batch = Batch(failure=f"internal error of tests/vcan_gate.py:\n{traceback.format_exc()}")
 
     @pytest.hookimpl(tryfirst=True)
     def pytest_runtest_setup(self, item: pytest.Item) -> None:
@@ -208,11 +245,19 @@ class VcanGate:
     def pytest_runtest_protocol(self, item: pytest.Item, nextitem: pytest.Item | None) -> bool | None:
         if self.decision.mode != "vm" or item.get_closest_marker(MARK) is None:
             return None
-        if self.batch is None:
-            try:
-                self.batch = self._run_batch()
-            except Exception:  # noqa: BLE001 - a bug here must fail the vcan tests, not the session
-                self.batch = Batch(failure=f"internal error of tests/vcan_gate.py:\n{traceback.format_exc()}")
+        if self._thread is not None:
+            if self._thread.is_alive():
+                tr = self.config.pluginmanager.get_plugin("terminalreporter")
+                if tr is not None:
+                    tr.write_line(
+                        f"vcan: the host's tests are done; waiting for the VM "
+                        f"({time.monotonic() - (self._started or time.monotonic()):.0f} s since it started) ..."
+                    )
+            self._thread.join()
+            self._thread = None
+        elif self.batch is None:
+            self._announce(beside=False)
+            self._batch_in_thread()
         ihook = item.ihook
         ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
         for report in self._reports_for(item):
@@ -243,9 +288,6 @@ class VcanGate:
     def _run_batch(self) -> Batch:
         """Boot the VM once, run every selected vcan item in it, and read back the reports."""
         config = self.config
-        tr = config.pluginmanager.get_plugin("terminalreporter")
-        if tr is not None:
-            tr.write_line(f"vcan: booting the emulated kernel for {len(self.vm_items)} tests (tools/vcan_vm.py) ...")
         rootdir = Path(config.rootpath)
         batch = Batch()
         with tempfile.TemporaryDirectory(prefix="vcan-gate-") as out_name:
@@ -270,7 +312,9 @@ class VcanGate:
             argv += [item.nodeid for item in self.vm_items]
             try:
                 batch.kernel = self.vm.load_prepared(self.vm_dir).kernel_version
-                env = self.vm.guest_environment(workdir=rootdir, extra={"PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1"})
+                env = self.vm.guest_environment(
+                    workdir=rootdir, extra={"PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1"}, vm_dir=self.vm_dir
+                )
                 result = self.vm.run(
                     argv,
                     vm_dir=self.vm_dir,

@@ -361,7 +361,17 @@ def test_a_killed_and_restarted_ecu_resynchronises_and_its_dtcs_follow_the_fault
         # docs/method.md#sequential-tests), or the windows' own ambiguity
         assert [d["component"] for d in alone] == ["Ks1"], dets
         d = alone[0]
-        assert FAULT[0] <= d["detected_s"] <= FAULT[0] + 1.0
+        # the detection window counts from when Res1's test could run: the onset, or later if
+        # an overrun or a silence restarted the filters after it (FDI_Status: ResNotCompleted_1)
+        status = s.decoded(STATUS, FAULT[0], d["detected_s"])
+        not_completed = [t for t, sig in status if sig["ResNotCompleted_1"]]
+        overruns = [sig["OverrunCount"] for _, sig in status]
+        runs_from = max([FAULT[0], *not_completed])
+        print(
+            f"Res1 not completed after the onset at {not_completed[:3]}..{not_completed[-1:]} "
+            f"(overruns {overruns[:1]}..{overruns[-1:]}); the window counts from {runs_from:.3f} s"
+        )
+        assert FAULT[0] <= d["detected_s"] <= runs_from + 1.0, (runs_from, dets)
         assert d["cleared_s"] is not None and FAULT[1] < d["cleared_s"] <= FAULT[1] + 1.5
         assert all(FAULT[0] <= e["detected_s"] <= d["detected_s"] for e in dets), dets
     # no lost communication either, unless the plant really went silent (an overrun,

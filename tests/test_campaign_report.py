@@ -385,6 +385,10 @@ def test_summary_json_is_deterministic_and_free_of_timing(tmp_path):
     assert b"wall" not in ja and b"runs_per_min" not in ja and b"workers" not in ja
     md = (tmp_path / "a" / "summary.md").read_text()
     assert "## Execution" in md and "63.2 s" in md and "45.6 runs/min" in md
+    assert "sim-h" not in md  # no simulated time given
+    write_report(tmp_path / "c", spec, recs, timing={**TIMING, "wall_s": 60.0, "simulated_s": 7200.0})
+    assert "2.000 h of simulated driving, 120.0 sim-h per wall-h" in (tmp_path / "c" / "summary.md").read_text()
+    assert (tmp_path / "c" / "summary.json").read_bytes() == ja  # timing stays out of summary.json
     assert a["files"][:2] == [str(tmp_path / "a" / "summary.md"), str(tmp_path / "a" / "summary.json")]
 
 

@@ -318,6 +318,7 @@ def _main(args: argparse.Namespace) -> int:
         "runs_per_min": 60.0 * len(records) / wall if wall > 0 else None,
         "runs": len(records),
         "interrupted": interrupted,
+        "simulated_s": simulated_seconds(records, spec),
     }
     result = write_report(out, spec, records, factors=factors if len(factors) > 1 else None, timing=timing)
     print(
@@ -325,7 +326,7 @@ def _main(args: argparse.Namespace) -> int:
         f"{failures} failed; report: {out / 'summary.md'}",
         file=sys.stderr,
     )
-    print(throughput_line(simulated_seconds(records, spec), wall, timing["workers"], args.scheduler), file=sys.stderr)
+    print(throughput_line(timing["simulated_s"], wall, timing["workers"], args.scheduler), file=sys.stderr)
     for name in result.get("files", []):
         print(f"  {name}", file=sys.stderr)
     if args.plot_runs and not interrupted:
@@ -435,6 +436,7 @@ def _fleet_main(args, spec, indices, factors, workers, out: Path, runs_path: Pat
         "runs_per_min": 60.0 * len(records) / wall if wall > 0 else None,
         "runs": len(records),
         "interrupted": interrupted,
+        "simulated_s": simulated_seconds(records, spec, cars),
     }
     result = write_fleet_report(out, spec, cars, records, factors=factors if len(factors) > 1 else None, timing=timing)
     print(
@@ -444,7 +446,7 @@ def _fleet_main(args, spec, indices, factors, workers, out: Path, runs_path: Pat
         file=sys.stderr,
     )
     print(
-        throughput_line(simulated_seconds(records, spec, cars), wall, timing["workers"], args.scheduler),
+        throughput_line(timing["simulated_s"], wall, timing["workers"], args.scheduler),
         file=sys.stderr,
     )
     for name in [*result.get("files", []), str(cars_path)]:

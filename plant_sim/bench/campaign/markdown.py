@@ -301,9 +301,15 @@ def body_lines(spec, s: dict, timing: dict | None, plots: list[str], skipped: st
         )
         wall = timing.get("wall_s")
         rpm = timing.get("runs_per_min")
+        sim = timing.get("simulated_s")
+        rate = (
+            f"; {sim / 3600.0:.3f} h of simulated driving, {sim / wall:.1f} sim-h per wall-h"
+            if sim is not None and wall
+            else ""
+        )
         L.append(
             f"{where}; wall time {'—' if wall is None else f'{wall:.1f} s'}; "
-            f"{'—' if rpm is None else f'{rpm:.1f}'} runs/min"
+            f"{'—' if rpm is None else f'{rpm:.1f}'} runs/min{rate}"
             + (f" (of which the cars' learning {timing['learn_s']:.1f} s)" if timing.get("learn_s") is not None else "")
             + ("; interrupted (the report covers the runs finished)" if timing.get("interrupted") else "")
             + "."

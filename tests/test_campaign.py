@@ -283,9 +283,13 @@ def test_a_process_pool_gives_the_records_of_one_process():
     assert all(r["status"] == "ok" for r in local)
 
 
+ONLY = "0-3,8,17,26,35"  # four faulty and four healthy runs of smoke.toml (healthy: i % 9 == 8)
+
+
 def test_dask_cluster_gives_the_local_pools_results(tmp_path):
     """smoke.toml through --scheduler on a LocalCluster (processes, loopback) and on the local
-    pool: the same runs.jsonl byte for byte, the same summary.json."""
+    pool: the same runs.jsonl byte for byte, the same summary.json. Eight of its runs (faulty
+    and healthy): the whole spec took two minutes of the suite for the same comparison."""
     distributed = pytest.importorskip(
         "distributed", reason="Dask's distributed is an optional extra: pip install '.[cluster]'"
     )
@@ -297,12 +301,14 @@ def test_dask_cluster_gives_the_local_pools_results(tmp_path):
         dashboard_address=None,
         silence_logs=logging.ERROR,
     ) as cluster:
-        assert main([str(SMOKE), "--out", str(tmp_path / "dask"), "--scheduler", cluster.scheduler_address, "-q"]) == 0
-    assert main([str(SMOKE), "--out", str(tmp_path / "local"), "--workers", "2", "-q"]) == 0
+        dask = [str(SMOKE), "--only", ONLY, "--out", str(tmp_path / "dask"), "-q"]
+        assert main([*dask, "--scheduler", cluster.scheduler_address]) == 0
+    assert main([str(SMOKE), "--only", ONLY, "--out", str(tmp_path / "local"), "--workers", "2", "-q"]) == 0
     for name in ("runs.jsonl", "summary.json"):
         assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
     runs = [json.loads(line) for line in (tmp_path / "local" / "runs.jsonl").read_text().splitlines()]
-    assert [r["index"] for r in runs] == list(range(load_spec(SMOKE).n_runs))
+    assert [r["index"] for r in runs] == [0, 1, 2, 3, 8, 17, 26, 35]
+    assert load_spec(SMOKE).n_runs == 56 and {r["params"]["component"] is None for r in runs} == {True, False}
     assert all(r["status"] == "ok" for r in runs)
 
 

@@ -4,7 +4,7 @@
 folder), ``plant-sim run`` (a faulty scenario: Ks1 -10 % for a second), then ``fdi-tester
 dtcs --snapshots`` (its kernel ISO-TP socket) reads what the ECU diagnosed; the ECU is stopped and started again and
 ``fdi-tester`` finds the same confirmed DTC in its memory. ``vcan`` tests: natively where
-vcan0 exists, else in the emulated kernel (Python there is ~8x slower: hence the time
+vcan0 exists, else in the emulated kernel (Python there is 10-30x slower: hence the time
 scale, as in ``test_hil_vcan.py``). The printed outputs are the README's example.
 """
 

@@ -58,7 +58,7 @@ ROOT = Path(__file__).resolve().parent.parent
 VM_TOOL = ROOT / "tools" / "vcan_vm.py"
 MARK = "vcan"
 CHANNEL = "vcan0"
-DEFAULT_TIMEOUT_S = 1500.0  # the vcan set takes about 11 min in the emulated kernel
+DEFAULT_TIMEOUT_S = 3000.0  # the vcan set: 26.5 min alone in the emulated kernel (2026-12-25), more beside
 CONSOLE_LINES = 80  # of the VM console shown with a failure
 
 Mode = Literal["native", "vm", "broken", "skip"]

@@ -251,7 +251,7 @@ class _FakeItem:
 
 class _FakeConfig:
     def __init__(self, **options) -> None:
-        self.options = {"vcan_serial": False, "collectonly": False, **options}
+        self.options = {"vcan_beside": True, "collectonly": False, **options}
 
     def getoption(self, name: str):
         return self.options[name]
@@ -289,7 +289,7 @@ def test_gate_runs_the_vm_beside_the_host_tests_and_relays_its_items_last():
 
     serial_items = [_FakeItem("a", False), _FakeItem("v1", True), _FakeItem("b", False)]
     started = []
-    gate = _vm_gate(_FakeConfig(vcan_serial=True), started)
+    gate = _vm_gate(_FakeConfig(vcan_beside=False), started)  # the default: at the first vcan item
     gate.pytest_collection_modifyitems(serial_items)
     gate.pytest_collection_finish(session=None)
     assert [it.nodeid for it in serial_items] == ["a", "v1", "b"] and gate._thread is None and started == []

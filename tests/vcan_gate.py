@@ -139,10 +139,10 @@ def add_options(parser: pytest.Parser) -> None:
         help="fail the vcan tests instead of skipping them where vcan0 cannot be had (CI)",
     )
     group.addoption(
-        "--vcan-serial",
+        "--vcan-beside",
         action="store_true",
-        help="in the emulated kernel, boot the VM at the first vcan test and wait for it, instead of "
-        "running it beside the host's tests from the start of the session",
+        help="in the emulated kernel, run the VM beside the host's tests from the start of the session "
+        "(the vcan tests reported last), instead of booting it at the first vcan test; needs spare cores",
     )
     group.addoption(
         "--vcan-report",
@@ -208,13 +208,13 @@ class VcanGate:
                 item.add_marker(pytest.mark.skip(reason=self.decision.reason))
         elif self.decision.mode == "vm":
             self.vm_items = vcan_items
-            if vcan_items and not self.config.getoption("vcan_serial"):
+            if vcan_items and self.config.getoption("vcan_beside"):
                 # the host's tests first, the vcan items (relayed from the VM) last
                 vcan = set(map(id, vcan_items))
                 items[:] = [it for it in items if id(it) not in vcan] + vcan_items
 
     def pytest_collection_finish(self, session: pytest.Session) -> None:
-        if self.decision.mode != "vm" or not self.vm_items or self.config.getoption("vcan_serial"):
+        if self.decision.mode != "vm" or not self.vm_items or not self.config.getoption("vcan_beside"):
             return
         if self.config.getoption("collectonly"):
             return

@@ -266,7 +266,7 @@ def _vm_gate(config: _FakeConfig, started: list[str]):
     gate = object.__new__(vcan_gate.VcanGate)  # without __init__'s probe of this machine
     gate.config = config
     gate.decision = vcan_gate.Decision("vm", "test")
-    gate.vm_items, gate.batch, gate._thread, gate._started, gate._details_shown_by = [], None, None, None, None
+    gate.vm_items, gate.batch, gate._thread, gate._started, gate._details_shown_by = [], None, None, 0.0, None
 
     def run_batch():
         started.append(threading.current_thread().name)
@@ -545,6 +545,8 @@ def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
         (vm.PROJECT_ROOT / ".vcan-vm" / "numba-cache").resolve()
     )
     assert vm.guest_numba_cache(vm.PROJECT_ROOT, Path("/var/cache/vcan-vm")) == "/tmp/.cache/numba"
+    other = with_vcan.guest_env(host, vm.PROJECT_ROOT, vm_dir=vm.PROJECT_ROOT / "vm2")  # --vm-dir
+    assert other["NUMBA_CACHE_DIR"] == str((vm.PROJECT_ROOT / "vm2" / "numba-cache").resolve())
     assert "NO_COLOR" not in env
     assert with_vcan.guest_env(host, vm.PROJECT_ROOT, host_tty=False)["NO_COLOR"] == "1"  # a log, not a terminal
     assert "NO_COLOR" not in with_vcan.guest_env({**host, "FORCE_COLOR": "1"}, vm.PROJECT_ROOT, host_tty=False)

@@ -193,7 +193,7 @@ class VcanGate:
         self.vm_items: list[pytest.Item] = []
         self.batch: Batch | None = None
         self._thread: threading.Thread | None = None  # the VM run beside the host's tests
-        self._started: float | None = None
+        self._started = 0.0  # when the VM run was announced (monotonic)
         self._details_shown_by: str | None = None
 
     # ------------------------------------------------------------------ hooks
@@ -251,7 +251,7 @@ class VcanGate:
                 if tr is not None:
                     tr.write_line(
                         f"vcan: the host's tests are done; waiting for the VM "
-                        f"({time.monotonic() - (self._started or time.monotonic()):.0f} s since it started) ..."
+                        f"({time.monotonic() - self._started:.0f} s since it started) ..."
                     )
             self._thread.join()
             self._thread = None

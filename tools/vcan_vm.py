@@ -916,7 +916,7 @@ def run(
             raise VmError(f"shared folder {path}: not a directory")
         if "\n" in str(path):
             raise VmError(f"shared folder {path!r}: a newline in the path is not supported")
-    env = guest_environment(workdir=workdir) if env is None else dict(env)
+    env = guest_environment(workdir=workdir, vm_dir=vm_dir) if env is None else dict(env)
     token = secrets.token_hex(8)
     start = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="vcan-vm-job-") as job_name:
@@ -1116,7 +1116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             cmd,
             vm_dir=args.dir.resolve(),
             workdir=workdir,
-            env=guest_environment(workdir=workdir, extra=extra),
+            env=guest_environment(workdir=workdir, extra=extra, vm_dir=args.dir.resolve()),
             writable=args.share_rw,
             timeout=args.timeout,
             output=sys.stdout.buffer,

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+import ecu_fdi.contract  # noqa: F401  (before python-can: ecu_fdi/contract/lazymdf.py defers its MF4 support)
+
 
 def _load_gate():
     # by path, so that it works whether or not tests/ is a package (import mode independent)

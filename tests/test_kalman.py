@@ -15,7 +15,15 @@ from filterpy.kalman import KalmanFilter
 
 from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.core.calibration import KalmanConfig
-from ecu_fdi.core.kalman import KalmanBank, design, predict, q_over_r_for_bandwidth, steady_state, update
+from ecu_fdi.core.kalman import (
+    KalmanBank,
+    design,
+    predict,
+    q_over_r_for_bandwidth,
+    steady_state,
+    update,
+    white_noise_q,
+)
 
 DT = 0.005  # the core's default step (200 Hz)
 
@@ -44,6 +52,14 @@ def test_steady_gain_equals_filterpy_run_to_convergence(des):
     np.testing.assert_allclose(kf.K[:, 0], des.K, rtol=1e-9)
     np.testing.assert_allclose(kf.P, des.P_post, rtol=1e-8)
     np.testing.assert_allclose(kf.P_prior, des.P_prior, rtol=1e-8)
+
+
+@pytest.mark.parametrize("dt", [0.005, 0.001, 0.01, 1.0 / 3.0])
+def test_process_noise_is_filterpys_bit_for_bit(dt):
+    for var in (1e-9, 3.7e-4, 1.0, 2.5e3):
+        ours, theirs = white_noise_q(dt, var), Q_discrete_white_noise(dim=3, dt=dt, var=var)
+        assert ours.dtype == theirs.dtype and ours.shape == (3, 3)
+        assert ours.tobytes() == theirs.tobytes()
 
 
 def test_gain_depends_on_q_over_r_only():

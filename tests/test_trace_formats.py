@@ -345,6 +345,31 @@ def test_an_mf4_gives_the_frames_of_the_same_trace_as_a_log(tmp_path, capsys):
     assert got["frames"] == ref["frames"]
 
 
+_LAZY_MF4 = """
+import sys, can, ecu_fdi.contract.lazymdf as lazymdf
+print("eager" if "asammdf" in sys.modules else "deferred", lazymdf.deferred())
+sent = [can.Message(timestamp=0.01 * k, arbitration_id=0x110 + k, data=bytes([k] * 8)) for k in range(5)]
+with can.Logger(sys.argv[1]) as log:  # python-can's MF4Writer, as a user of python-can would
+    for m in sent:
+        log(m)
+got = list(can.LogReader(sys.argv[1]))
+print("asammdf" in sys.modules, lazymdf.deferred())
+print([(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in sent])
+"""
+
+
+@needs_asammdf
+@pytest.mark.parametrize("first", ["ecu_fdi.contract", "asammdf"])
+def test_python_cans_mf4_support_loads_at_the_first_mf4_file(first, tmp_path):
+    """``ecu_fdi.contract`` defers python-can's asammdf import (0.9 s of a start-up) to the
+    first MF4 file, and that file then reads and writes as with asammdf imported first."""
+    code = f"import {first}\n" + _LAZY_MF4
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "t.mf4")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    before = "deferred True" if first == "ecu_fdi.contract" else "eager False"
+    assert proc.stdout.splitlines() == [before, "True False", "True"]
+
+
 # ------------------------------------------------------------------------------ --skip-bad
 #: How to spoil the id 110 in a frame line of each text format (a G is no hex digit).
 SPOIL_ID = {

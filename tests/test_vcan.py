@@ -552,6 +552,31 @@ def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
     assert "NO_COLOR" not in with_vcan.guest_env({**host, "FORCE_COLOR": "1"}, vm.PROJECT_ROOT, host_tty=False)
 
 
+def test_the_host_compiles_the_guests_numba_kernels_for_its_generic_cpu(tmp_path):
+    """The guest's numba targets a generic x86-64 and its cache outlives the boot, so the host
+    fills it before a boot (70 s of the emulated CPU saved in a fresh clone); a second fill
+    finds every kernel there (numba's cache key, CPU included, is the same each time)."""
+    env = vm.guest_environment({"PATH": "/usr/bin:/bin"}, workdir=tmp_path, vm_dir=tmp_path / "vm")
+    assert env["NUMBA_CPU_NAME"] == vm.GUEST_NUMBA_CPU == "generic"
+    cache = Path(env["NUMBA_CACHE_DIR"])
+    said = vm.warm_numba_cache(env, tmp_path, python=sys.executable)
+    assert said.startswith(f"the guest's numba kernels are in {cache} "), said
+    files = sorted(p.name for p in cache.rglob("*.nb[ic]"))
+    for kernel in ("model.integrate_road", "model._rhs", "packing._pack"):
+        assert any(name.startswith(kernel + "-") and name.endswith(".nbi") for name in files), (kernel, files)
+    assert vm.warm_numba_cache(env, tmp_path, python=sys.executable).startswith("the guest's numba kernels are in ")
+    assert sorted(p.name for p in cache.rglob("*.nb[ic]")) == files  # found, not compiled again
+    # a cache in the guest's tmpfs (a VM folder outside the work folder) cannot be filled
+    outside = vm.guest_environment({"PATH": "/usr/bin:/bin"}, workdir=tmp_path / "w", vm_dir=tmp_path / "vm")
+    assert vm.warm_numba_cache(outside, tmp_path / "w", python=sys.executable) == (
+        "guest numba cache not shared: the guest compiles its kernels"
+    )
+    broken = vm.warm_numba_cache(env, tmp_path, python=str(tmp_path / "no-python"))
+    assert broken.startswith("could not compile the guest's kernels on the host (") and broken.endswith(
+        "the guest compiles them"
+    )
+
+
 def _with_vcan(
     *args: str, env: dict[str, str] | None = None, cwd: Path = vm.PROJECT_ROOT, timeout: float = 120
 ) -> subprocess.CompletedProcess:

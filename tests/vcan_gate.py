@@ -118,6 +118,7 @@ class Batch:
     returncode: int | None = None
     boot_s: float | None = None
     command_s: float | None = None
+    warm: str = ""  # what the host did for the guest's numba cache (vcan_vm.warm_numba_cache)
     total_s: float = 0.0
     kernel: str = ""
     console_tail: str = ""
@@ -283,6 +284,8 @@ class VcanGate:
             f"boot {fmt(batch.boot_s)}, guest pytest {fmt(batch.command_s)}, total {batch.total_s:.1f} s, "
             f"guest exit {batch.returncode}" + (f"; {batch.failure}" if batch.failure else "")
         )
+        if batch.warm:
+            terminalreporter.write_line(batch.warm)
 
     # ------------------------------------------------------------------ the guest run
     def _run_batch(self) -> Batch:
@@ -340,6 +343,7 @@ class VcanGate:
         batch.console_tail = result.console_tail(CONSOLE_LINES)
         batch.output_tail = "\n".join(result.output.decode(errors="replace").splitlines()[-CONSOLE_LINES:])
         batch.failure = result.failure
+        batch.warm = result.warm
         for line in lines:
             try:
                 data = json.loads(line)

@@ -701,6 +701,7 @@ class RunResult:
     total_s: float = 0.0
     timed_out: bool = False
     failure: str | None = None  # why there is no exit code
+    warm: str = ""  # what the host did for the guest's numba cache before the boot (warm_numba_cache)
 
     def console_tail(self, lines: int = 60) -> str:
         """The last ``lines`` lines of the console, without terminal control sequences."""
@@ -720,6 +721,60 @@ def guest_numba_cache(workdir: Path, vm_dir: Path = DEFAULT_DIR) -> str:
     except ValueError:
         return "/tmp/.cache/numba"
     return str(Path(vm_dir).resolve() / "numba-cache")
+
+
+#: numba's CPU model in the guest: generic x86-64, so that the kernels :func:`warm_numba_cache`
+#: compiles on the host run in the emulator, and the guest finds them in its cache (numba keys
+#: its cache by CPU name and features) instead of compiling them on the emulated CPU: about
+#: 70 s for the plant's kernels in a fresh cache, at the start of the first HIL test.
+GUEST_NUMBA_CPU = "generic"
+
+#: What the host runs to fill the guest's numba cache: a few ticks of a plant session, which
+#: compile every kernel of ``plant_sim`` (the ECU's run as Python in the guest, ECU_FDI_NO_JIT).
+WARM_SCENARIO = PROJECT_ROOT / "scenarios" / "short.toml"
+_WARM_CODE = (
+    "import sys\n"
+    "from plant_sim.runner import PlantSession\n"
+    "from plant_sim.scenario import load_scenario\n"
+    "session = PlantSession(load_scenario(sys.argv[1]))\n"
+    "while not session.done and session.t < 0.05:\n"
+    "    session.advance()\n"
+)
+
+
+def warm_numba_cache(env: Mapping[str, str], workdir: Path = PROJECT_ROOT, python: str | None = None) -> str:
+    """Compile the plant's numba kernels on the host into the guest's cache, for the guest's CPU.
+
+    Done before a boot when the guest's cache (``env``'s NUMBA_CACHE_DIR) outlives the boot
+    and numba targets :data:`GUEST_NUMBA_CPU` there; a cache that is full already costs the
+    host about 2 s of imports. Nothing here can fail a run: without the venv, numba or the
+    scenario the guest compiles for itself, as before. Returns what it did, for ``-v``."""
+    cache = env.get("NUMBA_CACHE_DIR", "")
+    if env.get("NUMBA_CPU_NAME") != GUEST_NUMBA_CPU or not cache.startswith(str(workdir.resolve()) + os.sep):
+        return "guest numba cache not shared: the guest compiles its kernels"
+    if python is None:
+        venv_python = workdir / ".venv" / "bin" / "python"
+        python = str(venv_python) if venv_python.is_file() else sys.executable
+    if not WARM_SCENARIO.is_file():
+        return f"no {WARM_SCENARIO}: the guest compiles its kernels"
+    host = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    warm_env = {**host, "NUMBA_CPU_NAME": GUEST_NUMBA_CPU, "NUMBA_CACHE_DIR": cache}
+    start = time.monotonic()
+    try:
+        proc = subprocess.run(
+            [python, "-c", _WARM_CODE, str(WARM_SCENARIO)],
+            cwd=workdir,
+            env=warm_env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"could not compile the guest's kernels on the host ({exc}): the guest compiles them"
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        return f"could not compile the guest's kernels on the host ({last}): the guest compiles them"
+    return f"the guest's numba kernels are in {cache} ({time.monotonic() - start:.1f} s on the host)"
 
 
 def guest_environment(
@@ -759,6 +814,7 @@ def guest_environment(
     # ECU_FDI_NO_JIT=0 on the host keeps them compiled
     env["ECU_FDI_NO_JIT"] = host_env.get("ECU_FDI_NO_JIT", "1")
     env["NUMBA_CACHE_DIR"] = guest_numba_cache(workdir, vm_dir)
+    env["NUMBA_CPU_NAME"] = GUEST_NUMBA_CPU  # the host compiles them for it: warm_numba_cache
     env[MARKER_ENV] = "1"
     env.update(extra or {})
     return env
@@ -917,6 +973,7 @@ def run(
         if "\n" in str(path):
             raise VmError(f"shared folder {path!r}: a newline in the path is not supported")
     env = guest_environment(workdir=workdir, vm_dir=vm_dir) if env is None else dict(env)
+    warmed = warm_numba_cache(env, workdir)
     token = secrets.token_hex(8)
     start = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="vcan-vm-job-") as job_name:
@@ -932,7 +989,7 @@ def run(
                 output.flush()
 
         splitter = _ConsoleSplitter(token, sink)
-        result = RunResult(returncode=None)
+        result = RunResult(returncode=None, warm=warmed)
         proc = subprocess.Popen(
             cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent
         )
@@ -1123,6 +1180,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             console=sys.stderr.buffer if args.verbose else None,
         )
         if args.verbose:
+            _log(result.warm)
             _log(
                 f"boot {result.boot_s or float('nan'):.1f} s, command {result.command_s or float('nan'):.1f} s, "
                 f"total {result.total_s:.1f} s"

@@ -8,3 +8,7 @@ our frame type at the edge (``frame``), trace files (``logio``), opening a bus
 (``errors``, ``cli``). ``plant_sim`` imports only this subpackage of ``ecu_fdi``; see
 ``docs/architecture.md``.
 """
+
+from ecu_fdi.contract import lazymdf as _lazymdf
+
+_lazymdf.defer()  # python-can's MF4 support (asammdf) at the first MF4 file, not at `import can`

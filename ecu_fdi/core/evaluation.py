@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2, norm
+from scipy.special import chdtri, ndtr
 
 from ecu_fdi.contract.errors import FdiError
 from ecu_fdi.contract.names import COMPONENTS, RESIDUALS
@@ -55,9 +55,21 @@ class EvalResult:
     seq: SequentialTests | None = None  # the sequential tests (evidence over minutes), None when disabled
 
 
+def _chi2_isf(alpha: float, dof: int) -> float:
+    """The chi-square critical value exceeded with probability ``alpha``, as ``scipy.stats``'s
+    ``chi2`` gives it: it computes it with ``scipy.special.chdtri``, so the value is the same bit
+    for bit without importing ``scipy.stats`` (about 0.8 s of every start-up, 13 s in the
+    emulated kernel)."""
+    return float(chdtri(dof, alpha))
+
+
 def _huber_consistency(k: float) -> float:
-    """E[min(Z^2, k^2)] for a standard normal Z: the bias of the clipped variance mean."""
-    return float((2.0 * norm.cdf(k) - 1.0) - 2.0 * k * norm.pdf(k) + 2.0 * k * k * norm.sf(k))
+    """E[min(Z^2, k^2)] for a standard normal Z: the bias of the clipped variance mean.
+
+    The standard normal's cdf, sf and pdf as ``scipy.stats`` computes them (``ndtr``, and the
+    pdf over an array, whose exp can differ from the scalar one in the last bit)."""
+    pdf = float((np.exp(-(np.array([k]) ** 2) / 2.0) / np.sqrt(2 * np.pi))[0])
+    return float((2.0 * ndtr(k) - 1.0) - 2.0 * k * pdf + 2.0 * k * k * ndtr(-k))
 
 
 class Evaluator:
@@ -111,7 +123,7 @@ class Evaluator:
         self.n_win = len(self.Nb)
         self.NBmax = int(self.Nb.max())
         a = cfg.alpha / self.n_win
-        self.crit = np.array([[np.inf, chi2.isf(a, 1), chi2.isf(a, 2)]] * self.n_win)
+        self.crit = np.array([[np.inf, _chi2_isf(a, 1), _chi2_isf(a, 2)]] * self.n_win)
         self.fill = cfg.min_fill * self.N.astype(float)
         self._win_rows = np.arange(self.n_win)[:, None]
         self._cols = np.arange(N_RES)
@@ -140,7 +152,7 @@ class Evaluator:
         self.id_settle = int(cfg.id_settle_s / dt + 1e-9)
         self.id_reanchor = max(1, int(cfg.id_reanchor_s / dt + 1e-9))
         # consistency of the latest data with the estimate: chi-square critical value per dof
-        self.cons_crit = np.array([1.0, chi2.isf(cfg.id_consistency_alpha, 1), chi2.isf(cfg.id_consistency_alpha, 2)])
+        self.cons_crit = np.array([1.0, _chi2_isf(cfg.id_consistency_alpha, 1), _chi2_isf(cfg.id_consistency_alpha, 2)])
         self.prior_info = 1.0 / cfg.id_prior**2
         self.prior_eye = self.prior_info * np.eye(len(self.damper_comp))
         self.gamma_d = float(self.gamma[self.damper_rows].mean())

@@ -5,7 +5,7 @@ Model, per channel (``docs/method.md#the-filter``), state ``x = [y, y', y'']`` s
     x_k = F x_{k-1} + B u_k + w_k,   F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]],  B = [1, 0, 0]^T
     z_k = H x_k + v_k,               H = [1, 0, 0]
 
-with ``Q = Q_discrete_white_noise(3, dt, var=q)`` (filterpy) and ``R = r``. The optional
+with ``Q = Q_discrete_white_noise(3, dt, var=q)`` (filterpy's; :func:`white_noise_q` here) and ``R = r``. The optional
 known input ``u`` shifts the value state; the residual generator uses it to fold running
 integrals into the filter without letting them grow
 (``docs/method.md#every-term-through-the-same-filter``).
@@ -32,7 +32,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from scipy.linalg import solve_discrete_are
 from scipy.optimize import brentq
 
@@ -40,6 +39,16 @@ from ecu_fdi.contract.errors import ConfigError
 
 #: Bounds of the normalised process noise q/r searched by the bandwidth design (log10).
 _LOG_QR_RANGE = (-24.0, 12.0)
+
+
+def white_noise_q(dt: float, var: float) -> np.ndarray:
+    """The process noise of a constant-acceleration model driven by discrete white noise.
+
+    filterpy's ``Q_discrete_white_noise(dim=3, dt, var)``, written out (the same expressions in
+    the same order, so the same bits, ``tests/test_kalman.py``): importing ``filterpy`` imports
+    all of it, ``scipy.stats`` included, about 0.9 s of every start-up."""
+    q = [[0.25 * dt**4, 0.5 * dt**3, 0.5 * dt**2], [0.5 * dt**3, dt**2, dt], [0.5 * dt**2, dt, 1]]
+    return np.array(q, dtype=float) * var
 
 
 def ca_matrices(dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -126,7 +135,7 @@ def steady_state(dt: float, q_over_r: float) -> SteadyState:
     ``P = F P F' - F P H' (H P H' + R)^-1 H P F' + Q``.
     """
     F, H, B = ca_matrices(dt)
-    Q = Q_discrete_white_noise(dim=3, dt=dt, var=q_over_r)
+    Q = white_noise_q(dt, q_over_r)
     R = np.array([[1.0]])
     # P = F P F' + Q - F P H' (H P H' + R)^-1 H P F'  (prior covariance of the converged filter)
     P_prior = solve_discrete_are(F.T, H.T, Q, R)

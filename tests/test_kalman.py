@@ -17,6 +17,7 @@ from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.core.calibration import KalmanConfig
 from ecu_fdi.core.kalman import (
     KalmanBank,
+    brent_root,
     design,
     predict,
     q_over_r_for_bandwidth,
@@ -226,3 +227,59 @@ def test_kalman_config_validation():
     with pytest.raises(ConfigError, match="settle_s: expected"):
         KalmanConfig(settle_s=-1.0).validate("cal.toml: [kalman]")
     KalmanConfig().validate("cal.toml: [kalman]")
+
+
+def _brent_cases():
+    rng = np.random.default_rng(20261225)
+    cases = [
+        (lambda x: x**3 - 2 * x - 5, 2.0, 3.0, {}),
+        (lambda x: math.cos(x) - x, 0.0, 1.0, {}),
+        (lambda x: math.exp(x) - 10.0, -5.0, 5.0, {"xtol": 1e-10}),
+        (lambda x: (x - 0.3) ** 5, -1.0, 2.0, {}),  # flat: many bisections
+        (lambda x: math.atan(50 * (x - 0.7)), -10.0, 10.0, {}),
+        (lambda x: 1.0 if x > 0.25 else -1.0, 0.0, 1.0, {}),  # a step: bisection only
+        (lambda x: x - 2.0, 2.0, 5.0, {}),  # a root at an end
+    ]
+    for _ in range(200):
+        c = rng.normal(size=4)
+        root = rng.uniform(-3, 3)
+        cases.append(
+            (
+                lambda x, c=c, r=root: (x - r) * (c[0] ** 2 + 0.1 + c[1] * (x - r) ** 2) + c[2] * (x - r) ** 3,
+                root - rng.uniform(0.1, 4),
+                root + rng.uniform(0.1, 4),
+                {"xtol": 10 ** rng.uniform(-14, -6)},
+            )
+        )
+    return cases
+
+
+def test_brent_root_is_scipys_brentq_bit_for_bit():
+    from scipy.optimize import brentq
+
+    def outcome(find, f, a, b, kw):
+        try:
+            return float(find(f, a, b, **kw)).hex()
+        except ValueError:  # not bracketed (a random cubic may have three roots)
+            return "ValueError"
+
+    outcomes = [(outcome(brent_root, *case), outcome(brentq, *case)) for case in _brent_cases()]
+    assert all(ours == theirs for ours, theirs in outcomes), [o for o in outcomes if o[0] != o[1]]
+    assert sum(ours != "ValueError" for ours, _ in outcomes) > 150
+    with pytest.raises(ValueError, match="different signs"):
+        brent_root(lambda x: x * x + 1, -1.0, 1.0)
+    with pytest.raises(RuntimeError, match="did not converge in 3 iterations"):
+        brent_root(lambda x: math.cos(x) - x, 0.0, 1.0, maxiter=3)
+
+
+@pytest.mark.parametrize("dt, bw", [(0.005, 5.0), (0.005, 12.0), (0.001, 30.0), (0.01, 2.0)])
+def test_the_design_searches_give_scipys_roots(dt, bw, monkeypatch):
+    """The two searches of the design (the bandwidth of a filter, the q/r of a bandwidth) with
+    scipy's brentq in place of ours: the same q/r, bit for bit."""
+    from scipy.optimize import brentq
+
+    import ecu_fdi.core.kalman as kalman
+
+    ours = kalman.q_over_r_for_bandwidth.__wrapped__(dt, bw)
+    monkeypatch.setattr(kalman, "brent_root", lambda f, a, b, **kw: float(brentq(f, a, b, **kw)))
+    assert kalman.q_over_r_for_bandwidth.__wrapped__(dt, bw).hex() == ours.hex()

@@ -51,7 +51,11 @@ it with the system Python before the project's venv exists. Its errors are
 Python in the guest computes 10-30x slower than on the host (TCG emulation; 15x measured
 idle by tools/bench_live.py, more beside other work), and each
 file it opens over 9p costs milliseconds, so imports take seconds: keep what runs there
-short, and in few processes.
+short, and in few processes. (An ECU process there imports in about 20 s; python-can's
+eager asammdf and ``scipy.stats`` added 15-20 s more before the ECU stopped importing them.)
+The plant's numba kernels are compiled on the host, for a generic x86-64, into the guest's
+cache before each boot (:func:`warm_numba_cache`): compiling them on the emulated CPU took
+about 70 s of the first HIL test in every fresh clone.
 """
 
 from __future__ import annotations

@@ -28,17 +28,79 @@ forms :func:`predict` and :func:`update` sit next to it, filterpy style.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
-from scipy.optimize import brentq
 
 from ecu_fdi.contract.errors import ConfigError
 
 #: Bounds of the normalised process noise q/r searched by the bandwidth design (log10).
 _LOG_QR_RANGE = (-24.0, 12.0)
+
+
+#: scipy.optimize.brentq's default tolerances and iteration cap (:func:`brent_root`).
+_BRENT_XTOL, _BRENT_RTOL, _BRENT_MAXITER = 2e-12, 4 * float(np.finfo(float).eps), 100
+
+
+def brent_root(
+    f: Callable[[float], float],
+    a: float,
+    b: float,
+    xtol: float = _BRENT_XTOL,
+    rtol: float = _BRENT_RTOL,
+    maxiter: int = _BRENT_MAXITER,
+) -> float:
+    """A root of ``f`` in ``[a, b]`` by Brent's method, step for step as ``scipy.optimize.brentq``.
+
+    The filter design searches twice with it at every start. scipy's is the reference: the
+    same steps in the same IEEE arithmetic give the same root to the last bit (compared over
+    many functions and over the design in ``tests/test_kalman.py``), without importing
+    ``scipy.optimize`` (about 0.2 s of a start-up, 4 s in the emulated kernel). Each step keeps
+    the root bracketed between the newest estimate ``x`` and a point ``xb`` of opposite sign,
+    and tries inverse interpolation (secant, or inverse quadratic through the last three
+    points) before falling back on bisection, Brent's rule for a step that is too long."""
+    x_old, x = float(a), float(b)
+    f_old, fx = float(f(x_old)), float(f(x))
+    if f_old * fx > 0:
+        raise ValueError("f(a) and f(b) must have different signs")
+    if f_old == 0:
+        return x_old
+    if fx == 0:
+        return x
+    xb = fb = 0.0  # the bracket's other end and f there
+    step_before = step = 0.0
+    for _ in range(maxiter):
+        if f_old != 0 and fx != 0 and (math.copysign(1.0, f_old) != math.copysign(1.0, fx)):
+            xb, fb = x_old, f_old  # the sign changed: the previous point closes the bracket
+            step_before = step = x - x_old
+        if abs(fb) < abs(fx):  # keep the smaller |f| as the estimate
+            x_old, x, xb = x, xb, x
+            f_old, fx, fb = fx, fb, fx
+        tol = (xtol + rtol * abs(x)) / 2
+        half = (xb - x) / 2
+        if fx == 0 or abs(half) < tol:
+            return x
+        if abs(step_before) > tol and abs(fx) < abs(f_old):
+            if x_old == xb:  # two points: secant
+                trial = -fx * (x - x_old) / (fx - f_old)
+            else:  # three points: inverse quadratic
+                s_old = (f_old - fx) / (x_old - x)
+                s_b = (fb - fx) / (xb - x)
+                trial = -fx * (fb * s_b - f_old * s_old) / (s_b * s_old * (fb - f_old))
+            limit = abs(step_before) if abs(step_before) < 3 * abs(half) - tol else 3 * abs(half) - tol
+            if 2 * abs(trial) < limit:
+                step_before, step = step, trial
+            else:
+                step_before = step = half
+        else:
+            step_before = step = half
+        x_old, f_old = x, fx
+        x += step if abs(step) > tol else (tol if half > 0 else -tol)
+        fx = float(f(x))
+    raise RuntimeError(f"Brent's method did not converge in {maxiter} iterations (last estimate {x!r})")
 
 
 def white_noise_q(dt: float, var: float) -> np.ndarray:
@@ -115,7 +177,7 @@ class SteadyState:
         i = int(below[0])
         if i == 0:
             return float(f[0])
-        return float(brentq(lambda x: float(self.rate_gain(x)) - 1.0 / math.sqrt(2.0), f[i - 1], f[i]))
+        return brent_root(lambda x: float(self.rate_gain(x)) - 1.0 / math.sqrt(2.0), f[i - 1], f[i])
 
     def settling_time(self, tol: float = 1e-3) -> float:
         """Time (s) for the slowest closed-loop mode to decay by the factor ``tol``.
@@ -162,7 +224,7 @@ def q_over_r_for_bandwidth(dt: float, bandwidth_hz: float) -> float:
         return math.log(steady_state(dt, 10.0**log_qr).bandwidth_hz() / bandwidth_hz)
 
     lo, hi = _LOG_QR_RANGE
-    return 10.0 ** brentq(err, lo, hi, xtol=1e-10)
+    return 10.0 ** brent_root(err, lo, hi, xtol=1e-10)
 
 
 def design(dt: float, bandwidth_hz: float) -> SteadyState:

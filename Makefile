@@ -1,9 +1,10 @@
 # User commands: `make demo`, `make test` (ruff, then pytest), `make test-vcan`, `make bench`, `make fuzz`,
 # `make kill-test`, `make golden` and `make lint`. All create .venv on a fresh clone.
-# `make test-vcan` runs only the tests marked vcan, on a real SocketCAN vcan0: through
-# tools/with-vcan, natively where vcan0 exists (or can be created as root), else inside the
-# emulated kernel of tools/vcan_vm.py (prepare it once: python3 tools/vcan_vm.py prepare);
-# it fails, rather than skips, where neither is possible. VCAN_ARGS go to tools/with-vcan.
+# `make test-vcan` runs only the tests marked vcan, on a real SocketCAN vcan0, through the
+# gate of tests/vcan_gate.py as `make test` does: natively where vcan0 exists (or can be
+# created as root), else inside the emulated kernel of tools/vcan_vm.py (prepare it once:
+# python3 tools/vcan_vm.py prepare), where only the selected tests are collected; it fails,
+# rather than skips, where neither is possible. PYTEST_ARGS="--vcan-timeout S" bounds the VM.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -30,7 +31,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check ecu_fdi plant_sim tests tools
 
 test-vcan: $(STAMP)
-	tools/with-vcan $(VCAN_ARGS) -- $(BIN)/python -m pytest -m vcan $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m vcan --vcan-required $(PYTEST_ARGS)
 
 # Every benchmark figure, each as a ratio against its peer measured in the same run.
 bench: $(STAMP)

@@ -28,8 +28,9 @@ is decided once per session (:func:`decide`), from what the machine has:
     none of that: the tests are skipped with a reason that says how to enable them
     (with ``--vcan-required``, as CI runs, they fail instead).
 
-The vcan tests go through the same machinery as ``tools/with-vcan`` (which ``make
-test-vcan`` uses to run just them): the same native probe and creation
+``make test-vcan`` runs just them through this gate (``pytest -m vcan --vcan-required``), so
+the emulated kernel collects only their node ids, not every test module. The gate uses the
+same machinery as ``tools/with-vcan``: the same native probe and creation
 (``ensure_native_vcan``), the same VM folder (``.vcan-vm``, or ``$FDI_VCAN_VM_DIR``) and
 the same VM runner (``vcan_vm.run``). Under ``tools/with-vcan`` in the emulated kernel,
 the gate finds a native ``vcan0`` and runs the tests in place. The VM tool is a
@@ -58,7 +59,7 @@ ROOT = Path(__file__).resolve().parent.parent
 VM_TOOL = ROOT / "tools" / "vcan_vm.py"
 MARK = "vcan"
 CHANNEL = "vcan0"
-DEFAULT_TIMEOUT_S = 3000.0  # the vcan set: 26.5 min alone in the emulated kernel (2026-12-25), more beside
+DEFAULT_TIMEOUT_S = 3000.0  # the vcan set: 17-26.5 min alone in the emulated kernel (2026-12-25), more beside
 CONSOLE_LINES = 80  # of the VM console shown with a failure
 
 Mode = Literal["native", "vm", "broken", "skip"]

@@ -5,9 +5,9 @@ Model, per channel (``docs/method.md#the-filter``), state ``x = [y, y', y'']`` s
     x_k = F x_{k-1} + B u_k + w_k,   F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]],  B = [1, 0, 0]^T
     z_k = H x_k + v_k,               H = [1, 0, 0]
 
-with ``Q = Q_discrete_white_noise(3, dt, var=q)`` (filterpy's; :func:`white_noise_q` here) and ``R = r``. The optional
-known input ``u`` shifts the value state; the residual generator uses it to fold running
-integrals into the filter without letting them grow
+with ``Q = Q_discrete_white_noise(3, dt, var=q)`` (filterpy's, :func:`white_noise_q` here)
+and ``R = r``. The optional known input ``u`` shifts the value state; the residual
+generator uses it to fold running integrals into the filter without letting them grow
 (``docs/method.md#every-term-through-the-same-filter``).
 
 Design. The steady-state gain depends on ``q/r`` only, so every channel shares ONE gain

@@ -17,6 +17,7 @@ import contextlib
 import gzip
 import importlib.machinery
 import importlib.util
+import json
 import math
 import os
 import random
@@ -27,6 +28,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 from pathlib import Path
 
 import can
@@ -268,8 +270,8 @@ def _vm_gate(config: _FakeConfig, started: list[str]):
     gate.decision = vcan_gate.Decision("vm", "test")
     gate.vm_items, gate.batch, gate._thread, gate._started, gate._details_shown_by = [], None, None, 0.0, None
 
-    def run_batch():
-        started.append(threading.current_thread().name)
+    def run_batch(progress: bool = False):
+        started.append(threading.current_thread().name + (" with progress" if progress else ""))
         return vcan_gate.Batch(returncode=0)
 
     gate._run_batch = run_batch
@@ -293,6 +295,44 @@ def test_gate_runs_the_vm_beside_the_host_tests_and_relays_its_items_last():
     gate.pytest_collection_modifyitems(serial_items)
     gate.pytest_collection_finish(session=None)
     assert [it.nodeid for it in serial_items] == ["a", "v1", "b"] and gate._thread is None and started == []
+    item = serial_items[1]
+    hooks = types.SimpleNamespace(
+        pytest_runtest_logstart=lambda **kw: None,
+        pytest_runtest_logreport=lambda **kw: None,
+        pytest_runtest_logfinish=lambda **kw: None,
+    )
+    item.ihook, item.location, item.keywords = hooks, ("t.py", 1, "v1"), {}
+    item.session = types.SimpleNamespace(_setupstate=types.SimpleNamespace(teardown_exact=lambda nextitem: None))
+    gate.vm_items = [item]
+    assert gate.pytest_runtest_protocol(item, None) is True  # the host waits for the VM there: it hears progress
+    assert started == ["MainThread with progress"]
+
+
+def test_gate_says_each_vcan_test_the_guest_finished_while_the_host_waits(tmp_path):
+    """The guest appends one JSON report per phase; the host's :class:`Progress` reads whole
+    lines only (a line may be half written) and says each test once its call ended or its
+    setup failed."""
+
+    def report(nodeid: str, when: str, outcome: str, duration: float) -> str:
+        data = {"$report_type": "TestReport", "nodeid": nodeid, "when": when, "outcome": outcome}
+        return json.dumps({**data, "duration": duration}) + "\n"
+
+    path, said = tmp_path / "reports.jsonl", []
+    progress = vcan_gate.Progress(path, 3, said.append)
+    progress.poll()  # no file yet: the guest is booting
+    a_setup, a_call = report("t.py::a", "setup", "passed", 40.2), report("t.py::a", "call", "passed", 12.6)
+    path.write_text(a_setup + a_call[:25])  # the call's line half written
+    progress.poll()
+    assert said == []
+    b_setup = report("t.py::b", "setup", "failed", 3.0)
+    with open(path, "a") as fh:
+        fh.write(a_call[25:] + report("t.py::a", "teardown", "passed", 0.1) + b_setup)
+        fh.write(json.dumps({"$report_type": "CollectReport", "nodeid": "t.py"}) + "\n")
+    progress.poll()
+    assert [line.split(" (")[0] for line in said] == ["vcan: 1/3 t.py::a passed", "vcan: 2/3 t.py::b failed"]
+    assert said[0].startswith("vcan: 1/3 t.py::a passed (13 s; ")
+    progress.stop()  # never started: reads once more, nothing new
+    assert progress.done == 2 and len(said) == 2
 
 
 def test_load_order_puts_every_dependency_first():

@@ -177,6 +177,63 @@ class ReportWriter:
         self.fh.close()
 
 
+class Progress:
+    """Host side, while the VM runs: a line per vcan test the guest has finished.
+
+    The guest's :class:`ReportWriter` appends each report to a file in a folder shared
+    writable with the host; :meth:`poll` reads what was added since the last call (whole lines
+    only: the guest may be mid-write) and says, for each test whose call phase ended (or whose
+    setup did not pass), its outcome and how long it took. Run as a thread (:meth:`start`)
+    in the serial layout, so that a 12-minute VM run is not 12 silent minutes."""
+
+    def __init__(self, path: Path, total: int, say, interval_s: float = 2.0) -> None:  # noqa: ANN001
+        self.path, self.total, self.say, self.interval_s = path, total, say, interval_s
+        self.done = 0
+        self._offset = 0
+        self._start = time.monotonic()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def poll(self) -> None:
+        try:
+            with open(self.path, "rb") as fh:
+                fh.seek(self._offset)
+                chunk = fh.read()
+        except OSError:
+            return  # not created yet (the guest is booting)
+        complete = chunk[: chunk.rfind(b"\n") + 1]
+        self._offset += len(complete)
+        for line in complete.splitlines():
+            try:
+                data = json.loads(line)
+            except ValueError:
+                continue
+            if data.get("$report_type") != "TestReport":
+                continue
+            when, outcome = data.get("when"), data.get("outcome")
+            if when == "call" or (when == "setup" and outcome != "passed"):
+                self.done += 1
+                took, since = float(data.get("duration") or 0.0), time.monotonic() - self._start
+                self.say(
+                    f"vcan: {self.done}/{self.total} {data.get('nodeid')} {outcome} "
+                    f"({took:.0f} s; {since:.0f} s into the VM run)"
+                )
+
+    def start(self) -> None:
+        def watch() -> None:
+            while not self._stop.wait(self.interval_s):
+                self.poll()
+
+        self._thread = threading.Thread(target=watch, name="vcan-progress", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self.poll()
+
+
 class VcanGate:
     """Host side: decides the mode, skips, fails or relays the vcan items."""
 
@@ -232,9 +289,9 @@ class VcanGate:
             tr.write_line(f"vcan: booting the emulated kernel for {n} tests (tools/vcan_vm.py){how} ...")
         self._started = time.monotonic()
 
-    def _batch_in_thread(self) -> None:
+    def _batch_in_thread(self, progress: bool = False) -> None:
         try:
-            self.batch = self._run_batch()
+            self.batch = self._run_batch(progress)
         except Exception:  # noqa: BLE001 - a bug here must fail the vcan tests, not the session
             self.batch = Batch(failure=f"internal error of tests/vcan_gate.py:\n{traceback.format_exc()}")
 
@@ -259,7 +316,7 @@ class VcanGate:
             self._thread = None
         elif self.batch is None:
             self._announce(beside=False)
-            self._batch_in_thread()
+            self._batch_in_thread(progress=True)  # the host waits: say what the guest has done
         ihook = item.ihook
         ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
         for report in self._reports_for(item):
@@ -289,8 +346,9 @@ class VcanGate:
             terminalreporter.write_line(batch.warm)
 
     # ------------------------------------------------------------------ the guest run
-    def _run_batch(self) -> Batch:
-        """Boot the VM once, run every selected vcan item in it, and read back the reports."""
+    def _run_batch(self, progress: bool = False) -> Batch:
+        """Boot the VM once, run every selected vcan item in it, and read back the reports
+        (with ``progress``, a line per finished item as the guest reports it: :class:`Progress`)."""
         config = self.config
         rootdir = Path(config.rootpath)
         batch = Batch()
@@ -319,15 +377,23 @@ class VcanGate:
                 env = self.vm.guest_environment(
                     workdir=rootdir, extra={"PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1"}, vm_dir=self.vm_dir
                 )
-                result = self.vm.run(
-                    argv,
-                    vm_dir=self.vm_dir,
-                    workdir=rootdir,
-                    cwd=rootdir,
-                    env=env,
-                    writable=[Path(out_name)],
-                    timeout=config.getoption("vcan_timeout"),
-                )
+                tr = config.pluginmanager.get_plugin("terminalreporter")
+                watcher = Progress(report_path, len(self.vm_items), tr.write_line) if progress and tr else None
+                if watcher is not None:
+                    watcher.start()
+                try:
+                    result = self.vm.run(
+                        argv,
+                        vm_dir=self.vm_dir,
+                        workdir=rootdir,
+                        cwd=rootdir,
+                        env=env,
+                        writable=[Path(out_name)],
+                        timeout=config.getoption("vcan_timeout"),
+                    )
+                finally:
+                    if watcher is not None:
+                        watcher.stop()
             except self.vm.VmError as exc:
                 batch.failure = f"the vcan VM could not start: {exc}"
                 return batch

@@ -143,14 +143,16 @@ def bench_ours(scenario_path: Path, bus_name: str | None, repeat: int) -> dict:
     }
 
 
-def bench_peer(duration: float, steering, dt: float = 1e-3) -> dict:
+def bench_peer(duration: float, steering, dt: float = 1e-3, repeat: int = 1) -> dict:
+    """CommonRoad's multi-body model over ``duration`` s, the best wall time of ``repeat`` runs
+    from the same start (as ours: one run of either varied by 1.7x on this machine)."""
     from vehiclemodels.init_mb import init_mb
     from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
     from vehiclemodels.vehicle_dynamics_mb import vehicle_dynamics_mb
 
     p = parameters_vehicle2()
-    x = [float(v) for v in init_mb([0.0, 0.0, 0.0, 5.0, 0.0, 0.0, 0.0], p)]  # 5 m/s, straight
-    assert len(x) == 29, len(x)
+    x0 = [float(v) for v in init_mb([0.0, 0.0, 0.0, 5.0, 0.0, 0.0, 0.0], p)]  # 5 m/s, straight
+    assert len(x0) == 29, len(x0)
     # the same manoeuvre: steering rate = slope of our piecewise-linear steering profile
     t_s = np.asarray(steering.t_s, dtype=float)
     d_s = np.asarray(steering.delta_rad, dtype=float)
@@ -165,19 +167,24 @@ def bench_peer(duration: float, steering, dt: float = 1e-3) -> dict:
     n_steps = int(round(duration / dt))
     h2, h6 = 0.5 * dt, dt / 6.0
     f = vehicle_dynamics_mb
+
     # The model indexes its state element by element, so plain float lists are its fastest
     # form (about 2.4x faster than numpy arrays here): the peer gets its best case.
-    t0 = time.perf_counter()
-    for k in range(n_steps):
-        t = k * dt
-        u = [steer_rate(t + h2), accel]  # input held over the step (evaluated at its midpoint)
-        k1 = f(x, u, p)
-        k2 = f([a + h2 * b for a, b in zip(x, k1)], u, p)
-        k3 = f([a + h2 * b for a, b in zip(x, k2)], u, p)
-        k4 = f([a + dt * b for a, b in zip(x, k3)], u, p)
-        # classical RK4: x += dt/6 (k1 + 2 k2 + 2 k3 + k4)
-        x = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
-    wall = time.perf_counter() - t0
+    def run_once() -> tuple[float, list[float]]:
+        x = list(x0)
+        t0 = time.perf_counter()
+        for k in range(n_steps):
+            t = k * dt
+            u = [steer_rate(t + h2), accel]  # input held over the step (evaluated at its midpoint)
+            k1 = f(x, u, p)
+            k2 = f([a + h2 * b for a, b in zip(x, k1)], u, p)
+            k3 = f([a + h2 * b for a, b in zip(x, k2)], u, p)
+            k4 = f([a + dt * b for a, b in zip(x, k3)], u, p)
+            # classical RK4: x += dt/6 (k1 + 2 k2 + 2 k3 + k4)
+            x = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
+        return time.perf_counter() - t0, x
+
+    wall, x = min((run_once() for _ in range(max(1, repeat))), key=lambda r: r[0])
     if not all(math.isfinite(v) for v in x):
         raise RuntimeError("peer model diverged")
     return {"sim_s": duration, "wall_s": wall, "rtf": duration / wall, "v_end": float(x[3])}
@@ -229,7 +236,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario for our plant (25 s default)")
     parser.add_argument("--peer-duration", type=float, default=10.0, help="simulated seconds of the peer (default 10)")
     parser.add_argument("--bus", choices=("virtual",), help="also send every frame on a python-can bus")
-    parser.add_argument("--repeat", type=int, default=3, help="runs of ours; the best is reported (default 3)")
+    parser.add_argument(
+        "--repeat", type=int, default=3, help="runs of ours and of the peer; the best of each is reported (default 3)"
+    )
     parser.add_argument(
         "--cold-compile", action="store_true", help="also time a first run with an empty numba cache (a subprocess)"
     )
@@ -257,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             "the ratio to CommonRoad MB is not measured"
         )
     else:
-        peer = bench_peer(args.peer_duration, ours["steering"], ours["dt"])
+        peer = bench_peer(args.peer_duration, ours["steering"], ours["dt"], max(1, args.repeat))
         print(
             f"peer : CommonRoad multi-body (29 states, BMW 320i), RK4 dt {ours['dt'] * 1e3:g} ms in Python, "
             f"{peer['sim_s']:g} s simulated in {peer['wall_s']:.3f} s wall: {peer['rtf']:.1f}x real time"

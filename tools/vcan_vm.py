@@ -51,8 +51,9 @@ it with the system Python before the project's venv exists. Its errors are
 Python in the guest computes 10-30x slower than on the host (TCG emulation; 15x measured
 idle by tools/bench_live.py, more beside other work), and each
 file it opens over 9p costs milliseconds, so imports take seconds: keep what runs there
-short, and in few processes. (An ECU process there imports in about 20 s; python-can's
-eager asammdf and ``scipy.stats`` added 15-20 s more before the ECU stopped importing them.)
+short, and in few processes. (Importing the live ECU there takes about 6 s, 10 s for the
+first process after the boot; it took 18 s and 41 s while the commands still imported
+python-can's eager asammdf, ``scipy.stats`` and ``scipy.optimize``.)
 The plant's numba kernels are compiled on the host, for a generic x86-64, into the guest's
 cache before each boot (:func:`warm_numba_cache`): compiling them on the emulated CPU took
 about 70 s of the first HIL test in every fresh clone.
@@ -734,7 +735,7 @@ def guest_numba_cache(workdir: Path, vm_dir: Path = DEFAULT_DIR) -> str:
 GUEST_NUMBA_CPU = "generic"
 
 #: What the host runs to fill the guest's numba cache: a few ticks of a plant session, which
-#: compile every kernel of ``plant_sim`` (the ECU's run as Python in the guest, ECU_FDI_NO_JIT).
+#: compile every kernel of ``plant_sim`` (the ECU's kernels run as Python there: ECU_FDI_NO_JIT).
 WARM_SCENARIO = PROJECT_ROOT / "scenarios" / "short.toml"
 _WARM_CODE = (
     "import sys\n"

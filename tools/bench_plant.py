@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             "the ratio to CommonRoad MB is not measured"
         )
     else:
-        peer = bench_peer(args.peer_duration, ours["steering"], ours["dt"], max(1, args.repeat))
+        peer = bench_peer(args.peer_duration, ours["steering"], ours["dt"], args.repeat)
         print(
             f"peer : CommonRoad multi-body (29 states, BMW 320i), RK4 dt {ours['dt'] * 1e3:g} ms in Python, "
             f"{peer['sim_s']:g} s simulated in {peer['wall_s']:.3f} s wall: {peer['rtf']:.1f}x real time"

@@ -755,7 +755,7 @@ def warm_numba_cache(env: Mapping[str, str], workdir: Path = PROJECT_ROOT, pytho
     host about 2 s of imports. Nothing here can fail a run: without the venv, numba or the
     scenario the guest compiles for itself, as before. Returns what it did, for ``-v``."""
     cache = env.get("NUMBA_CACHE_DIR", "")
-    if env.get("NUMBA_CPU_NAME") != GUEST_NUMBA_CPU or not cache.startswith(str(workdir.resolve()) + os.sep):
+    if env.get("NUMBA_CPU_NAME") != GUEST_NUMBA_CPU or not cache or not Path(cache).is_relative_to(workdir.resolve()):
         return "guest numba cache not shared: the guest compiles its kernels"
     if python is None:
         venv_python = workdir / ".venv" / "bin" / "python"

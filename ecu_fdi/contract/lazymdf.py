@@ -100,11 +100,10 @@ def deferred() -> bool:
 
 def load() -> None:
     """Give python-can's MF4 module its asammdf now, if :func:`defer` held it back (idempotent)."""
-    module = sys.modules.get(_MODULE)
-    if module is None or not deferred():
+    if not deferred():
         return
     try:
         importlib.import_module("asammdf")
     except ImportError:
         return  # python-can's MF4 classes then raise their own "asammdf is not available"
-    importlib.reload(module)
+    importlib.reload(sys.modules[_MODULE])

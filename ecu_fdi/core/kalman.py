@@ -90,8 +90,7 @@ def brent_root(
                 s_old = (f_old - fx) / (x_old - x)
                 s_b = (fb - fx) / (xb - x)
                 trial = -fx * (fb * s_b - f_old * s_old) / (s_b * s_old * (fb - f_old))
-            limit = abs(step_before) if abs(step_before) < 3 * abs(half) - tol else 3 * abs(half) - tol
-            if 2 * abs(trial) < limit:
+            if 2 * abs(trial) < min(abs(step_before), 3 * abs(half) - tol):
                 step_before, step = step, trial
             else:
                 step_before = step = half

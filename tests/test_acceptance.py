@@ -40,31 +40,51 @@ def run(scenario, noise, seed=None):
     return res, res.dtcs.detections(), res.dtcs.other_dtcs()
 
 
-#: Bs1 shares its column with five body channels (docs/method.md#sensor-faults): its fault is the
-#: not-isolable DTC with Bs1 the only component candidate, beside those channels' implausible DTCs
+#: Bs1 shares its column with five body channels (docs/method.md#bs1-against-the-body-channels): it is
+#: named alone once the body test favours it over their faults; while the test weighs, the verdict
+#: is undecided for at most the isolation's timeout, then the not-isolable DTC with Bs1 the only
+#: component candidate and those channels' implausible DTCs
 BS1_SENSOR_DTCS = {"C1B20-64", "C1B21-64", "C1B25-64", "C1B26-64", "C1B27-64"}
 BS1_ALSO = {f"C1B3{i}-64" for i in range(4)}  # the motor torques, while Res6 lags
+ISOLATION_TIMEOUT_S = 1.0  # [evaluation].isolation_timeout_s
 
 
-def _split_bs1(scenario, det, other, lat):
-    """The Bs1 windows judged apart: a C1A30-92 {Bs1} within ``lat`` of the onset, the body channels'
-    DTCs beside it; what is left goes to ``checks`` as before."""
-    injected = injected_of(scenario)
-    for f in [f for f in injected if f["component"] == "Bs1"]:
-        mine = [d for d in det if f["start_s"] <= d["detected_s"] <= f["end_s"] + 1.5 and d["candidates"] == ["Bs1"]]
-        assert mine and all(d["dtc"] == "C1A30-92" for d in mine), (f, det)
-        assert mine[0]["detected_s"] - f["start_s"] <= lat, (f, mine)
-        sensors = {o["dtc"] for o in other if f["start_s"] <= o["detected_s"] <= f["end_s"] + 1.5}
-        assert BS1_SENSOR_DTCS <= sensors <= BS1_SENSOR_DTCS | BS1_ALSO, (f, other)
-        det = [d for d in det if d not in mine]
-        other = [o for o in other if not (f["start_s"] <= o["detected_s"] <= f["end_s"] + 1.5)]
-    return [f for f in injected if f["component"] != "Bs1"], det, other
+def _split_bs1(scenario, det, other, lat, clear, est):
+    """The Bs1 windows, judged here: a C1A30-92 {Bs1} (with the body channels' DTCs) may come
+    before Bs1 is named alone. The first decision naming Bs1 (alone or as the only candidate)
+    must come within ``lat`` of the onset, Bs1 alone (C1A20-92) within ``lat`` + the isolation's
+    timeout, with its estimate within ``est`` and healed within ``clear`` of the fault's end.
+    What is left goes to ``checks`` as before."""
+    injected = []
+    for f in injected_of(scenario):
+        if f["component"] != "Bs1":
+            injected.append(f)
+            continue
+
+        def during(d, f=f):
+            return f["start_s"] - 0.05 <= d["detected_s"] <= f["end_s"] + clear
+
+        shared = [d for d in det if during(d) and d["dtc"] == "C1A30-92" and d["candidates"] == ["Bs1"]]
+        alone = [d for d in det if during(d) and d["component"] == "Bs1" and d["dtc"] != "C1A30-92"]
+        assert alone, (f, det)
+        first = min(d["detected_s"] for d in shared + alone)
+        assert first - f["start_s"] <= lat, (f, shared, alone)
+        a = alone[0]
+        assert a["detected_s"] - f["start_s"] <= lat + ISOLATION_TIMEOUT_S, (f, alone)
+        assert a["cleared_s"] is not None and a["cleared_s"] - f["end_s"] <= clear, (f, alone)
+        assert abs(a["estimated_change"] - f["change"]) <= est, (f, alone)
+        if shared:
+            sensors = {o["dtc"] for o in other if during(o)}
+            assert sensors <= BS1_SENSOR_DTCS | BS1_ALSO, (f, other)
+            other = [o for o in other if not during(o)]
+        det = [d for d in det if d not in shared and d is not a]
+    return injected, det, other
 
 
 def assert_meets(scenario, noise, seed=None):
     res, det, other = run(scenario, noise, seed)
     lat, clear, est = LIMITS[noise]
-    injected, det, other = _split_bs1(scenario, det, other, lat)
+    injected, det, other = _split_bs1(scenario, det, other, lat, clear, est)
     verdict = checks(injected, det, other, lat, clear, est)
     failed = [c for c in verdict if not c["ok"]]
     assert not failed, f"{scenario.name} noise={noise} seed={seed}: {failed}\ndetections: {det}\nother: {other}"
@@ -96,21 +116,13 @@ def test_every_single_fault_is_isolated(component):
     """A 5 % change of each component, with the default noise: confirmed for that component
     (never another one, never a candidate set) while the fault is there, healed after it.
 
-    Bs1 is the exception (docs/method.md#sensor-faults): five body-motion channels have its
-    column, so it is the not-isolable DTC with Bs1 the only component candidate, and those
-    channels' (and, where Res6 lags, the motor torques') implausible DTCs."""
+    Bs1 too, though five body-motion channels have its column: the body test tells its change
+    from their faults (docs/method.md#bs1-against-the-body-channels)."""
     scenario = load_scenario(SCEN / "single" / f"{component.lower()}.toml")
     (fault,) = scenario.faults
     assert fault.component == component and abs(fault.change) == 0.05
     _res, det, other = run(scenario, "default")
     assert det, det
-    if component == "Bs1":
-        body = {"C1B20-64", "C1B21-64", "C1B25-64", "C1B26-64", "C1B27-64"}
-        torques = {f"C1B3{i}-64" for i in range(4)}
-        assert body <= {o["dtc"] for o in other} <= body | torques, other
-        assert all(d["dtc"] == "C1A30-92" and d["candidates"] == [component] for d in det), det
-        assert fault.start_s < det[0]["detected_s"] < fault.end_s, det
-        return
     assert other == [], (det, other)
     assert all(d["component"] == component and d["candidates"] == [component] for d in det), det
     assert fault.start_s < det[0]["detected_s"] < fault.end_s, det

@@ -148,7 +148,8 @@ def test_single_fault_alarms_its_signature_only_is_isolated_and_identified(comp,
     assert not out["alarms"][:, ~FSM[:, k]].any()
     assert out["alarms"][(t > 2.0) & (t < 5.0)][:, FSM[:, k]].any(axis=0).all()
     # the isolation never names another component, and names this one; Bs1's column is also that
-    # of five body channels (docs/method.md#sensor-faults): never Bs1 alone but C1A30-92 {Bs1}
+    # of five body channels (docs/method.md#sensor-faults), and this test feeds r and S only, without
+    # the regressors the body test needs (H, Z): never Bs1 alone but C1A30-92 {Bs1}
     named = {iso.component for iso in out["iso"] if iso.component is not None}
     shared = comp == "Bs1"
     assert named == (set() if shared else {comp})

@@ -251,7 +251,7 @@ class DiagnoserCore:
         if self._feed_z:
             self.evaluator.feed_body(rs.Z)
         self.diagnostics.observe_signals(inp.values, inp.fresh, inp.valid)
-        d = self.diagnostics.step(rs.r, rs.S, usable, rs.scale, inp.node_status, inp.overrun)
+        d = self.diagnostics.step(rs.r, rs.S, usable, rs.scale, inp.node_status, inp.overrun, rs.H, rs.Z)
         if d.events and self.diagnostics.dem.new_failures:  # a new failure is a status change: an event
             self._capture(inp, rs, d)
         learning = None

@@ -17,6 +17,7 @@ import numpy as np
 
 from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS, SENSOR_NODES
 from ecu_fdi.contract.uds import CONFIRMED_DTC
+from ecu_fdi.core.body_test import EXONERATED, BodyTest
 from ecu_fdi.core.calibration import Calibration
 from ecu_fdi.core.dem import Dem, TestResult, ticks
 from ecu_fdi.core.dtc import (
@@ -189,9 +190,16 @@ class Diagnostics:
         scale: np.ndarray | None,
         node_status: np.ndarray,
         overrun: bool = False,
+        H: np.ndarray | None = None,
+        Z: np.ndarray | None = None,
     ) -> DiagResult:
+        """One tick. ``H``, ``Z`` (``ResidualSample``): the body-channel hypotheses' and the body
+        parameters' regressors, for the test of Bs1 against the body channels (without them, Bs1
+        is never named alone)."""
         usable = self._sensor_usable(r, usable)
         ev = self.evaluator.step(r, S, usable, scale)
+        if H is not None and Z is not None:
+            self.body_test.step(r, S, usable, H, Z, bool(ev.alarms[4:].any()))
         iso = self.isolator.step(
             ev.alarms,
             ev.completed,
@@ -203,7 +211,15 @@ class Diagnostics:
             ev.version,
         )
         iso = self.sensor_isolator.step(
-            iso, ev.alarms, ev.completed, self._convicted, self.bias.clear, self.bias.biased, *self._first_signs()
+            iso,
+            ev.alarms,
+            ev.completed,
+            self._convicted,
+            self.bias.clear,
+            self.bias.biased,
+            *self._first_signs(),
+            exonerated=self._exonerated(iso.component),
+            weighing=EXONERATED if iso.component == "Bs1" and self.body_test.open else None,
         )
         res = self._results
         dirty = self._outside_dirty  # did any monitor's result change since the last tick?
@@ -245,7 +261,12 @@ class Diagnostics:
                     # set, never the part alone (as the windows' verdict, SensorIsolator), unless
                     # the windows named the part alone this cycle (their isolation weighed the sensors)
                     sure, _ = self.sensor_isolator.candidates(
-                        self._comp_rows[k], ev.completed, self._convicted, named=int(k), offset_clear=self.bias.clear
+                        self._comp_rows[k],
+                        ev.completed,
+                        self._convicted,
+                        named=int(k),
+                        offset_clear=self.bias.clear,
+                        exonerated=self._exonerated(COMPONENTS[k]),
                     )
                     if sure.any() and int(k) not in self._window_named:
                         self._seq_shared += (COMPONENTS[k],)
@@ -316,6 +337,7 @@ class Diagnostics:
         self.sensor_isolator = SensorIsolator(cal.evaluation, cal.ecu.dt, fsm, self._sensor_cfg.confirm_wait_s)
         self.sensor_monitor: SensorMonitor | None = None  # enable_sensor_monitors
         self.bias = BiasMonitor(cal.ecu.dt, self._sensor_cfg)
+        self.body_test = self._make_body_test()
         self._spring_force = np.array([CHANNELS.index(f"SpringForce_{c}") for c in CORNERS], dtype=np.intp)
         self._bias_slot = np.array([idx[sensor_dtc(f"SpringForce_{c}", "bias").dtc] for c in CORNERS], dtype=np.intp)
         self._stuck_channels = np.array([CHANNELS.index(ch) for ch in STUCK_CHANNELS], dtype=np.intp)
@@ -324,9 +346,22 @@ class Diagnostics:
         self._reads = SENSOR_ANY  # (7, 20): residual j reads channel k (with weight)
         self._hold_ticks = ticks(cal.kalman.settle_s, cal.ecu.dt)
 
+    def _make_body_test(self) -> BodyTest:
+        cfg, ev = self._sensor_cfg, self.cal.evaluation
+        return BodyTest(
+            self.cal.ecu.dt,
+            float(np.mean(ev.corr_ticks[4:])),
+            cfg.body_llr,
+            cfg.body_memory_s,
+            cfg.body_cov_tau_s,
+            cfg.body_warmup_s,
+            self.evaluator.B,
+        )
+
     def _reset_sensor_block(self) -> None:
         self.sensor_isolator.reset()
         self.bias.reset()
+        self.body_test.reset()
         if self.sensor_monitor is not None:
             self.sensor_monitor.reset()
         self._convicted = np.zeros(len(CHANNELS), dtype=bool)  # stuck or biased: a sure candidate
@@ -341,6 +376,7 @@ class Diagnostics:
         if cfg is not None:
             self._sensor_cfg = cfg
             self.bias = BiasMonitor(self.cal.ecu.dt, cfg)
+            self.body_test = self._make_body_test()
             self.sensor_isolator = SensorIsolator(
                 self.cal.evaluation, self.cal.ecu.dt, self.evaluator.fsm, cfg.confirm_wait_s
             )
@@ -369,6 +405,10 @@ class Diagnostics:
         self.bias.step(r, usable)
         self._convicted[self._spring_force] |= self.bias.convicted
         return usable
+
+    def _exonerated(self, named: str | None) -> np.ndarray | None:
+        """The body channels, when the part named is Bs1 and the body test favours it (else None)."""
+        return EXONERATED if named == "Bs1" and self.body_test.favours_bs1 else None
 
     def _first_signs(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The monitors' first signs for the isolation's wait (None without the signal monitors: wait always)."""

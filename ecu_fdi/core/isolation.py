@@ -310,9 +310,15 @@ class SensorIsolator:
         convicted: np.ndarray,
         named: int | None = None,
         offset_clear: bool = False,
+        exonerated: np.ndarray | None = None,
+        weighing: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(sure, pending)`` per channel (bool, CHANNELS order); ``named``: the component the
-        isolation named; ``offset_clear``: the bias monitor exonerates the spring-force offsets."""
+        isolation named; ``offset_clear``: the bias monitor exonerates the spring-force offsets;
+        ``exonerated`` (20,): channels a test between the named component and their faults
+        clears (``body_test.BodyTest``: Bs1 against the body channels); ``weighing`` (20,):
+        channels that test is still weighing (pending, not sure). A convicted channel stays a
+        candidate either way."""
         a = np.asarray(alarms, dtype=bool)
         known = np.asarray(completed, dtype=bool) | a
         # a single sensor fault: its column covers every alarm and agrees on the completed residuals
@@ -329,11 +335,18 @@ class SensorIsolator:
         if offset_clear:
             as_offset[:] = False  # no mean in the damper residuals: no spring-force offset
             same &= as_any
+        conv = np.asarray(convicted, dtype=bool)
+        if exonerated is not None and named is not None:
+            clear = np.asarray(exonerated, dtype=bool) & ~conv
+            as_any &= ~clear
+            as_offset &= ~clear
+            same &= ~clear
         consistent = as_any | as_offset
         column = np.where(as_any[None, :], SENSOR_ANY, SENSOR_OFFSET)
         complete = (column <= known[:, None]).all(axis=0)
-        conv = np.asarray(convicted, dtype=bool)
         sure = consistent & (complete | conv | same)
+        if weighing is not None and named is not None:
+            sure &= ~(np.asarray(weighing, dtype=bool) & ~conv)
         return sure, consistent & ~sure
 
     def biased_candidates(self, alarms: np.ndarray, biased: np.ndarray, convicted: np.ndarray) -> np.ndarray:
@@ -359,9 +372,14 @@ class SensorIsolator:
         biased: np.ndarray | None = None,
         rising: np.ndarray | None = None,
         still: np.ndarray | None = None,
+        exonerated: np.ndarray | None = None,
+        weighing: np.ndarray | None = None,
     ) -> Isolation:
         """This tick's verdict. ``rising`` (7,): a residual's mean starts to move; ``still`` (20,):
-        a channel has not moved for a few samples (the monitors' first signs; None: suspect always)."""
+        a channel has not moved for a few samples (the monitors' first signs; None: suspect always);
+        ``exonerated``, ``weighing`` (20,): channels cleared, or still weighed, for a named Bs1
+        (see :meth:`candidates`): while they are weighed the verdict is undecided, for at most
+        ``confirm_wait_s`` from the alarms' start, then the candidate set until they are cleared."""
         alarms = np.asarray(alarms, dtype=bool)
         if not alarms.any():
             self.locked = None
@@ -376,12 +394,14 @@ class SensorIsolator:
             # the component's own fault makes, as a spring's onset transient in the residual means)
             self.alarm_ticks += 1
             return iso
-        out = self._step(iso, alarms, completed, convicted, offset_clear, biased, rising, still)
+        out = self._step(iso, alarms, completed, convicted, offset_clear, biased, rising, still, exonerated, weighing)
         if out.decided and out.component is not None and alarms.any():
             self.locked = out.component
         return out
 
-    def _step(self, iso, alarms, completed, convicted, offset_clear, biased, rising, still) -> Isolation:
+    def _step(
+        self, iso, alarms, completed, convicted, offset_clear, biased, rising, still, exonerated, weighing
+    ) -> Isolation:
         if biased is not None and np.asarray(biased, dtype=bool).any():
             if not alarms.any():
                 self.undecided_ticks = self.alarm_ticks = 0
@@ -403,7 +423,9 @@ class SensorIsolator:
             return iso
         named = iso.component
         k = None if named is None else COMPONENTS.index(named)
-        sure, pending = self.candidates(alarms, completed, convicted, k, offset_clear)
+        # the body test weighs for at most confirm_wait_s from the alarms' start; then its channels are sure
+        weighed = weighing if self.alarm_ticks <= self.wait_ticks else None
+        sure, pending = self.candidates(alarms, completed, convicted, k, offset_clear, exonerated, weighed)
         conv = np.asarray(convicted, dtype=bool)
         sure |= conv & (SENSOR_ANY >= alarms[:, None]).all(axis=0)  # a convicted sensor that covers the alarms
         pending &= ~sure

@@ -30,6 +30,17 @@ N_COMP = len(COMPONENTS)
 #: Body parameters whose relative errors the damper residuals are sensitive to (columns of Z).
 BODY_PARAMS = ("m", "Ixx", "Iyy")
 N_BODY = len(BODY_PARAMS)
+#: Fault hypotheses of the body channels whose column in the signature matrix is Bs1's (every
+#: damper residual, no spring residual): a gain error or an offset of each. Columns of ``H``.
+#: ``docs/method.md#bs1-against-the-body-channels``.
+BODY_HYPOTHESES = tuple(
+    (ch, kind) for ch in ("BodyVx", "BodyVy", "BodyRateZ", "BodyRoll", "BodyPitch") for kind in ("gain", "offset")
+)
+N_HYP = len(BODY_HYPOTHESES)
+#: Corner frequency (Hz) of the low-pass that gives a gain hypothesis its channel's value: a gain
+#: error scales the true value, not the sensor's noise, and the noise of the raw value would let
+#: the hypothesis fit the residual's own noise (docs/method.md#bs1-against-the-body-channels).
+HYPOTHESIS_LOWPASS_HZ = 3.0
 
 #: Derivative keys accepted by :func:`residuals_exact` (d/dt of these channels).
 DERIVATIVE_KEYS = (*(f"SpringForce_{c}" for c in CORNERS), "BodyVx", "BodyVy", "BodyVz", "BodyRateX", "BodyRateY")
@@ -217,6 +228,14 @@ def body_sensitivities_exact(sig: dict, deriv: dict, nominal: VehicleNominal) ->
 # -- the streaming generator -----------------------------------------------------------------
 
 
+def _biquad_lowpass(fc_hz: float, fs_hz: float) -> tuple[float, float, float, float, float]:
+    """(b0, b1, b2, a1, a2) of a 2nd-order Butterworth low-pass (bilinear transform, prewarped)."""
+    k = math.tan(math.pi * fc_hz / fs_hz)
+    norm = 1.0 / (1.0 + math.sqrt(2.0) * k + k * k)
+    b0 = k * k * norm
+    return b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) * norm, (1.0 - math.sqrt(2.0) * k + k * k) * norm
+
+
 @dataclass(frozen=True, slots=True)
 class ResidualSample:
     """One tick of the generator. The arrays are the generator's buffers (read-only views),
@@ -231,7 +250,9 @@ class ResidualSample:
     a ``[vehicle.damper]`` shape, else None): (3, 4, 4) matched sensitivity of Res5..7 to the
     changes delta_kb of damper k's weights on its hinge functions b (the baseline learning's
     regressors, :func:`shape_sensitivities_exact`); zero where corner k is not in the residual
-    or the residual is not usable.
+    or the residual is not usable. ``H``: (3, N_HYP) matched sensitivity of Res5..7 to the
+    body-channel fault hypotheses :data:`BODY_HYPOTHESES` (a relative gain error, an offset in
+    the channel's unit); zero while the generalised forces are not usable.
     """
 
     r: np.ndarray  # (7,)
@@ -240,10 +261,12 @@ class ResidualSample:
     scale: np.ndarray  # (7,)
     Z: np.ndarray  # (7, 3)
     G: np.ndarray | None = None  # (3, 4, 4)
+    H: np.ndarray | None = None  # (3, N_HYP)
 
     def copy(self) -> ResidualSample:
         G = None if self.G is None else self.G.copy()
-        return ResidualSample(self.r.copy(), self.S.copy(), self.usable.copy(), self.scale.copy(), self.Z.copy(), G)
+        H = None if self.H is None else self.H.copy()
+        return ResidualSample(self.r.copy(), self.S.copy(), self.usable.copy(), self.scale.copy(), self.Z.copy(), G, H)
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -285,7 +308,11 @@ class ResidualGenerator:
     Tx', Ty'; Iyy on Tx', Ty'), which give ``Z``. They depend on the body inputs only, exactly
     like channels 17..19, and share their update mask and (re)initialisation, so ``Z`` is
     matched to the damper residuals. Kept apart, they leave the first bank's arithmetic, and
-    so r, S, usable and scale, bit for bit as they were.
+    so r, S, usable and scale, bit for bit as they were. A fourth bank, kept apart likewise,
+    holds the body-channel fault hypotheses (:data:`BODY_HYPOTHESES`): per hypothesis the
+    derivative of the generalised forces' g and b parts along the fault (the channel's
+    partial derivatives, times its low-passed value for a gain), 3 channels each with the
+    mask of channel 17, which give ``H``.
 
     :meth:`set_vehicle` rebuilds the maps for another body (a trip's load) and restarts the
     filters, as a signal loss does.
@@ -339,8 +366,30 @@ class ResidualGenerator:
         self._u_int_b = np.zeros(nb)
         self._Z = np.zeros((N_RES, N_BODY))
         self._Z_damp = self._Z[4:].reshape(-1)  # rows Res5..7 (a contiguous view)
+        # the hypothesis bank: channel 3 h + r is force row r of hypothesis h
+        nh = 3 * N_HYP
+        self.bank_h = KalmanBank(self.design, nh)
+        self._uh = np.zeros(2 * nh)  # [g parts, b parts]
+        self._ph = self._uh[:nh]
+        self._qh = self._uh[nh:]
+        self._qhist_h = np.zeros((4, nh))
+        self._u_int_h = np.zeros(nh)
+        self._H = np.zeros((3, N_HYP))
+        # the body channels the hypotheses' regressors read (low-passed): vx, vy, wx, wy, wz, roll, pitch
+        read = ("BodyVx", "BodyVy", "BodyRateX", "BodyRateY", "BodyRateZ", "BodyRoll", "BodyPitch")
+        self._hyp_ch = np.array([CHANNELS.index(ch) for ch in read], dtype=np.intp)
+        self._lp = _biquad_lowpass(HYPOTHESIS_LOWPASS_HZ, cal.ecu.rate_hz)
+        self._lp_z = np.zeros((2, len(self._hyp_ch)))  # the low-passes' state (transposed direct form II)
+        self._lp_on = np.zeros(len(self._hyp_ch), dtype=bool)
+        self._lp_y = np.zeros(len(self._hyp_ch))
         self._sample = ResidualSample(
-            _readonly(self._r), _readonly(self._S), _readonly(self._usable), _readonly(self._scale), _readonly(self._Z)
+            _readonly(self._r),
+            _readonly(self._S),
+            _readonly(self._usable),
+            _readonly(self._scale),
+            _readonly(self._Z),
+            None,
+            _readonly(self._H),
         )
         self._init_shape()
         self.reset()
@@ -363,7 +412,13 @@ class ResidualGenerator:
         self._G = np.zeros((3, 4, 4))
         self._G_flat = self._G.reshape(-1)
         self._sample = ResidualSample(
-            self._sample.r, self._sample.S, self._sample.usable, self._sample.scale, self._sample.Z, _readonly(self._G)
+            self._sample.r,
+            self._sample.S,
+            self._sample.usable,
+            self._sample.scale,
+            self._sample.Z,
+            _readonly(self._G),
+            self._sample.H,
         )
 
     # -- construction ---------------------------------------------------------------------
@@ -447,7 +502,7 @@ class ResidualGenerator:
         # as (force row, parameter column); Z[4 + j, p] = -sum_r (C P)[j, r] D[part(r, p)]
         self._body_ch = ((0, 0), (1, 0), (2, 0), (1, 1), (2, 1), (1, 2), (2, 2))
         self._n_body_ch = len(self._body_ch)
-        CP = C @ P
+        CP = self._CP = C @ P
         Zmap = np.zeros((3 * N_BODY, self._n_body_ch))
         for ch, (r, par) in enumerate(self._body_ch):
             Zmap[np.arange(3) * N_BODY + par, ch] = -CP[:, r]
@@ -491,6 +546,10 @@ class ResidualGenerator:
             self.bank_g.reset(0.0)
             self._qhist_g[:] = 0.0
             self._G[:] = 0.0
+        self.bank_h.reset(0.0)
+        self._qhist_h[:] = 0.0
+        self._H[:] = 0.0
+        self._lp_on[:] = False
         self.bank.reset(0.0)
         self._was_ok[:] = False
         self._age[:] = 0
@@ -542,6 +601,7 @@ class ResidualGenerator:
                 w = self._w[k]
                 gv.append(w[0] * f0 + w[1] * f1 + w[2] * f2 + w[3] * f3)
             self._u[:] = (fs1, fs2, fs3, fs4, g1, g2, g3, v1, v2, v3, v4, b1, b2, b3, fs1, fs2, fs3, fs4, *gv)
+        self._hyp_terms(vals)
         # body-parameter parts (p dG/dp): derivative-type g, value-type b, per channel of _body_ch
         wxwz, wywz = wx * wz, wy * wz
         self._ub[:] = (
@@ -560,6 +620,55 @@ class ResidualGenerator:
             -Iyy * wywz,
             0.0,
         )
+
+    def _hyp_terms(self, vals: np.ndarray) -> None:
+        """Fill the hypothesis bank's u = [g parts, b parts] (docs/method.md#bs1-against-the-body-channels).
+
+        Per hypothesis: the partial derivatives of (g1, g2, g3) and (b1, b2, b3) of
+        :meth:`_terms` by the channel, times the channel's value for a gain, times 1 for an
+        offset, all evaluated on the low-passed body channels: a sensor fault acts on the true
+        values, and the raw values' noise, which is in the residuals too, would let a
+        hypothesis fit the residuals' own noise. The low-passes run on the held values; one
+        restarts in its steady state at its channel's value on the first tick the channel
+        counts again (valid and finite)."""
+        m, Ixx, Iyy, Izz, h, R, g, ka = self._par
+        x = vals[self._hyp_ch]
+        ok = self._ok_in[self._hyp_ch]
+        b0, b1, b2, a1, a2 = self._lp
+        z, y, on = self._lp_z, self._lp_y, self._lp_on
+        for i in range(len(x)):
+            xi = float(x[i])
+            if not ok[i]:
+                on[i] = False
+                y[i] = 0.0
+                continue
+            if not on[i]:
+                on[i] = True
+                z[1, i] = (b2 - a2) * xi
+                z[0, i] = (b1 - a1) * xi + z[1, i]
+            yi = b0 * xi + z[0, i]
+            z[0, i] = b1 * xi - a1 * yi + z[1, i]
+            z[1, i] = b2 * xi - a2 * yi
+            y[i] = yi
+        vx, vy, wx, wy, wz, ph, th = y.tolist()
+        hr = h - R
+        sph_, cph = math.sin(ph), math.cos(ph)
+        sth, cth = math.sin(th), math.cos(th)
+        # partials of (g1, g2, g3, b1, b2, b3) by each channel
+        d_vx = (0.0, 0.0, hr * m, -m * wy, -h * m * wz, hr * 2.0 * ka * abs(vx))
+        d_vy = (0.0, -h * m, 0.0, m * wx, 0.0, -hr * m * wz)
+        d_wz = (0.0, 0.0, 0.0, 0.0, (Izz - Iyy) * wy - h * m * vx, (Ixx - Izz) * wx - hr * m * vy)
+        Wy_ph, Wz_ph = -m * g * cph * cth, m * g * sph_ * cth
+        d_ph = (0.0, 0.0, 0.0, -Wz_ph, h * Wy_ph, 0.0)
+        Wx_th, Wy_th, Wz_th = m * g * cth, m * g * sph_ * sth, m * g * cph * sth
+        d_th = (0.0, 0.0, 0.0, -Wz_th, h * Wy_th, -hr * Wx_th)
+        u = self._uh
+        nh = 3 * N_HYP
+        for k, (d, sc) in enumerate(((d_vx, vx), (d_vy, vy), (d_wz, wz), (d_ph, ph), (d_th, th))):
+            for kind, f in ((0, sc), (1, 1.0)):  # gain, offset (the order of BODY_HYPOTHESES)
+                c = 3 * (2 * k + kind)
+                u[c : c + 3] = (d[0] * f, d[1] * f, d[2] * f)
+                u[nh + c : nh + c + 3] = (d[3] * f, d[4] * f, d[5] * f)
 
     def step(self, values: np.ndarray, fresh: np.ndarray, valid: np.ndarray) -> ResidualSample:
         """One tick: values (20,) latest valid samples, fresh (20,) new this tick, valid (20,) bool."""
@@ -604,6 +713,7 @@ class ResidualGenerator:
         np.matmul(self.P, rate[self._ch_force :], out=absw[self.n_channels :])
         np.abs(absw, out=absw)
         np.matmul(self._Gscale, absw, out=self._scale)
+        self._hyp_step(all_in, fresh)
         self._body_step(all_in, fresh)
         if self.bank_g is not None:
             self._shape_step(all_in, fresh)
@@ -631,6 +741,25 @@ class ResidualGenerator:
         G[:] = 0.0
         ok = self._settled[src] & self._was_ok[src]
         G[self._g_out] = np.where(ok, self._g_coef * bg.x[1], 0.0)
+
+    def _hyp_step(self, all_in: bool, fresh: np.ndarray) -> None:
+        """The hypothesis channels: channel 17's mask and state, as the body-parameter channels
+        (before :meth:`_body_step`, which clears channel 17's restart flag)."""
+        slot = self._slot
+        self._qhist_h[slot] = self._qh
+        np.matmul(self._w_ring[slot], self._qhist_h, out=self._u_int_h)
+        bh = self.bank_h
+        bh.predict(self._u_int_h)
+        ch = self._ch_force
+        if (all_in and fresh.all()) or self._upd[ch]:
+            bh.update(self._ph)
+        if self._new[ch]:
+            bh.reset(self._ph)
+            self._qhist_h[:] = self._qh
+        if self._settled[ch] and self._was_ok[ch]:
+            np.matmul(self._CP, bh.x[1].reshape(N_HYP, 3).T, out=self._H)
+        else:
+            self._H[:] = 0.0
 
     def _body_step(self, all_in: bool, fresh: np.ndarray) -> None:
         """The body-parameter channels: the generalised forces' channel 17's mask and state."""

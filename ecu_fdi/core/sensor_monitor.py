@@ -53,6 +53,11 @@ class SensorMonitorConfig:
     bias_threshold_n: float = 100.0  # a damper residual's mean beyond this (N): a sensor fault
     spring_bias_threshold_mps: float = 0.008  # a spring residual's mean beyond this (m/s): a sensor fault
     confirm_wait_s: float = 0.5  # a component whose column a sensor's strictly contains is named after this
+    # Bs1 against the body channels (core.body_test.BodyTest, docs/method.md#bs1-against-the-body-channels)
+    body_llr: float = 10.0  # Bs1 is named alone once it fits better than every rival by this log likelihood ratio
+    body_memory_s: float = 120.0  # the exponential memory of the test's normal equations
+    body_cov_tau_s: float = 5.0  # the memory of the damper residuals' noise covariance
+    body_warmup_s: float = 2.0  # the covariance's data before the test decides
 
     def __post_init__(self) -> None:
         if not 0.05 <= self.stuck_window_s <= 60.0:
@@ -69,6 +74,11 @@ class SensorMonitorConfig:
             raise ValueError(f"spring_bias_threshold_mps: expected > 0 m/s, got {self.spring_bias_threshold_mps}")
         if not 0.0 <= self.confirm_wait_s <= 60.0:
             raise ValueError(f"confirm_wait_s: expected 0..60 s, got {self.confirm_wait_s}")
+        if not self.body_llr > 0.0:
+            raise ValueError(f"body_llr: expected > 0, got {self.body_llr}")
+        for name in ("body_memory_s", "body_cov_tau_s", "body_warmup_s"):
+            if not 0.0 < getattr(self, name) <= 3600.0:
+                raise ValueError(f"{name}: expected 0..3600 s, got {getattr(self, name)}")
 
 
 class SensorMonitor:

@@ -742,40 +742,35 @@ class ResidualGenerator:
         ok = self._settled[src] & self._was_ok[src]
         G[self._g_out] = np.where(ok, self._g_coef * bg.x[1], 0.0)
 
-    def _hyp_step(self, all_in: bool, fresh: np.ndarray) -> None:
-        """The hypothesis channels: channel 17's mask and state, as the body-parameter channels
-        (before :meth:`_body_step`, which clears channel 17's restart flag)."""
+    def _follow_forces(self, bank: KalmanBank, qhist, p, q, u_int, all_in: bool, fresh: np.ndarray) -> bool:
+        """One tick of a bank whose channels follow the generalised forces' channel 17: its
+        update mask and restarts. True while channel 17 is up and settled."""
         slot = self._slot
-        self._qhist_h[slot] = self._qh
-        np.matmul(self._w_ring[slot], self._qhist_h, out=self._u_int_h)
-        bh = self.bank_h
-        bh.predict(self._u_int_h)
+        qhist[slot] = q
+        np.matmul(self._w_ring[slot], qhist, out=u_int)
+        bank.predict(u_int)
         ch = self._ch_force
         if (all_in and fresh.all()) or self._upd[ch]:
-            bh.update(self._ph)
-        if self._new[ch]:
-            bh.reset(self._ph)
-            self._qhist_h[:] = self._qh
-        if self._settled[ch] and self._was_ok[ch]:
+            bank.update(p)
+        if self._new[ch]:  # channel 17 came back up this tick: so do these
+            bank.reset(p)
+            qhist[:] = q
+        return bool(self._settled[ch] and self._was_ok[ch])
+
+    def _hyp_step(self, all_in: bool, fresh: np.ndarray) -> None:
+        """The hypothesis channels (before :meth:`_body_step`, which clears channel 17's restart flag)."""
+        bh = self.bank_h
+        if self._follow_forces(bh, self._qhist_h, self._ph, self._qh, self._u_int_h, all_in, fresh):
             np.matmul(self._CP, bh.x[1].reshape(N_HYP, 3).T, out=self._H)
         else:
             self._H[:] = 0.0
 
     def _body_step(self, all_in: bool, fresh: np.ndarray) -> None:
-        """The body-parameter channels: the generalised forces' channel 17's mask and state."""
-        slot = self._slot
-        self._qhist_b[slot] = self._qb
-        np.matmul(self._w_ring[slot], self._qhist_b, out=self._u_int_b)
+        """The body-parameter channels."""
         bb = self.bank_b
-        bb.predict(self._u_int_b)
-        ch = self._ch_force
-        if (all_in and fresh.all()) or self._upd[ch]:
-            bb.update(self._pb)
-        if self._new[ch]:  # channel 17 came back up this tick: so do these
-            bb.reset(self._pb)
-            self._qhist_b[:] = self._qb
-            self._new[ch] = False
-        if self._settled[ch] and self._was_ok[ch]:
+        settled = self._follow_forces(bb, self._qhist_b, self._pb, self._qb, self._u_int_b, all_in, fresh)
+        self._new[self._ch_force] = False
+        if settled:
             np.matmul(self._Zmap, bb.x[1], out=self._Z_damp)
         else:
             self._Z[4:] = 0.0

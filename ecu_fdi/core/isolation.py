@@ -284,6 +284,10 @@ class SensorIsolator:
       component does not enter; the first 50 ms of the alarms in any case), for at most
       ``confirm_wait_s`` since the alarms began (its monitors convict it within that), it is
       undecided (the DTCs not completed); then the candidate set, or the component.
+    * Bs1's column is also five body channels' (``BODY_HYPOTHESES``): the caller's body test
+      (``body_test.BodyTest``) weighs them (pending, for at most ``confirm_wait_s`` from the
+      alarms' start) and exonerates them once a Bs1 change fits better than their faults;
+      until then they are sure candidates, as before.
     * A candidate set gets the sensor candidates too; an undecided verdict stays as it is.
     """
 

@@ -99,8 +99,10 @@ class BodyTest:
         self.cov_n = max(1, int(round(cov_tau_s / dt)))  # the expanding mean's length, then exponential
         self.warmup = int(math.ceil(warmup_s / dt))
         self.lookback = max(1, int(math.ceil(lookback_s / (dt * block) - 1e-9)))  # blocks
-        self._X = np.zeros((3, _N_X))
-        self._XW = np.zeros((3, _N_X))
+        # this block's regressors and residuals per tick: whitened and summed at its end
+        self._Xb = np.zeros((block, 3, _N_X))
+        self._rb = np.zeros((block, 3))
+        self._quiet_tick = np.zeros(block, dtype=bool)  # no damper alarm: the tick enters the covariance
         self.reset()
 
     def reset(self) -> None:
@@ -108,8 +110,7 @@ class BodyTest:
         self.cov_count = 0
         self._W: np.ndarray | None = None
         self._ticks = 0
-        self._dA = np.zeros((_N_X, _N_X))  # this block's increments
-        self._db = np.zeros(_N_X)
+        self._n = 0  # ticks of this block in the buffers
         self._ring_A = np.zeros((self.lookback, _N_X, _N_X))  # the last blocks' increments
         self._ring_b = np.zeros((self.lookback, _N_X))
         self._slot = 0
@@ -126,34 +127,48 @@ class BodyTest:
 
     def step(self, r: np.ndarray, S: np.ndarray, usable: np.ndarray, H: np.ndarray, Z: np.ndarray, hold: bool) -> None:
         """One tick: r (7,), S (7, 8), usable (7,), H (3, N_HYP), Z (7, 3); ``hold``: a damper
-        residual alarms (the covariance keeps what it learnt before; an episode starts)."""
+        residual alarms (the covariance keeps what it learnt before; an episode starts). The
+        tick is stored; the block is whitened, summed and decided at its end."""
         self._hold_block |= hold
         if usable[4] and usable[5] and usable[6]:
-            r5 = r[4:]
-            if not hold:
-                n = self.cov_count = self.cov_count + 1
-                w = 1.0 / min(n, self.cov_n)
-                self.cov += w * (np.outer(r5, r5) - self.cov)
-                if n >= self.warmup and (n - self.warmup) % self.block == 0:
-                    c = self.cov
-                    self._W = np.linalg.inv(c + (1e-12 * np.trace(c) + 1e-300) * np.eye(3))
-            W = self._W
-            if W is not None:
-                X = self._X
-                X[:, 0] = S[4:, 4]
-                X[:, 1 : 1 + N_HYP] = H
-                X[:, 1 + N_HYP :] = Z[4:]
-                XW = np.matmul(W, X, out=self._XW)
-                self._dA += X.T @ XW
-                self._db += XW.T @ r5
+            i = self._n
+            X = self._Xb[i]
+            X[:, 0] = S[4:, 4]
+            X[:, 1 : 1 + N_HYP] = H
+            X[:, 1 + N_HYP :] = Z[4:]
+            self._rb[i] = r[4:]
+            self._quiet_tick[i] = not hold
+            self._n = i + 1
         self._ticks += 1
         if self._ticks % self.block == 0:
             self._fold()
             self._decide()
 
     def _fold(self) -> None:
-        """The block's increments into the ring, the long and the episode's accumulations."""
-        dA, db = self._dA, self._db
+        """The block into the ring, the long and the episode's accumulations (whitened with the
+        covariance of the blocks before it), then its quiet ticks into the covariance."""
+        n = self._n
+        X, rr = self._Xb[:n], self._rb[:n]
+        if self._W is not None and n:
+            XW = np.matmul(self._W, X)
+            dA = np.einsum("tki,tkj->ij", X, XW)
+            db = np.einsum("tki,tk->i", XW, rr)
+        else:
+            dA, db = np.zeros((_N_X, _N_X)), np.zeros(_N_X)
+        q = rr[self._quiet_tick[:n]]
+        self._n = 0
+        if len(q):
+            n0, m = self.cov_count, len(q)
+            if n0 + m <= self.cov_n:  # first the expanding mean
+                self.cov = (self.cov * n0 + q.T @ q) / (n0 + m)
+            else:  # then the exponential one, weight 1/cov_n per tick, the newest tick last
+                a = 1.0 - 1.0 / self.cov_n
+                w = a ** np.arange(m - 1, -1, -1) / self.cov_n
+                self.cov = a**m * self.cov + (q.T * w) @ q
+            self.cov_count = n0 + m
+            if self.cov_count >= self.warmup:
+                c = self.cov
+                self._W = np.linalg.inv(c + (1e-12 * np.trace(c) + 1e-300) * np.eye(3))
         s = self._slot = (self._slot + 1) % self.lookback
         self._ring_A[s] = dA
         self._ring_b[s] = db
@@ -176,8 +191,6 @@ class BodyTest:
             self.b_ep += db
             if self._quiet >= self.lookback:
                 self.episode = False
-        dA[:] = 0.0
-        db[:] = 0.0
         self._hold_block = False
 
     def _decide(self) -> None:

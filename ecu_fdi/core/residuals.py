@@ -636,20 +636,26 @@ class ResidualGenerator:
         ok = self._ok_in[self._hyp_ch]
         b0, b1, b2, a1, a2 = self._lp
         z, y, on = self._lp_z, self._lp_y, self._lp_on
-        for i in range(len(x)):
-            xi = float(x[i])
-            if not ok[i]:
-                on[i] = False
-                y[i] = 0.0
-                continue
-            if not on[i]:
-                on[i] = True
-                z[1, i] = (b2 - a2) * xi
-                z[0, i] = (b1 - a1) * xi + z[1, i]
-            yi = b0 * xi + z[0, i]
-            z[0, i] = b1 * xi - a1 * yi + z[1, i]
-            z[1, i] = b2 * xi - a2 * yi
-            y[i] = yi
+        if ok.all() and on.all():  # the common tick: the same arithmetic, element by element
+            np.multiply(b0, x, out=y)
+            y += z[0]
+            z[0] = b1 * x - a1 * y + z[1]
+            z[1] = b2 * x - a2 * y
+        else:
+            for i in range(len(x)):
+                xi = float(x[i])
+                if not ok[i]:
+                    on[i] = False
+                    y[i] = 0.0
+                    continue
+                if not on[i]:
+                    on[i] = True
+                    z[1, i] = (b2 - a2) * xi
+                    z[0, i] = (b1 - a1) * xi + z[1, i]
+                yi = b0 * xi + z[0, i]
+                z[0, i] = b1 * xi - a1 * yi + z[1, i]
+                z[1, i] = b2 * xi - a2 * yi
+                y[i] = yi
         vx, vy, wx, wy, wz, ph, th = y.tolist()
         hr = h - R
         sph_, cph = math.sin(ph), math.cos(ph)
@@ -662,13 +668,13 @@ class ResidualGenerator:
         d_ph = (0.0, 0.0, 0.0, -Wz_ph, h * Wy_ph, 0.0)
         Wx_th, Wy_th, Wz_th = m * g * cth, m * g * sph_ * sth, m * g * cph * sth
         d_th = (0.0, 0.0, 0.0, -Wz_th, h * Wy_th, -hr * Wx_th)
-        u = self._uh
-        nh = 3 * N_HYP
-        for k, (d, sc) in enumerate(((d_vx, vx), (d_vy, vy), (d_wz, wz), (d_ph, ph), (d_th, th))):
-            for kind, f in ((0, sc), (1, 1.0)):  # gain, offset (the order of BODY_HYPOTHESES)
-                c = 3 * (2 * k + kind)
-                u[c : c + 3] = (d[0] * f, d[1] * f, d[2] * f)
-                u[nh + c : nh + c + 3] = (d[3] * f, d[4] * f, d[5] * f)
+        p_parts: list[float] = []
+        q_parts: list[float] = []
+        for d, sc in ((d_vx, vx), (d_vy, vy), (d_wz, wz), (d_ph, ph), (d_th, th)):
+            # gain, then offset (the order of BODY_HYPOTHESES), 3 force rows each
+            p_parts += (d[0] * sc, d[1] * sc, d[2] * sc, d[0], d[1], d[2])
+            q_parts += (d[3] * sc, d[4] * sc, d[5] * sc, d[3], d[4], d[5])
+        self._uh[:] = p_parts + q_parts
 
     def step(self, values: np.ndarray, fresh: np.ndarray, valid: np.ndarray) -> ResidualSample:
         """One tick: values (20,) latest valid samples, fresh (20,) new this tick, valid (20,) bool."""

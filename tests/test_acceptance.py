@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from ecu_fdi.core.calibration import load_calibration
 from plant_sim.bench.checks import checks
 from plant_sim.bench.inprocess import run_virtual
 from plant_sim.scenario import FaultSpec, load_scenario
@@ -46,7 +47,7 @@ def run(scenario, noise, seed=None):
 #: component candidate and those channels' implausible DTCs
 BS1_SENSOR_DTCS = {"C1B20-64", "C1B21-64", "C1B25-64", "C1B26-64", "C1B27-64"}
 BS1_ALSO = {f"C1B3{i}-64" for i in range(4)}  # the motor torques, while Res6 lags
-ISOLATION_TIMEOUT_S = 1.0  # [evaluation].isolation_timeout_s
+ISOLATION_TIMEOUT_S = load_calibration().evaluation.isolation_timeout_s
 
 
 def _split_bs1(scenario, det, other, lat, clear, est):

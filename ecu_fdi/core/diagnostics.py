@@ -218,8 +218,7 @@ class Diagnostics:
             self.bias.clear,
             self.bias.biased,
             *self._first_signs(),
-            exonerated=self._exonerated(iso.component),
-            weighing=EXONERATED if iso.component == "Bs1" and self.body_test.open else None,
+            *self._body_masks(iso.component),
         )
         res = self._results
         dirty = self._outside_dirty  # did any monitor's result change since the last tick?
@@ -266,7 +265,7 @@ class Diagnostics:
                         self._convicted,
                         named=int(k),
                         offset_clear=self.bias.clear,
-                        exonerated=self._exonerated(COMPONENTS[k]),
+                        exonerated=self._body_masks(COMPONENTS[k])[0],
                     )
                     if sure.any() and int(k) not in self._window_named:
                         self._seq_shared += (COMPONENTS[k],)
@@ -406,9 +405,13 @@ class Diagnostics:
         self._convicted[self._spring_force] |= self.bias.convicted
         return usable
 
-    def _exonerated(self, named: str | None) -> np.ndarray | None:
-        """The body channels, when the part named is Bs1 and the body test favours it (else None)."""
-        return EXONERATED if named == "Bs1" and self.body_test.favours_bs1 else None
+    def _body_masks(self, named: str | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """``(exonerated, weighing)`` for ``SensorIsolator``: the body channels, when the part named
+        is Bs1 and the body test favours it, or has not decided yet (else None)."""
+        if named != "Bs1":
+            return None, None
+        bt = self.body_test
+        return (EXONERATED if bt.favours_bs1 else None), (EXONERATED if bt.open else None)
 
     def _first_signs(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The monitors' first signs for the isolation's wait (None without the signal monitors: wait always)."""

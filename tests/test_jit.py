@@ -129,3 +129,86 @@ def test_without_the_compiler_the_ecu_sends_the_golden_frames():
     backend, diff = out.stdout.strip().splitlines()
     assert backend.startswith("python (ECU_FDI_NO_JIT")
     assert diff == "None"
+
+
+def _drive(seed: int, ticks: int):
+    """Seeded inputs of a moving car for the generator: values near a drive's, with stale
+    samples, invalid channels and NaNs now and then (so channels go down and restart)."""
+    rng = np.random.default_rng(seed)
+    n = len(CHANNELS)
+    base = np.r_[[3500.0] * 4, [0.0] * 4, 10.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [20.0] * 4]
+    scale = np.r_[[300.0] * 4, [0.2] * 4, 0.1, 0.1, 0.05, 0.05, 0.05, 0.02, 0.01, 0.01, [5.0] * 4]
+    values = base + scale * rng.normal(size=(ticks, n))
+    fresh = rng.random((ticks, n)) < 0.9
+    valid = np.ones((ticks, n), dtype=bool)
+    valid[ticks // 2 : ticks // 2 + 20, 9] = False  # BodyVy lost for 0.1 s: the damper channels restart
+    valid[ticks // 3, 2] = False  # a corner's force for one tick
+    values[(2 * ticks) // 3, 5] = np.nan  # a wheel speed that is not a number
+    return values, fresh, valid
+
+
+@compiled
+@pytest.mark.parametrize("calibration", ["default", "nonlinear"])
+def test_the_generator_kernel_is_its_python(calibration):
+    from ecu_fdi.core.calibration import load_calibration
+    from ecu_fdi.core.residuals import ResidualGenerator, _generator_tick
+
+    cal = load_calibration(None if calibration == "default" else ROOT / "ecu_fdi/core/calibrations/nonlinear.toml")
+    a, b = ResidualGenerator(cal), ResidualGenerator(cal)
+    assert (a._shape is not None) == (calibration == "nonlinear")
+    values, fresh, valid = _drive(21, 900)
+    usable_seen = 0
+    for k in range(len(values)):
+        sa = a.step(values[k], fresh[k], valid[k])
+        _generator_tick.py_func(values[k], fresh[k], valid[k], *b._kargs)
+        # every output and every state array the same bytes (a NaN or a signed zero counts)
+        assert [x.tobytes() for x in a._kargs] == [x.tobytes() for x in b._kargs], f"tick {k}"
+        usable_seen += int(sa.usable.all())
+    assert 200 < usable_seen < 900 - 3 * 20  # the residuals became usable, and were lost at each dropout
+
+
+@compiled
+def test_the_body_test_kernels_are_their_python_and_numpy():
+    from ecu_fdi.core.body_test import _covariance_fold, _inverse3, _reduction, _whitened_sums
+
+    rng = np.random.default_rng(22)
+    for k in range(200):
+        # a PSD normal matrix, full rank or not (a rival whose regressors are zero, or collinear)
+        X = rng.normal(size=(40, 4))
+        if k % 3 == 1:
+            X[:, 2] = 0.0
+        if k % 3 == 2:
+            X[:, 3] = 2.0 * X[:, 1]
+        A, b = X.T @ X, X.T @ rng.normal(size=40)
+        cols = np.array([0, 1, 2, 3], dtype=np.intp)
+        got = _reduction(A, b, cols, 4)
+        assert got == _reduction.py_func(A, b, cols, 4)
+        ref = float(b @ np.linalg.lstsq(A, b, rcond=None)[0])
+        assert got == pytest.approx(ref, rel=1e-9)
+    for _ in range(50):
+        c = np.cov(rng.normal(size=(3, 30)))
+        W, W2 = np.zeros((3, 3)), np.zeros((3, 3))
+        _inverse3(c, W)
+        _inverse3.py_func(c, W2)
+        assert W.tobytes() == W2.tobytes()
+        np.testing.assert_allclose(W, np.linalg.inv(c + 1e-12 * np.trace(c) * np.eye(3)), rtol=1e-9)
+        Xb, rr, Wc = rng.normal(size=(10, 3, 14)), rng.normal(size=(10, 3)), W
+        dA, db, dA2, db2 = np.zeros((14, 14)), np.zeros(14), np.zeros((14, 14)), np.zeros(14)
+        _whitened_sums(Wc, Xb, rr, dA, db)
+        _whitened_sums.py_func(Wc, Xb, rr, dA2, db2)
+        assert dA.tobytes() == dA2.tobytes() and db.tobytes() == db2.tobytes()
+        XW = np.matmul(Wc, Xb)
+        np.testing.assert_allclose(dA, np.einsum("tki,tkj->ij", Xb, XW), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(db, np.einsum("tki,tk->i", XW, rr), rtol=1e-9, atol=1e-9)
+        quiet = rng.random(10) < 0.7
+        for n0, cov_n in ((0, 1000), (995, 1000)):  # the expanding mean, then the exponential one
+            cov = np.eye(3) * 2.0
+            m = _covariance_fold(rr, quiet, cov, n0, cov_n)
+            q = rr[quiet]
+            assert m == len(q)
+            if n0 + m <= cov_n:
+                ref = (np.eye(3) * 2.0 * n0 + q.T @ q) / (n0 + m)
+            else:
+                a = 1.0 - 1.0 / cov_n
+                ref = a**m * np.eye(3) * 2.0 + (q.T * (a ** np.arange(m - 1, -1, -1) / cov_n)) @ q
+            np.testing.assert_allclose(cov, ref, rtol=1e-12)

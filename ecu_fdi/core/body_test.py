@@ -34,6 +34,7 @@ import math
 import numpy as np
 
 from ecu_fdi.contract.names import CHANNELS
+from ecu_fdi.core.jit import kernel
 from ecu_fdi.core.residuals import BODY_HYPOTHESES, N_BODY, N_HYP
 
 #: the channels the test exonerates: those of the hypotheses (CHANNELS order mask)
@@ -50,6 +51,11 @@ RIVALS: tuple[tuple[str, np.ndarray], ...] = (
     ),
     ("body parameters", np.arange(1 + N_HYP, _N_X, dtype=np.intp)),
 )
+# the rivals' columns as one padded table for the kernel: row k, its first _RIVAL_N[k] entries
+_RIVAL_N = np.array([len(cols) for _, cols in RIVALS], dtype=np.intp)
+_RIVAL_COLS = np.zeros((len(RIVALS), int(_RIVAL_N.max())), dtype=np.intp)
+for _k, (_, _cols) in enumerate(RIVALS):
+    _RIVAL_COLS[_k, : len(_cols)] = _cols
 
 
 class BodyTest:
@@ -132,11 +138,7 @@ class BodyTest:
         self._hold_block |= hold
         if usable[4] and usable[5] and usable[6]:
             i = self._n
-            X = self._Xb[i]
-            X[:, 0] = S[4:, 4]
-            X[:, 1 : 1 + N_HYP] = H
-            X[:, 1 + N_HYP :] = Z[4:]
-            self._rb[i] = r[4:]
+            _store(i, r, S, H, Z, self._Xb, self._rb)
             self._quiet_tick[i] = not hold
             self._n = i + 1
         self._ticks += 1
@@ -149,26 +151,17 @@ class BodyTest:
         covariance of the blocks before it), then its quiet ticks into the covariance."""
         n = self._n
         X, rr = self._Xb[:n], self._rb[:n]
+        dA, db = np.zeros((_N_X, _N_X)), np.zeros(_N_X)
         if self._W is not None and n:
-            XW = np.matmul(self._W, X)
-            dA = np.einsum("tki,tkj->ij", X, XW)
-            db = np.einsum("tki,tk->i", XW, rr)
-        else:
-            dA, db = np.zeros((_N_X, _N_X)), np.zeros(_N_X)
-        q = rr[self._quiet_tick[:n]]
+            _whitened_sums(self._W, X, rr, dA, db)
         self._n = 0
-        if len(q):
-            n0, m = self.cov_count, len(q)
-            if n0 + m <= self.cov_n:  # first the expanding mean
-                self.cov = (self.cov * n0 + q.T @ q) / (n0 + m)
-            else:  # then the exponential one, weight 1/cov_n per tick, the newest tick last
-                a = 1.0 - 1.0 / self.cov_n
-                w = a ** np.arange(m - 1, -1, -1) / self.cov_n
-                self.cov = a**m * self.cov + (q.T * w) @ q
-            self.cov_count = n0 + m
+        m = _covariance_fold(rr, self._quiet_tick, self.cov, self.cov_count, self.cov_n)
+        if m:
+            self.cov_count += m
             if self.cov_count >= self.warmup:
-                c = self.cov
-                self._W = np.linalg.inv(c + (1e-12 * np.trace(c) + 1e-300) * np.eye(3))
+                if self._W is None:
+                    self._W = np.zeros((3, 3))
+                _inverse3(self.cov, self._W)
         s = self._slot = (self._slot + 1) % self.lookback
         self._ring_A[s] = dA
         self._ring_b[s] = db
@@ -199,12 +192,146 @@ class BodyTest:
             self.favours_bs1 = False
             self.open = True
             return
-        red_b = b[0] * b[0] / A[0, 0]
         llr = self.llr
-        for k, (_name, cols) in enumerate(RIVALS):
-            bk = b[cols]
-            # least squares (a rival not excited at all, its regressors zero, explains nothing)
-            red = float(bk @ np.linalg.lstsq(A[np.ix_(cols, cols)], bk, rcond=None)[0])
-            llr[k] = (red_b - red) / (2.0 * self.gamma)
+        _rival_llr(A, b, _RIVAL_COLS, _RIVAL_N, self.gamma, llr)
         self.favours_bs1 = bool((llr >= self.llr_min).all())
         self.open = not self.favours_bs1 and not bool((llr <= -self.llr_min).any())
+
+
+# -- kernels (ecu_fdi.core.jit: compiled by numba where it is there, the same Python elsewhere) --
+
+
+@kernel
+def _store(i, r, S, H, Z, Xb, rb):
+    """Tick ``i`` of the block: the regressors [Bs1's, the hypotheses', m, Ixx, Iyy] of Res5..7 and Res5..7."""
+    nh = H.shape[1]
+    for j in range(3):
+        Xb[i, j, 0] = S[4 + j, 4]
+        for k in range(nh):
+            Xb[i, j, 1 + k] = H[j, k]
+        for k in range(Z.shape[1]):
+            Xb[i, j, 1 + nh + k] = Z[4 + j, k]
+        rb[i, j] = r[4 + j]
+
+
+@kernel
+def _whitened_sums(W, X, rr, dA, db):
+    """dA += sum_t X_t' W X_t, db += sum_t X_t' W r_t over the block's ticks (X (n, 3, p), W (3, 3))."""
+    n, m, p = X.shape
+    XW = np.zeros((m, p))
+    for t in range(n):
+        for a in range(m):  # XW = W X_t
+            for i in range(p):
+                s = 0.0
+                for c in range(m):
+                    s += W[a, c] * X[t, c, i]
+                XW[a, i] = s
+        for i in range(p):
+            s = 0.0
+            for a in range(m):
+                s += XW[a, i] * rr[t, a]
+            db[i] += s
+            for j in range(p):
+                s = 0.0
+                for a in range(m):
+                    s += X[t, a, i] * XW[a, j]
+                dA[i, j] += s
+
+
+@kernel
+def _reduction(A, b, cols, n):
+    """b_J' A_JJ^+ b_J for the columns J = cols[:n]: the reduction of the whitened squared error a
+    least-squares fit on them achieves. Cholesky with the largest remaining diagonal as pivot; a
+    pivot below eps n of the first ends it (the rest of A_JJ is rank-deficient: with b in its range,
+    as normal equations always are, that part explains nothing more, as in a pseudo-inverse)."""
+    M = np.empty((n, n))
+    v = np.empty(n)
+    done = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        v[i] = b[cols[i]]
+        for j in range(n):
+            M[i, j] = A[cols[i], cols[j]]
+    red = 0.0
+    first = 0.0
+    for step in range(n):
+        p = -1
+        for i in range(n):
+            if not done[i] and (p < 0 or M[i, i] > M[p, p]):
+                p = i
+        d = M[p, p]
+        if step == 0:
+            first = d
+        if not d > 2.220446049250313e-16 * n * first or not d > 0.0:
+            break
+        done[p] = True
+        red += v[p] * v[p] / d
+        for i in range(n):
+            if not done[i]:
+                f = M[i, p] / d
+                v[i] -= f * v[p]
+                for j in range(n):
+                    if not done[j]:
+                        M[i, j] -= f * M[p, j]
+    return red
+
+
+@kernel
+def _rival_llr(A, b, cols, ncols, gamma, llr):
+    """LLR of Bs1 alone (column 0) against each rival k (its columns cols[k, :ncols[k]]), into ``llr``."""
+    red_b = b[0] * b[0] / A[0, 0]
+    for k in range(cols.shape[0]):
+        llr[k] = (red_b - _reduction(A, b, cols[k], ncols[k])) / (2.0 * gamma)
+
+
+@kernel
+def _covariance_fold(rr, quiet, cov, n0, cov_n):
+    """The block's quiet ticks (rows of ``rr`` where ``quiet``) into the noise covariance ``cov``
+    (in place): the expanding mean while n0 + m <= cov_n, then the exponential one (weight
+    1/cov_n per tick, the newest tick last). Returns m, the ticks taken."""
+    m = 0
+    for t in range(rr.shape[0]):
+        if quiet[t]:
+            m += 1
+    if m == 0:
+        return 0
+    if n0 + m <= cov_n:
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for t in range(rr.shape[0]):
+                    if quiet[t]:
+                        s += rr[t, i] * rr[t, j]
+                cov[i, j] = (cov[i, j] * n0 + s) / (n0 + m)
+    else:
+        a = 1.0 - 1.0 / cov_n
+        am = a**m
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                k = m
+                for t in range(rr.shape[0]):
+                    if quiet[t]:
+                        k -= 1
+                        s += a**k / cov_n * rr[t, i] * rr[t, j]
+                cov[i, j] = am * cov[i, j] + s
+    return m
+
+
+@kernel
+def _inverse3(c, W):
+    """W = (c + (1e-12 trace(c) + 1e-300) I)^-1 for a 3x3 covariance, by cofactors."""
+    e = 1e-12 * (c[0, 0] + c[1, 1] + c[2, 2]) + 1e-300
+    a00, a01, a02 = c[0, 0] + e, c[0, 1], c[0, 2]
+    a10, a11, a12 = c[1, 0], c[1, 1] + e, c[1, 2]
+    a20, a21, a22 = c[2, 0], c[2, 1], c[2, 2] + e
+    k00 = a11 * a22 - a12 * a21
+    k01 = a02 * a21 - a01 * a22
+    k02 = a01 * a12 - a02 * a11
+    det = a00 * k00 + a10 * k01 + a20 * k02
+    W[0, 0], W[0, 1], W[0, 2] = k00 / det, k01 / det, k02 / det
+    W[1, 0] = (a12 * a20 - a10 * a22) / det
+    W[1, 1] = (a00 * a22 - a02 * a20) / det
+    W[1, 2] = (a02 * a10 - a00 * a12) / det
+    W[2, 0] = (a10 * a21 - a11 * a20) / det
+    W[2, 1] = (a01 * a20 - a00 * a21) / det
+    W[2, 2] = (a00 * a11 - a01 * a10) / det

@@ -22,6 +22,7 @@ import numpy as np
 from ecu_fdi.contract.errors import ConfigError
 from ecu_fdi.contract.names import CHANNELS, COMPONENTS, CORNERS, RESIDUALS
 from ecu_fdi.core.calibration import Calibration, VehicleNominal
+from ecu_fdi.core.jit import kernel
 from ecu_fdi.core.kalman import KalmanBank, SteadyState, design
 from ecu_fdi.core.signature import BODY_DERIVATIVE_CHANNELS, BODY_VALUE_CHANNELS, RESIDUAL_DEFS, channel_mask
 
@@ -337,8 +338,6 @@ class ResidualGenerator:
         # preallocated work buffers
         self._vals = np.zeros(len(CHANNELS))
         self._ok_in = np.zeros(len(CHANNELS), dtype=bool)
-        self._notin = np.zeros(len(CHANNELS), dtype=bool)
-        self._bad = np.zeros(nc, dtype=bool)
         self._ok = np.zeros(nc, dtype=bool)
         self._upd = np.zeros(nc, dtype=bool)
         self._new = np.zeros(nc, dtype=bool)
@@ -347,11 +346,8 @@ class ResidualGenerator:
         self._settled = np.zeros(nc, dtype=bool)
         self._u = np.zeros(self._A.shape[1])
         self._pq = np.zeros(2 * nc)
-        self._p = self._pq[:nc]
-        self._q = self._pq[nc:]
         self._qhist = np.zeros((4, nc))
         self._u_int = np.zeros(nc)
-        self._rate0 = np.zeros(nc)
         self._absw = np.zeros(nc + 4)
         self._r = np.zeros(N_RES)
         self._S = np.zeros((N_RES, N_COMP))
@@ -360,18 +356,13 @@ class ResidualGenerator:
         self._scale = np.zeros(N_RES)
         nb = self._n_body_ch
         self._ub = np.zeros(2 * nb)  # [g parts, b parts] of the body-parameter channels
-        self._pb = self._ub[:nb]
-        self._qb = self._ub[nb:]
         self._qhist_b = np.zeros((4, nb))
         self._u_int_b = np.zeros(nb)
         self._Z = np.zeros((N_RES, N_BODY))
-        self._Z_damp = self._Z[4:].reshape(-1)  # rows Res5..7 (a contiguous view)
         # the hypothesis bank: channel 3 h + r is force row r of hypothesis h
         nh = 3 * N_HYP
         self.bank_h = KalmanBank(self.design, nh)
         self._uh = np.zeros(2 * nh)  # [g parts, b parts]
-        self._ph = self._uh[:nh]
-        self._qh = self._uh[nh:]
         self._qhist_h = np.zeros((4, nh))
         self._u_int_h = np.zeros(nh)
         self._H = np.zeros((3, N_HYP))
@@ -391,7 +382,12 @@ class ResidualGenerator:
             None,
             _readonly(self._H),
         )
+        self._ints = np.zeros(4, dtype=np.int64)  # [ring slot, settle ticks, channel 17, damper shape on]
         self._init_shape()
+        self._bind()
+        # the kernel compiled (or loaded from its cache) now, not at a live ECU's first tick
+        n_in = len(CHANNELS)
+        self.step(np.zeros(n_in), np.zeros(n_in, dtype=bool), np.zeros(n_in, dtype=bool))
         self.reset()
 
     def _init_shape(self) -> None:
@@ -533,6 +529,7 @@ class ResidualGenerator:
             return
         self.vehicle = v
         self._build(v)
+        self._bind()
         self.reset()
 
     # -- runtime --------------------------------------------------------------------------
@@ -554,258 +551,355 @@ class ResidualGenerator:
         self._was_ok[:] = False
         self._age[:] = 0
         self._qhist[:] = 0.0
-        self._slot = 0
-        self._steady = False  # every channel up and settled at the previous tick
+        self._ints[0] = 0  # the integral's ring slot
         self._r[:] = 0.0
         self._S[:] = 0.0
         self._usable[:] = False
         self._scale[:] = 0.0
 
-    def _terms(self, vals: np.ndarray) -> None:
-        """Fill u = [Fs(4), g(3), v(4), b(3), Fs(4)] from one tick's values."""
-        # positionally, in the order of ecu_fdi.contract.names.CHANNELS (its index comments)
-        (fs1, fs2, fs3, fs4, mu1, mu2, mu3, mu4, vx, vy, vz, wx, wy, wz, ph, th, t1, t2, t3, t4) = vals.tolist()
-        m, Ixx, Iyy, Izz, h, R, g, ka = self._par
-        (x1, y1), (x2, y2), (x3, y3), (x4, y4) = self._xy
-        # compression speeds v_i = mu_i - (vz + y_i wx - x_i wy)
-        v1 = mu1 - (vz + y1 * wx - x1 * wy)
-        v2 = mu2 - (vz + y2 * wx - x2 * wy)
-        v3 = mu3 - (vz + y3 * wx - x3 * wy)
-        v4 = mu4 - (vz + y4 * wx - x4 * wy)
-        # body-frame weight (ISO 8855, z up)
-        cth = math.cos(th)
-        Wx = m * g * math.sin(th)
-        Wy = -m * g * math.sin(ph) * cth
-        Wz = -m * g * math.cos(ph) * cth
-        # derivative-type momenta: Fz' ~ d(m vz), Tx' ~ d(Ixx wx - h m vy), Ty' ~ d(Iyy wy + (h-R) m vx)
-        g1 = m * vz
-        g2 = Ixx * wx - h * m * vy
-        g3 = Iyy * wy + (h - R) * m * vx
-        # value-type parts of Fz', Tx', Ty': transport/gyroscopic terms, weight, drag, motor reaction
-        b1 = m * (wx * vy - wy * vx) - Wz
-        b2 = (Izz - Iyy) * wy * wz - h * (m * (wz * vx - wx * vz) - Wy)
-        b3 = (Ixx - Izz) * wz * wx + (h - R) * (m * (wy * vz - wz * vy) - Wx + ka * vx * abs(vx)) + (t1 + t2 + t3 + t4)
-        if self._shape is None:
-            self._u[:] = (fs1, fs2, fs3, fs4, g1, g2, g3, v1, v2, v3, v4, b1, b2, b3, fs1, fs2, fs3, fs4)
-        else:
-            phi = self._phi
-            gv = []
-            for k, v in enumerate((v1, v2, v3, v4)):
-                # hinge functions of the damper shape (calibration.DamperShape.basis) and g_k(v) = w_k . phi
-                kc, kr = self._knees[k]
-                f0 = v if v > 0.0 else 0.0
-                f1 = v if v < 0.0 else 0.0
-                f2 = v - kc if v > kc else 0.0
-                f3 = v + kr if v < -kr else 0.0
-                phi[4 * k : 4 * k + 4] = (f0, f1, f2, f3)
-                w = self._w[k]
-                gv.append(w[0] * f0 + w[1] * f1 + w[2] * f2 + w[3] * f3)
-            self._u[:] = (fs1, fs2, fs3, fs4, g1, g2, g3, v1, v2, v3, v4, b1, b2, b3, fs1, fs2, fs3, fs4, *gv)
-        self._hyp_terms(vals)
-        # body-parameter parts (p dG/dp): derivative-type g, value-type b, per channel of _body_ch
-        wxwz, wywz = wx * wz, wy * wz
-        self._ub[:] = (
-            g1,
-            -h * m * vy,
-            (h - R) * m * vx,
-            Ixx * wx,
-            0.0,
-            0.0,
-            Iyy * wy,
-            m * (wx * vy - wy * vx) - Wz,
-            -h * (m * (wz * vx - wx * vz) - Wy),
-            (h - R) * (m * (wy * vz - wz * vy) - Wx),
-            0.0,
-            Ixx * wxwz,
-            -Iyy * wywz,
-            0.0,
-        )
-
-    def _hyp_terms(self, vals: np.ndarray) -> None:
-        """Fill the hypothesis bank's u = [g parts, b parts] (docs/method.md#bs1-against-the-body-channels).
-
-        Per hypothesis: the partial derivatives of (g1, g2, g3) and (b1, b2, b3) of
-        :meth:`_terms` by the channel, times the channel's value for a gain, times 1 for an
-        offset, all evaluated on the low-passed body channels: a sensor fault acts on the true
-        values, and the raw values' noise, which is in the residuals too, would let a
-        hypothesis fit the residuals' own noise. The low-passes run on the held values; one
-        restarts in its steady state at its channel's value on the first tick the channel
-        counts again (valid and finite)."""
-        m, Ixx, Iyy, Izz, h, R, g, ka = self._par
-        x = vals[self._hyp_ch]
-        ok = self._ok_in[self._hyp_ch]
-        b0, b1, b2, a1, a2 = self._lp
-        z, y, on = self._lp_z, self._lp_y, self._lp_on
-        if ok.all() and on.all():  # the common tick: the same arithmetic, element by element
-            np.multiply(b0, x, out=y)
-            y += z[0]
-            z[0] = b1 * x - a1 * y + z[1]
-            z[1] = b2 * x - a2 * y
-        else:
-            for i in range(len(x)):
-                xi = float(x[i])
-                if not ok[i]:
-                    on[i] = False
-                    y[i] = 0.0
-                    continue
-                if not on[i]:
-                    on[i] = True
-                    z[1, i] = (b2 - a2) * xi
-                    z[0, i] = (b1 - a1) * xi + z[1, i]
-                yi = b0 * xi + z[0, i]
-                z[0, i] = b1 * xi - a1 * yi + z[1, i]
-                z[1, i] = b2 * xi - a2 * yi
-                y[i] = yi
-        vx, vy, wx, wy, wz, ph, th = y.tolist()
-        hr = h - R
-        sph_, cph = math.sin(ph), math.cos(ph)
-        sth, cth = math.sin(th), math.cos(th)
-        # partials of (g1, g2, g3, b1, b2, b3) by each channel
-        d_vx = (0.0, 0.0, hr * m, -m * wy, -h * m * wz, hr * 2.0 * ka * abs(vx))
-        d_vy = (0.0, -h * m, 0.0, m * wx, 0.0, -hr * m * wz)
-        d_wz = (0.0, 0.0, 0.0, 0.0, (Izz - Iyy) * wy - h * m * vx, (Ixx - Izz) * wx - hr * m * vy)
-        Wy_ph, Wz_ph = -m * g * cph * cth, m * g * sph_ * cth
-        d_ph = (0.0, 0.0, 0.0, -Wz_ph, h * Wy_ph, 0.0)
-        Wx_th, Wy_th, Wz_th = m * g * cth, m * g * sph_ * sth, m * g * cph * sth
-        d_th = (0.0, 0.0, 0.0, -Wz_th, h * Wy_th, -hr * Wx_th)
-        p_parts: list[float] = []
-        q_parts: list[float] = []
-        for d, sc in ((d_vx, vx), (d_vy, vy), (d_wz, wz), (d_ph, ph), (d_th, th)):
-            # gain, then offset (the order of BODY_HYPOTHESES), 3 force rows each
-            p_parts += (d[0] * sc, d[1] * sc, d[2] * sc, d[0], d[1], d[2])
-            q_parts += (d[3] * sc, d[4] * sc, d[5] * sc, d[3], d[4], d[5])
-        self._uh[:] = p_parts + q_parts
-
     def step(self, values: np.ndarray, fresh: np.ndarray, valid: np.ndarray) -> ResidualSample:
-        """One tick: values (20,) latest valid samples, fresh (20,) new this tick, valid (20,) bool."""
-        ok_in = self._ok_in
-        # an input counts only if valid and finite
-        np.isfinite(values, out=ok_in)
-        ok_in &= valid
-        all_in = bool(ok_in.all())
-        if all_in:
-            self._terms(values)
-        else:
-            # inputs that do not count read as 0; every channel using them is down
-            np.copyto(self._vals, 0.0)
-            np.copyto(self._vals, values, where=ok_in)
-            self._terms(self._vals)
-        pq, p, q = self._pq, self._p, self._q
-        np.matmul(self._A, self._u, out=pq)
-        # increment of the value-type integral (Adams-Moulton), entering as known input -dI
-        slot = self._slot = (self._slot + 1) & 3
-        self._qhist[slot] = q
-        np.matmul(self._w_ring[slot], self._qhist, out=self._u_int)
-        bank = self.bank
-        # the filter on y = p + int(q): predict with the known input, update with z = p where fresh
-        bank.predict(self._u_int)
-        if all_in and fresh.all():
-            bank.update(p)
-        else:
-            np.logical_or(~fresh, ~ok_in, out=self._notin)
-            np.matmul(self._ddep, self._notin, out=self._upd)
-            np.logical_not(self._upd, out=self._upd)
-            bank.update(p, self._upd)
-        if all_in and self._steady:
-            pass  # every channel stays up and settled
-        else:
-            self._status(ok_in, all_in)
-        rate = bank.x[1]
-        np.copyto(self._r, rate[:N_RES])
-        np.matmul(self._Smap, rate, out=self._S_flat)
-        absw = self._absw
-        np.abs(rate, out=absw[: self.n_channels])
-        # corner forces F' = pinv(M) [Fz', Tx', Ty'] (matched)
-        np.matmul(self.P, rate[self._ch_force :], out=absw[self.n_channels :])
-        np.abs(absw, out=absw)
-        np.matmul(self._Gscale, absw, out=self._scale)
-        self._hyp_step(all_in, fresh)
-        self._body_step(all_in, fresh)
-        if self.bank_g is not None:
-            self._shape_step(all_in, fresh)
+        """One tick: values (20,) latest valid samples, fresh (20,) new this tick, valid (20,) bool.
+
+        One compiled call (:func:`_generator_tick`) on the generator's arrays."""
+        _generator_tick(values, fresh, valid, *self._kargs)
         return self._sample
 
-    def _shape_step(self, all_in: bool, fresh: np.ndarray) -> None:
-        """The damper-shape channels: each with its regressor channel's mask, state and settling."""
-        slot = self._slot
-        np.take(self._phi, self._g_phi, out=self._qg)
-        self._qhist_g[slot] = self._qg
-        np.matmul(self._w_ring[slot], self._qhist_g, out=self._u_int_g)
-        bg = self.bank_g
-        bg.predict(self._u_int_g)
-        src = self._g_ch
-        if all_in and fresh.all():
-            bg.update(self._pg)
+    def _bind(self) -> None:
+        """The arguments of :func:`_generator_tick` after ``values, fresh, valid``: the maps of
+        :meth:`_build` and the state buffers (rebound whenever the maps are rebuilt)."""
+        shape = self._shape is not None
+        self._ints[1] = self.settle_ticks
+        self._ints[2] = self._ch_force
+        self._ints[3] = int(shape)
+        knees = np.array(self._knees if shape else np.zeros((4, 2)), dtype=float)
+        wts = np.array(self._w if shape else np.zeros((4, 4)), dtype=float)
+        d = self.design
+        z0, z2 = np.zeros(0), np.zeros((4, 0))
+        self._kargs = (
+            np.array(self._par, dtype=float),
+            np.array(self._xy, dtype=float),
+            knees,
+            wts,
+            np.array(self._lp, dtype=float),
+            self._hyp_ch,
+            np.ascontiguousarray(self._A),
+            self._w_ring,
+            np.ascontiguousarray(d.F, dtype=float),
+            np.ascontiguousarray(d.K, dtype=float),
+            self._ddep,
+            self._dep,
+            self._need,
+            self._rate_known,
+            self._Smap,
+            np.ascontiguousarray(self.P),
+            self._Gscale,
+            np.ascontiguousarray(self._CP),
+            self._Zmap,
+            self._g_ch,
+            self._g_phi,
+            self._g_out,
+            self._g_coef,
+            self._ints,
+            self._ok_in,
+            self._vals,
+            self._u,
+            self._pq,
+            self._qhist,
+            self._u_int,
+            self.bank.x,
+            self._upd,
+            self._ok,
+            self._new,
+            self._was_ok,
+            self._age,
+            self._settled,
+            self._absw,
+            self._ub,
+            self._qhist_b,
+            self._u_int_b,
+            self.bank_b.x,
+            self._uh,
+            self._qhist_h,
+            self._u_int_h,
+            self.bank_h.x,
+            self._lp_z,
+            self._lp_on,
+            self._lp_y,
+            self._phi if shape else z0,
+            self._qg if shape else z0,
+            self._pg if shape else z0,
+            self._qhist_g if shape else z2,
+            self._u_int_g if shape else z0,
+            self.bank_g.x if shape else np.zeros((3, 0)),
+            self._r,
+            self._S_flat,
+            self._usable,
+            self._scale,
+            self._Z,
+            self._H,
+            self._G_flat if shape else z0,
+        )
+
+
+# -- the compiled tick (ecu_fdi.core.jit: numba where it is there, the same Python elsewhere) ----
+
+
+@kernel
+def _kalman_channel(x, c, F, K, u, z, update):
+    """Channel ``c`` of the steady-state filter ``x`` (3, n): x = F x + [u, 0, 0], then, when
+    ``update``, x += K (z - x0). The same operations in the same order for every bank."""
+    a, b, d = x[0, c], x[1, c], x[2, c]
+    a1 = F[0, 0] * a + F[0, 1] * b + F[0, 2] * d + u
+    b1 = F[1, 0] * a + F[1, 1] * b + F[1, 2] * d
+    d1 = F[2, 0] * a + F[2, 1] * b + F[2, 2] * d
+    if update:
+        e = z - a1
+        a1 = a1 + K[0] * e
+        b1 = b1 + K[1] * e
+        d1 = d1 + K[2] * e
+    x[0, c] = a1
+    x[1, c] = b1
+    x[2, c] = d1
+
+
+@kernel
+def _integrate(slot, w_ring, q, qhist, u_int):
+    """The running integral's increment (Adams-Moulton, :data:`AM3_WEIGHTS`), with the newest q in ring ``slot``."""
+    for c in range(q.shape[0]):
+        qhist[slot, c] = q[c]
+    for c in range(q.shape[0]):
+        u_int[c] = (
+            w_ring[slot, 0] * qhist[0, c]
+            + w_ring[slot, 1] * qhist[1, c]
+            + w_ring[slot, 2] * qhist[2, c]
+            + (w_ring[slot, 3] * qhist[3, c])
+        )
+
+
+@kernel
+def _follow(ch, slot, w_ring, F, K, pf, qf, qhist, u_int, x, upd, new, settled, was_ok):
+    """One tick of a bank that follows the generalised forces' channel ``ch`` (its update mask
+    and restarts), in place; True while channel ``ch`` is up and settled."""
+    _integrate(slot, w_ring, qf, qhist, u_int)
+    for c in range(x.shape[1]):
+        _kalman_channel(x, c, F, K, u_int[c], pf[c], upd[ch])
+    if new[ch]:  # channel ch came back up this tick: so do these
+        for c in range(x.shape[1]):
+            x[0, c] = pf[c]
+            x[1, c] = 0.0
+            x[2, c] = 0.0
+            for i in range(4):
+                qhist[i, c] = qf[c]
+    return settled[ch] and was_ok[ch]
+
+
+@kernel
+def _matvec(M, v, out):
+    """out = M v, summed left to right."""
+    for i in range(M.shape[0]):
+        s = 0.0
+        for j in range(M.shape[1]):
+            s += M[i, j] * v[j]
+        out[i] = s
+
+
+@kernel
+def _generator_tick(
+    values, fresh, valid,
+    par, xy, knees, wts, lp, hyp_ch, A, w_ring, F, K, ddep, dep, need, rate_known, Smap, P, Gscale, CP, Zmap,
+    g_ch, g_phi, g_out, g_coef, ints,
+    ok_in, vals, u, pq, qhist, u_int, x, upd, ok, new, was_ok, age, settled, absw,
+    ub, qhist_b, u_int_b, xb, uh, qhist_h, u_int_h, xh, lp_z, lp_on, lp_y,
+    phi, qg, pg, qhist_g, u_int_g, xg,
+    r, S, usable, scale, Z, H, G,
+):  # fmt: skip
+    """ResidualGenerator.step on arrays, in place (its docstring says what; ``ints`` holds
+    [slot, settle_ticks, channel 17's index, damper shape on]). Every sum runs left to right."""
+    n_in = values.shape[0]
+    nc = x.shape[1]
+    all_in = True
+    for i in range(n_in):
+        ok_in[i] = valid[i] and math.isfinite(values[i])
+        vals[i] = values[i] if ok_in[i] else 0.0  # inputs that do not count read as 0
+        all_in = all_in and ok_in[i]
+    # -- the terms u = [Fs(4), g(3), v(4), b(3), Fs(4) (, g(v)(4))], in CHANNELS order
+    fs1, fs2, fs3, fs4 = vals[0], vals[1], vals[2], vals[3]
+    mu1, mu2, mu3, mu4 = vals[4], vals[5], vals[6], vals[7]
+    vx, vy, vz, wx, wy, wz, ph, th = vals[8], vals[9], vals[10], vals[11], vals[12], vals[13], vals[14], vals[15]
+    m, Ixx, Iyy, Izz, h, R, g, ka = par[0], par[1], par[2], par[3], par[4], par[5], par[6], par[7]
+    # compression speeds v_i = mu_i - (vz + y_i wx - x_i wy)
+    v1 = mu1 - (vz + xy[0, 1] * wx - xy[0, 0] * wy)
+    v2 = mu2 - (vz + xy[1, 1] * wx - xy[1, 0] * wy)
+    v3 = mu3 - (vz + xy[2, 1] * wx - xy[2, 0] * wy)
+    v4 = mu4 - (vz + xy[3, 1] * wx - xy[3, 0] * wy)
+    # body-frame weight (ISO 8855, z up)
+    cth = math.cos(th)
+    Wx = m * g * math.sin(th)
+    Wy = -m * g * math.sin(ph) * cth
+    Wz = -m * g * math.cos(ph) * cth
+    # derivative-type momenta: Fz' ~ d(m vz), Tx' ~ d(Ixx wx - h m vy), Ty' ~ d(Iyy wy + (h-R) m vx)
+    g1 = m * vz
+    g2 = Ixx * wx - h * m * vy
+    g3 = Iyy * wy + (h - R) * m * vx
+    # value-type parts of Fz', Tx', Ty': transport/gyroscopic terms, weight, drag, motor reaction
+    b1 = m * (wx * vy - wy * vx) - Wz
+    b2 = (Izz - Iyy) * wy * wz - h * (m * (wz * vx - wx * vz) - Wy)
+    b3 = (
+        (Ixx - Izz) * wz * wx
+        + (h - R) * (m * (wy * vz - wz * vy) - Wx + ka * vx * abs(vx))
+        + (vals[16] + vals[17] + vals[18] + vals[19])
+    )
+    u[0], u[1], u[2], u[3] = fs1, fs2, fs3, fs4
+    u[4], u[5], u[6] = g1, g2, g3
+    u[7], u[8], u[9], u[10] = v1, v2, v3, v4
+    u[11], u[12], u[13] = b1, b2, b3
+    u[14], u[15], u[16], u[17] = fs1, fs2, fs3, fs4
+    if ints[3]:
+        # hinge functions of the damper shape (calibration.DamperShape.basis) and g_k(v) = w_k . phi
+        for k in range(4):
+            v = u[7 + k]
+            kc, kr = knees[k, 0], knees[k, 1]
+            f0 = v if v > 0.0 else 0.0
+            f1 = v if v < 0.0 else 0.0
+            f2 = v - kc if v > kc else 0.0
+            f3 = v + kr if v < -kr else 0.0
+            phi[4 * k], phi[4 * k + 1], phi[4 * k + 2], phi[4 * k + 3] = f0, f1, f2, f3
+            u[18 + k] = wts[k, 0] * f0 + wts[k, 1] * f1 + wts[k, 2] * f2 + wts[k, 3] * f3
+    # -- body-parameter parts (p dG/dp): derivative-type g, value-type b (ResidualGenerator._body_ch)
+    ub[0], ub[1], ub[2], ub[3], ub[4], ub[5], ub[6] = g1, -h * m * vy, (h - R) * m * vx, Ixx * wx, 0.0, 0.0, Iyy * wy
+    ub[7] = m * (wx * vy - wy * vx) - Wz
+    ub[8] = -h * (m * (wz * vx - wx * vz) - Wy)
+    ub[9] = (h - R) * (m * (wy * vz - wz * vy) - Wx)
+    ub[10], ub[11], ub[12], ub[13] = 0.0, Ixx * (wx * wz), -Iyy * (wy * wz), 0.0
+    # -- the hypotheses' regressors on the low-passed body channels (ResidualGenerator._hyp_terms)
+    b0, lb1, lb2, a1, a2 = lp[0], lp[1], lp[2], lp[3], lp[4]
+    for i in range(hyp_ch.shape[0]):
+        c = hyp_ch[i]
+        if not ok_in[c]:
+            lp_on[i] = False
+            lp_y[i] = 0.0
+            continue
+        xi = vals[c]
+        if not lp_on[i]:  # restart in the steady state at the channel's value
+            lp_on[i] = True
+            lp_z[1, i] = (lb2 - a2) * xi
+            lp_z[0, i] = (lb1 - a1) * xi + lp_z[1, i]
+        yi = b0 * xi + lp_z[0, i]
+        lp_z[0, i] = lb1 * xi - a1 * yi + lp_z[1, i]
+        lp_z[1, i] = lb2 * xi - a2 * yi
+        lp_y[i] = yi
+    lvx, lvy, lwx, lwy, lwz, lph, lth = lp_y[0], lp_y[1], lp_y[2], lp_y[3], lp_y[4], lp_y[5], lp_y[6]
+    hr = h - R
+    sph_, cph = math.sin(lph), math.cos(lph)
+    sth, cth_ = math.sin(lth), math.cos(lth)
+    nh3 = uh.shape[0] // 2
+    for k in range(5):
+        # partials of (g1, g2, g3, b1, b2, b3) by channel k (vx, vy, wz, roll, pitch), and its value
+        if k == 0:
+            d0, d1, d2, d3, d4, d5, sc = 0.0, 0.0, hr * m, -m * lwy, -h * m * lwz, hr * 2.0 * ka * abs(lvx), lvx
+        elif k == 1:
+            d0, d1, d2, d3, d4, d5, sc = 0.0, -h * m, 0.0, m * lwx, 0.0, -hr * m * lwz, lvy
+        elif k == 2:
+            d0, d1, d2, d3 = 0.0, 0.0, 0.0, 0.0
+            d4, d5, sc = (Izz - Iyy) * lwy - h * m * lvx, (Ixx - Izz) * lwx - hr * m * lvy, lwz
+        elif k == 3:
+            d0, d1, d2, d3, d4, d5, sc = 0.0, 0.0, 0.0, -(m * g * sph_ * cth_), h * (-m * g * cph * cth_), 0.0, lph
         else:
-            bg.update(self._pg, self._upd[src])
-        new = self._new[src]
-        if new.any():  # their regressor channel came back up this tick: so do these (rate known: q)
-            bg.reset(self._pg, where=new)
-            np.copyto(bg.x[1], self._qg, where=new)
-            np.copyto(self._qhist_g, self._qg, where=new)
-        G = self._G_flat
+            d0, d1, d2 = 0.0, 0.0, 0.0
+            d3, d4, d5, sc = -(m * g * cph * sth), h * (m * g * sph_ * sth), -hr * (m * g * cth_), lth
+        # gain, then offset (the order of BODY_HYPOTHESES), 3 force rows each
+        o = 6 * k
+        uh[o], uh[o + 1], uh[o + 2], uh[o + 3], uh[o + 4], uh[o + 5] = d0 * sc, d1 * sc, d2 * sc, d0, d1, d2
+        o += nh3
+        uh[o], uh[o + 1], uh[o + 2], uh[o + 3], uh[o + 4], uh[o + 5] = d3 * sc, d4 * sc, d5 * sc, d3, d4, d5
+    # -- the first bank: [p; q] = A u, the integral, predict, update where the derivative inputs are fresh
+    _matvec(A, u, pq)
+    slot = ints[0] = (ints[0] + 1) & 3
+    _integrate(slot, w_ring, pq[nc:], qhist, u_int)
+    for c in range(nc):
+        up = True
+        for i in range(n_in):
+            if ddep[c, i] and not (fresh[i] and ok_in[i]):
+                up = False
+                break
+        upd[c] = up
+        _kalman_channel(x, c, F, K, u_int[c], pq[c], up)
+    # -- channel status: up while every input counts; back up: restart at [p, rate0, 0]
+    settle_ticks = ints[1]
+    steady = True
+    for c in range(nc):
+        okc = True
+        for i in range(n_in):
+            if dep[c, i] and not ok_in[i]:
+                okc = False
+                break
+        ok[c] = okc
+        new[c] = okc and not was_ok[c]
+        if new[c]:
+            q = pq[nc + c]
+            x[0, c] = pq[c]
+            x[1, c] = q * rate_known[c]
+            x[2, c] = 0.0
+            for i in range(4):
+                qhist[i, c] = q
+            age[c] = 0
+        was_ok[c] = okc
+        age[c] = age[c] + 1 if okc else 0
+        settled[c] = age[c] > settle_ticks
+        steady = steady and settled[c]
+    for j in range(need.shape[0]):
+        uj = True
+        for c in range(nc):
+            if need[j, c] and not settled[c]:
+                uj = False
+                break
+        usable[j] = uj
+    # -- outputs: r, S = Smap rate, scale = Gscale [|rate|, |P F'|]
+    for j in range(r.shape[0]):
+        r[j] = x[1, j]
+    for i in range(Smap.shape[0]):
+        s = 0.0
+        for c in range(nc):
+            s += Smap[i, c] * x[1, c]
+        S[i] = s
+    ch = ints[2]
+    for c in range(nc):
+        absw[c] = abs(x[1, c])
+    for k in range(4):
+        absw[nc + k] = abs(P[k, 0] * x[1, ch] + P[k, 1] * x[1, ch + 1] + P[k, 2] * x[1, ch + 2])
+    _matvec(Gscale, absw, scale)
+    # -- the followers of channel 17: hypotheses (H), body parameters (Z)
+    if _follow(ch, slot, w_ring, F, K, uh[:nh3], uh[nh3:], qhist_h, u_int_h, xh, upd, new, settled, was_ok):
+        for j in range(3):
+            for k in range(H.shape[1]):
+                H[j, k] = CP[j, 0] * xh[1, 3 * k] + CP[j, 1] * xh[1, 3 * k + 1] + CP[j, 2] * xh[1, 3 * k + 2]
+    else:
+        H[:, :] = 0.0
+    nb = xb.shape[1]
+    if _follow(ch, slot, w_ring, F, K, ub[:nb], ub[nb:], qhist_b, u_int_b, xb, upd, new, settled, was_ok):
+        for i in range(Zmap.shape[0]):
+            s = 0.0
+            for c in range(nb):
+                s += Zmap[i, c] * xb[1, c]
+            Z[4 + i // 3, i % 3] = s
+    else:
+        Z[4:, :] = 0.0
+    # -- the damper-shape bank: each channel with its regressor channel's mask, state and settling
+    if ints[3]:
+        for c in range(g_ch.shape[0]):
+            qg[c] = phi[g_phi[c]]
+        _integrate(slot, w_ring, qg, qhist_g, u_int_g)
+        for c in range(g_ch.shape[0]):
+            src = g_ch[c]
+            _kalman_channel(xg, c, F, K, u_int_g[c], pg[c], upd[src])
+            if new[src]:  # its regressor channel came back up this tick: so does it (rate known: q)
+                xg[0, c] = pg[c]
+                xg[1, c] = qg[c]
+                xg[2, c] = 0.0
+                for i in range(4):
+                    qhist_g[i, c] = qg[c]
         G[:] = 0.0
-        ok = self._settled[src] & self._was_ok[src]
-        G[self._g_out] = np.where(ok, self._g_coef * bg.x[1], 0.0)
-
-    def _follow_forces(self, bank: KalmanBank, qhist, p, q, u_int, all_in: bool, fresh: np.ndarray) -> bool:
-        """One tick of a bank whose channels follow the generalised forces' channel 17: its
-        update mask and restarts. True while channel 17 is up and settled."""
-        slot = self._slot
-        qhist[slot] = q
-        np.matmul(self._w_ring[slot], qhist, out=u_int)
-        bank.predict(u_int)
-        ch = self._ch_force
-        if (all_in and fresh.all()) or self._upd[ch]:
-            bank.update(p)
-        if self._new[ch]:  # channel 17 came back up this tick: so do these
-            bank.reset(p)
-            qhist[:] = q
-        return bool(self._settled[ch] and self._was_ok[ch])
-
-    def _hyp_step(self, all_in: bool, fresh: np.ndarray) -> None:
-        """The hypothesis channels (before :meth:`_body_step`, which clears channel 17's restart flag)."""
-        bh = self.bank_h
-        if self._follow_forces(bh, self._qhist_h, self._ph, self._qh, self._u_int_h, all_in, fresh):
-            np.matmul(self._CP, bh.x[1].reshape(N_HYP, 3).T, out=self._H)
-        else:
-            self._H[:] = 0.0
-
-    def _body_step(self, all_in: bool, fresh: np.ndarray) -> None:
-        """The body-parameter channels."""
-        bb = self.bank_b
-        settled = self._follow_forces(bb, self._qhist_b, self._pb, self._qb, self._u_int_b, all_in, fresh)
-        self._new[self._ch_force] = False
-        if settled:
-            np.matmul(self._Zmap, bb.x[1], out=self._Z_damp)
-        else:
-            self._Z[4:] = 0.0
-
-    def _status(self, ok_in: np.ndarray, all_in: bool) -> None:
-        """Channel up/down, re-initialisation, settling and residual usability."""
-        ok = self._ok
-        if all_in:
-            ok[:] = True
-        else:
-            np.logical_not(ok_in, out=self._notin)
-            np.matmul(self._dep, self._notin, out=self._bad)
-            np.logical_not(self._bad, out=ok)
-        # channels back up this tick: re-initialise at [p, rate0, 0] and fill the integral history
-        np.logical_and(ok, ~self._was_ok, out=self._new)
-        new = self._new
-        if new.any():
-            bank = self.bank
-            bank.reset(self._p, where=new)
-            np.multiply(self._q, self._rate_known, out=self._rate0)
-            np.copyto(bank.x[1], self._rate0, where=new)
-            np.copyto(self._qhist, self._q, where=new)
-            self._age[new] = 0
-        np.copyto(self._was_ok, ok)
-        self._age += 1
-        self._age[~ok] = 0
-        np.greater(self._age, self.settle_ticks, out=self._settled)
-        # residual j usable: all its channels up and settled
-        np.logical_not(self._settled, out=self._bad)
-        np.matmul(self._need, self._bad, out=self._usable)
-        np.logical_not(self._usable, out=self._usable)
-        self._steady = bool(self._settled.all())
+        for c in range(g_ch.shape[0]):
+            src = g_ch[c]
+            if settled[src] and was_ok[src]:
+                G[g_out[c]] = g_coef[c] * xg[1, c]

@@ -63,6 +63,7 @@ import math
 import numpy as np
 
 from ecu_fdi.core.calibration import SequentialConfig
+from ecu_fdi.core.jit import kernel
 
 
 class SequentialTests:
@@ -168,6 +169,10 @@ class SequentialTests:
         self.hold_until = np.zeros(n, dtype=np.int64)  # a released component gathers no evidence before this block
         self.since = np.full(n, np.iinfo(np.int64).max, dtype=np.int64)  # block since which its decision holds
         self.stat = np.zeros(n)  # max_h S_h / threshold per component
+        self._llr = np.zeros(n_all)  # this block's log-likelihood ratio of each hypothesis
+        self._best = np.zeros(n, dtype=np.intp)  # each component's best deciding hypothesis
+        self._margin = np.zeros(n)  # its margin over the other components' hypotheses
+        self._decide = np.zeros(n, dtype=bool)
         self.est = np.full(n, np.nan)
         self.est_sigma = np.full(n, np.nan)
         # cumulative sums for the estimate since a change point (ring of horizon + 1 blocks)
@@ -208,23 +213,10 @@ class SequentialTests:
             # change point times the body's bound is the largest bias a constant body error makes
             cz = np.concatenate([c_body.transpose(2, 0, 1).reshape(-1, 3), np.zeros((1, 3))])  # (7*2+1, 3)
             self._C += cz[self.comp_pairs].sum(axis=1)
-        th = self.h_theta
-        c = self.h_comp
-        llr = th * U[c] - 0.5 * th * th * info[c] - np.abs(th) * bias[c]
-        S = self.S + llr
-        np.maximum(S, 0.0, out=S)
-        self.S = S
         self.block += 1
-        P = self.P
-        llr_r = llr[self._rivals]
-        P += llr_r[:, None] - llr_r[None, :]
-        np.maximum(P, 0.0, out=P)
-        held = self.hold_until > self.block
-        if held.any():  # just released: the end of a fault (and its filters' transient) is no evidence
-            own = held[self.h_comp]
-            S[own] = 0.0
-            P[own[self._rivals]] = 0.0
-        self.cp = np.where(S <= 0.0, self.block, self.cp)
+        llr, S, P = self._llr, self.S, self.P
+        # the CUSUMs, the pairwise ones among the rivals, the held components' reset, the change points
+        _cusums(info, U, bias, self.h_theta, self.h_comp, self._rivals, self.hold_until, self.block, S, P, self.cp, llr)
         self.info += info
         self.info_total += info
         # cumulative sums for the estimate (slot b % L holds the sums after block b)
@@ -242,13 +234,10 @@ class SequentialTests:
             self.progress = self.info / self.needed
         self.completed = self.progress >= 1.0
         # per component: its best hypothesis and that one's margin over every other component
-        Sc = np.where(self.h_decide, S, -1.0).reshape(self.n_comp, -1)
-        best = Sc.argmax(axis=1) + np.arange(self.n_comp) * Sc.shape[1]
-        self.stat = Sc.max(axis=1) / self.h_det
-        pos = self._rival_pos[best]  # -1: a hypothesis without competitors, whose margin is infinite
-        rows = np.maximum(pos, 0)
-        margin = np.where(pos >= 0, np.where(self._other_r[rows], P[rows], np.inf).min(axis=1), np.inf)
-        decide = (S[best] >= self.h_det) & (margin >= self.h_iso)
+        best, margin, decide = self._best, self._margin, self._decide
+        _margins(
+            S, P, self.h_decide, self._rival_pos, self._other_r, self.h_det, self.h_iso, best, self.stat, margin, decide
+        )
         if decide.any() and self.delta_body.any():
             # the uncertain body: a constant error of m, Ixx, Iyy within its bound biases the
             # evidence since the change point by |theta| sum_i delta_i |C_ki|; the decision must
@@ -374,3 +363,69 @@ class SequentialTests:
         if theta == 0.0:
             return math.inf
         return 2.0 * math.log(self.arl0_blocks) / (theta * theta)
+
+
+# -- kernels (ecu_fdi.core.jit: compiled by numba where it is there, the same Python elsewhere) --
+
+
+@kernel
+def _max0(x):
+    """np.maximum(x, 0.0) of one number (a NaN stays NaN, -0.0 stays -0.0)."""
+    return x if (x >= 0.0 or x != x) else 0.0
+
+
+@kernel
+def _cusums(info, U, bias, h_theta, h_comp, rivals, hold_until, block, S, P, cp, llr):
+    """One block of the bank, in place: each hypothesis' log-likelihood ratio (``llr``), Page's
+    CUSUM ``S``, the rivals' pairwise CUSUMs ``P``; a held component's CUSUMs restart at 0; the
+    change points ``cp`` (the block after S was last 0). Element by element as numpy did."""
+    for h in range(S.shape[0]):
+        th, c = h_theta[h], h_comp[h]
+        llr[h] = th * U[c] - 0.5 * th * th * info[c] - abs(th) * bias[c]
+        S[h] = _max0(S[h] + llr[h])
+    nr = rivals.shape[0]
+    for a in range(nr):
+        la = llr[rivals[a]]
+        for b in range(nr):
+            P[a, b] = _max0(P[a, b] + (la - llr[rivals[b]]))
+    for h in range(S.shape[0]):
+        if hold_until[h_comp[h]] > block:  # just released: the end of a fault is no evidence
+            S[h] = 0.0
+    for a in range(nr):
+        if hold_until[h_comp[rivals[a]]] > block:
+            for b in range(nr):
+                P[a, b] = 0.0
+    for h in range(S.shape[0]):
+        if S[h] <= 0.0:
+            cp[h] = block
+
+
+@kernel
+def _margins(S, P, h_decide, rival_pos, other_r, h_det, h_iso, best, stat, margin, decide):
+    """Per component k (its hypotheses contiguous, as many each): ``best`` its deciding hypothesis
+    with the largest CUSUM (the first, as argmax), ``stat`` that CUSUM over the threshold,
+    ``margin`` its smallest pairwise CUSUM over another component's rivals (inf without any),
+    ``decide`` both beyond their thresholds."""
+    n_comp = best.shape[0]
+    n_per = S.shape[0] // n_comp
+    for k in range(n_comp):
+        bh, bv = -1, 0.0
+        for i in range(n_per):
+            h = k * n_per + i
+            v = S[h] if h_decide[h] else -1.0
+            if bh < 0 or v > bv or (v != v and bv == bv):
+                bh, bv = h, v
+        best[k] = bh
+        stat[k] = bv / h_det
+        m = math.inf
+        pos = rival_pos[bh]
+        if pos >= 0:
+            for b in range(other_r.shape[1]):
+                if other_r[pos, b]:
+                    x = P[pos, b]
+                    if x < m or x != x:
+                        m = x
+                        if x != x:
+                            break
+        margin[k] = m
+        decide[k] = S[bh] >= h_det and m >= h_iso

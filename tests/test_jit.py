@@ -212,3 +212,41 @@ def test_the_body_test_kernels_are_their_python_and_numpy():
                 a = 1.0 - 1.0 / cov_n
                 ref = a**m * np.eye(3) * 2.0 + (q.T * (a ** np.arange(m - 1, -1, -1) / cov_n)) @ q
             np.testing.assert_allclose(cov, ref, rtol=1e-12)
+
+
+_NO_LATE_COMPILE = """
+import gzip, json, sys
+from pathlib import Path
+from ecu_fdi.contract.logio import parse_candump_line
+from ecu_fdi.core import body_test, residuals, sensor_monitor, sequential
+from ecu_fdi.core.calibration import load_calibration
+from ecu_fdi.core.ecu import Ecu
+from ecu_fdi.shell.replay import replay
+
+root = Path(sys.argv[1])
+kernels = {f"{m.__name__}.{n}": getattr(m, n) for m in (residuals, body_test, sequential, sensor_monitor)
+           for n in dir(m) if hasattr(getattr(m, n), "signatures")}
+ecu = Ecu(load_calibration(root / "ecu_fdi/core/calibrations/nonlinear.toml"))
+built = {k: len(v.signatures) for k, v in kernels.items()}
+with gzip.open(root / "tests/golden/inputs/bs2.log.gz", "rt", encoding="ascii") as fh:
+    res = replay([parse_candump_line(line) for line in fh if line.strip()], ecu)
+print(json.dumps({"ticks": res.ticks, "built": built, "after": {k: len(v.signatures) for k, v in kernels.items()}}))
+"""
+
+
+@compiled
+def test_no_kernel_compiles_after_the_ecu_is_built():
+    """Every kernel is compiled (or loaded) for the types the ECU passes while it is built: a
+    replay adds no signature, so a live ECU never compiles at a tick (seconds; far more in an
+    emulator). In a fresh process (the dispatchers are per process), on the golden
+    damper-fault input with the nonlinear calibration (the damper-shape bank)."""
+    import json
+
+    out = subprocess.run(
+        [sys.executable, "-c", _NO_LATE_COMPILE, str(ROOT)], cwd=ROOT, capture_output=True, text=True, check=True
+    )
+    got = json.loads(out.stdout)
+    assert got["ticks"] > 1000
+    assert got["built"]["ecu_fdi.core.residuals._generator_tick"] == 1
+    assert got["built"]["ecu_fdi.core.sensor_monitor._bias_step"] == 3  # r and usable read-only or not
+    assert got["after"] == got["built"]

@@ -34,7 +34,7 @@ import math
 import numpy as np
 
 from ecu_fdi.contract.names import CHANNELS
-from ecu_fdi.core.jit import kernel
+from ecu_fdi.core.jit import BACKEND, kernel
 from ecu_fdi.core.residuals import BODY_HYPOTHESES, N_BODY, N_HYP
 
 #: the channels the test exonerates: those of the hypotheses (CHANNELS order mask)
@@ -109,6 +109,7 @@ class BodyTest:
         self._Xb = np.zeros((block, 3, _N_X))
         self._rb = np.zeros((block, 3))
         self._quiet_tick = np.zeros(block, dtype=bool)  # no damper alarm: the tick enters the covariance
+        warm()  # the kernels compiled (or loaded from their cache) now, not at a live tick
         self.reset()
 
     def reset(self) -> None:
@@ -335,3 +336,30 @@ def _inverse3(c, W):
     W[2, 0] = (a10 * a21 - a11 * a20) / det
     W[2, 1] = (a01 * a20 - a00 * a21) / det
     W[2, 2] = (a00 * a11 - a01 * a10) / det
+
+
+_warm = False
+
+
+def warm() -> None:
+    """Compile (or load from the cache) this module's kernels once per process, on throwaway
+    arrays of the types :class:`BodyTest` passes (the sample's read-only views included): a
+    live ECU builds its test before its schedule starts, and a first call can take seconds."""
+    global _warm
+    if _warm or BACKEND != "numba":  # as Python there is nothing to prepare
+        return
+    _warm = True
+
+    def ro(a: np.ndarray) -> np.ndarray:
+        v = a.view()
+        v.flags.writeable = False
+        return v
+
+    Xb, rb = np.zeros((2, 3, _N_X)), np.zeros((2, 3))
+    _store(0, ro(np.zeros(7)), ro(np.zeros((7, 8))), ro(np.zeros((3, N_HYP))), ro(np.zeros((7, N_BODY))), Xb, rb)
+    W, A, b = np.eye(3), np.zeros((_N_X, _N_X)), np.zeros(_N_X)
+    _whitened_sums(W, Xb[:1], rb[:1], A, b)
+    _covariance_fold(rb[:1], np.ones(2, dtype=bool), np.eye(3), 0, 10)
+    _inverse3(np.eye(3), W)
+    A[0, 0] = 1.0
+    _rival_llr(A, b, _RIVAL_COLS, _RIVAL_N, 8.0, np.zeros(len(RIVALS)))

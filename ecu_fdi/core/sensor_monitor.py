@@ -350,5 +350,8 @@ def warm() -> None:
         b.copy(),
     )
     x, m, k = np.zeros(7), np.zeros(7, dtype=bool), np.zeros(7, dtype=np.int64)
-    _bias_step(x, m, 0.1, 1, 1, np.ones(7), x.copy(), x.copy(), k, m.copy(), m.copy(), m.copy(), m.copy())
+    xr, mr = x.view(), m.view()  # the residual sample's read-only views (r, and usable when nothing masks it)
+    xr.flags.writeable = mr.flags.writeable = False
+    for xs, ms in ((x, m), (xr, m), (xr, mr)):
+        _bias_step(xs, ms, 0.1, 1, 1, np.ones(7), x.copy(), x.copy(), k, m.copy(), m.copy(), m.copy(), m.copy())
     _bias_fit(np.zeros(3), np.zeros(4), OFFSET_DIRECTIONS, 1.0, m, np.zeros(4, dtype=bool), np.zeros(4, dtype=np.int8))

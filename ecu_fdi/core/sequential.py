@@ -63,7 +63,7 @@ import math
 import numpy as np
 
 from ecu_fdi.core.calibration import SequentialConfig
-from ecu_fdi.core.jit import kernel
+from ecu_fdi.core.jit import BACKEND, kernel
 
 
 class SequentialTests:
@@ -128,6 +128,7 @@ class SequentialTests:
         self.delta_body = np.zeros(3)
         self._set_needed()
         self.reset()
+        warm(self)  # the kernels compiled (or loaded from their cache) now, not at a live tick
 
     # -- configuration -----------------------------------------------------------------
 
@@ -429,3 +430,22 @@ def _margins(S, P, h_decide, rival_pos, other_r, h_det, h_iso, best, stat, margi
                             break
         margin[k] = m
         decide[k] = S[bh] >= h_det and m >= h_iso
+
+
+_warm = False
+
+
+def warm(seq: SequentialTests) -> None:
+    """Compile (or load from the cache) this module's kernels once per process, on copies of
+    ``seq``'s arrays (the types ``update`` passes): a live ECU builds its tests before its
+    schedule starts, and a first call can take seconds."""
+    global _warm
+    if _warm or BACKEND != "numba":  # as Python there is nothing to prepare
+        return
+    _warm = True
+    n = seq.n_comp
+    z = np.zeros(n)
+    S, P, cp, llr = seq.S.copy(), seq.P.copy(), seq.cp.copy(), seq._llr.copy()
+    _cusums(z, z, z, seq.h_theta, seq.h_comp, seq._rivals, seq.hold_until.copy(), 1, S, P, cp, llr)
+    best, stat, margin, decide = seq._best.copy(), z.copy(), z.copy(), seq._decide.copy()
+    _margins(S, P, seq.h_decide, seq._rival_pos, seq._other_r, seq.h_det, seq.h_iso, best, stat, margin, decide)

@@ -577,8 +577,8 @@ def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
     assert env["MY_SETTING"] == "x y" and env["HOME"] == "/home/u"
     assert not {"DISPLAY", "TMPDIR", "SSH_AUTH_SOCK", "MAKEFLAGS", "BASH_FUNC_f%%"} & env.keys()
     assert env[vm.MARKER_ENV] == "1" and env["PATH"].endswith("/usr/bin:/bin")
-    assert env["ECU_FDI_NO_JIT"] == "1"  # the kernels' Python twins in the emulator, unless the host says 0
-    assert with_vcan.guest_env({**host, "ECU_FDI_NO_JIT": "0"}, vm.PROJECT_ROOT)["ECU_FDI_NO_JIT"] == "0"
+    assert env["ECU_FDI_NO_JIT"] == "0"  # the kernels compiled in the emulator (the host fills its cache)
+    assert with_vcan.guest_env({**host, "ECU_FDI_NO_JIT": "1"}, vm.PROJECT_ROOT)["ECU_FDI_NO_JIT"] == "1"
     # numba's cache of the guest is its own, never the host's __pycache__ (shared writable over 9p)
     assert with_vcan.guest_env({**host, "NUMBA_CACHE_DIR": "/x"}, vm.PROJECT_ROOT)["NUMBA_CACHE_DIR"] != "/x"
     assert vm.guest_numba_cache(vm.PROJECT_ROOT, vm.PROJECT_ROOT / ".vcan-vm") == str(
@@ -594,7 +594,8 @@ def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
 
 def test_the_host_compiles_the_guests_numba_kernels_for_its_generic_cpu(tmp_path):
     """The guest's numba targets a generic x86-64 and its cache outlives the boot, so the host
-    fills it before a boot (70 s of the emulated CPU saved in a fresh clone); a second fill
+    fills it before a boot, the plant's kernels and the ECU's (70 s of the emulated CPU saved
+    in a fresh clone for the plant's alone); a second fill
     finds every kernel there (numba's cache key, CPU included, is the same each time)."""
     env = vm.guest_environment({"PATH": "/usr/bin:/bin"}, workdir=tmp_path, vm_dir=tmp_path / "vm")
     assert env["NUMBA_CPU_NAME"] == vm.GUEST_NUMBA_CPU == "generic"
@@ -602,7 +603,8 @@ def test_the_host_compiles_the_guests_numba_kernels_for_its_generic_cpu(tmp_path
     said = vm.warm_numba_cache(env, tmp_path, python=sys.executable)
     assert said.startswith(f"the guest's numba kernels are in {cache} "), said
     files = sorted(p.name for p in cache.rglob("*.nb[ic]"))
-    for kernel in ("model.integrate_road", "model._rhs", "packing._pack"):
+    kernels = ("model.integrate_road", "model._rhs", "packing._pack", "residuals._generator_tick", "sequential._cusums")
+    for kernel in kernels:
         assert any(name.startswith(kernel + "-") and name.endswith(".nbi") for name in files), (kernel, files)
     assert vm.warm_numba_cache(env, tmp_path, python=sys.executable).startswith("the guest's numba kernels are in ")
     assert sorted(p.name for p in cache.rglob("*.nb[ic]")) == files  # found, not compiled again

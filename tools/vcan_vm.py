@@ -54,9 +54,9 @@ file it opens over 9p costs milliseconds, so imports take seconds: keep what run
 short, and in few processes. (Importing the live ECU there takes about 6 s, 10 s for the
 first process after the boot; it took 18 s and 41 s while the commands still imported
 python-can's eager asammdf, ``scipy.stats`` and ``scipy.optimize``.)
-The plant's numba kernels are compiled on the host, for a generic x86-64, into the guest's
-cache before each boot (:func:`warm_numba_cache`): compiling them on the emulated CPU took
-about 70 s of the first HIL test in every fresh clone.
+The plant's and the ECU's numba kernels are compiled on the host, for a generic x86-64, into
+the guest's cache before each boot (:func:`warm_numba_cache`): compiling the plant's on the
+emulated CPU took about 70 s of the first HIL test in every fresh clone.
 """
 
 from __future__ import annotations
@@ -735,7 +735,8 @@ def guest_numba_cache(workdir: Path, vm_dir: Path = DEFAULT_DIR) -> str:
 GUEST_NUMBA_CPU = "generic"
 
 #: What the host runs to fill the guest's numba cache: a few ticks of a plant session, which
-#: compile every kernel of ``plant_sim`` (the ECU's kernels run as Python there: ECU_FDI_NO_JIT).
+#: compile every kernel of ``plant_sim``, and an ECU built, which compiles every kernel of
+#: ``ecu_fdi`` (each module warms its kernels for the types the ECU passes, at construction).
 WARM_SCENARIO = PROJECT_ROOT / "scenarios" / "short.toml"
 _WARM_CODE = (
     "import sys\n"
@@ -744,6 +745,8 @@ _WARM_CODE = (
     "session = PlantSession(load_scenario(sys.argv[1]))\n"
     "while not session.done and session.t < 0.05:\n"
     "    session.advance()\n"
+    "from ecu_fdi.core.ecu import Ecu\n"
+    "Ecu()\n"
 )
 
 
@@ -813,11 +816,11 @@ def guest_environment(
     env["XDG_CACHE_HOME"] = "/tmp/.cache"
     env["MPLCONFIGDIR"] = "/tmp/.matplotlib"
     env["PYTHONUNBUFFERED"] = "1"
-    # the ECU's kernels run as their Python twins in the emulator (the same frames,
-    # ecu_fdi/core/jit.py): numba compiles them afresh for the emulated CPU in every new
-    # cache, seconds of work 20x slowed that would stall an ECU's first ticks;
-    # ECU_FDI_NO_JIT=0 on the host keeps them compiled
-    env["ECU_FDI_NO_JIT"] = host_env.get("ECU_FDI_NO_JIT", "1")
+    # the ECU's kernels run compiled in the emulator too, from the cache the host fills for the
+    # guest's CPU (warm_numba_cache), loaded while the ECU is built, before its schedule starts;
+    # their Python twins (the same frames, ecu_fdi/core/jit.py) cost about 1.5 ms a tick natively,
+    # some 25 ms in the emulator. ECU_FDI_NO_JIT=1 on the host runs the twins there as well
+    env["ECU_FDI_NO_JIT"] = host_env.get("ECU_FDI_NO_JIT", "0")
     env["NUMBA_CACHE_DIR"] = guest_numba_cache(workdir, vm_dir)
     env["NUMBA_CPU_NAME"] = GUEST_NUMBA_CPU  # the host compiles them for it: warm_numba_cache
     env[MARKER_ENV] = "1"

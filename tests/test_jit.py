@@ -60,6 +60,7 @@ def test_the_stuck_kernel_is_its_python():
             start=np.zeros(n, np.int64),
             moved=np.zeros(n, bool),
             en=np.zeros(n, bool),
+            latched=np.zeros(n, bool),
             res=np.zeros(n, np.int8),
             stuck=np.zeros(n, bool),
             still=np.zeros(n, bool),
@@ -69,7 +70,7 @@ def test_the_stuck_kernel_is_its_python():
         band = np.full(n, 0.0015)
 
         def args(k, state=False):
-            keys = ("lo", "hi", "start", "moved", "en", "res", "stuck", "still")
+            keys = ("lo", "hi", "start", "moved", "en", "latched", "res", "stuck", "still")
             if state:
                 return [st[x] for x in keys]
             return (values[k], fresh[k], valid[k], watched, band, 8, 2.0, k, 90, 6, *[st[x] for x in keys])

@@ -340,6 +340,30 @@ def test_stuck_monitor_fails_a_held_channel_only_while_moving():
     assert mon.result[k] == NC
 
 
+def test_a_convicted_channel_stays_stuck_through_a_stop_until_it_moves():
+    """A stop cannot clear a conviction: the fleet campaign's stuck SpringForce_FR lost it at a
+    3.5 s stop and its spring residual blamed Ks2 alone as the car pulled away, 0.45 s before
+    the monitor could convict it again."""
+    rng = np.random.default_rng(13)
+    mon = SensorMonitor(LSB, STUCK_CHANNELS, DT, SensorMonitorConfig(stuck_window_s=0.45))
+    k = CHANNEL_INDEX["SpringForce_FR"]
+    moving, stopped, again = signals(rng, 200), signals(rng, 400, speed=0.0), signals(rng, 300)
+    vals = np.concatenate([moving, stopped, again])
+    vals[50:, k] = vals[50, k]  # stuck from tick 50, through the stop and after it
+    vals[650:, k] += np.arange(250) * 20 * LSB[k]  # until tick 650: then it moves again
+    fresh = valid = np.ones(len(CHANNELS), dtype=bool)
+    stuck, result = [], []
+    for row in vals:
+        mon.step(row, fresh, valid)
+        stuck.append(bool(mon.stuck[k]))
+        result.append(int(mon.result[k]))
+    first = stuck.index(True)
+    assert first == 50 + mon.window  # convicted a window after its last move
+    assert all(stuck[first:650])  # through the stop (not completed there) and the first window after it
+    assert set(result[200:600]) == {NC} and result[first] == FAILED
+    assert not any(stuck[651:]) and result[-1] == PASSED  # seen to move while moving: no longer stuck
+
+
 def test_bias_monitor_convicts_the_corner_whose_offset_explains_the_means():
     rng = np.random.default_rng(12)
     cfg = SensorMonitorConfig()

@@ -13,7 +13,11 @@ single signal shows about its own sensor, without the model:
   held for the window; PASSED while the channel left its band within the last window;
   NOT_COMPLETED otherwise (not moving, the channel invalid, or not yet a window since the
   monitor was enabled). A failed channel is *convicted*: the residuals that read it are
-  suspended and it is the isolation's candidate.
+  suspended and it is the isolation's candidate. It stays convicted (``stuck``) until it is
+  seen to leave its band while the car moves: at a stop the test cannot run, and a stuck
+  spring-force sensor whose conviction lapsed there fired its spring residual as the car
+  pulled away, 0.45 s before the monitor could convict it again (a Ks2 blamed alone in the
+  fleet campaign).
 * **means of the residuals** (:class:`BiasMonitor`, DTC C1B0x-28 for the spring-force
   offsets): no component fault gives a residual a mean, a sensor offset does. A constant
   offset delta on ``SpringForce_i`` shifts the corner's ResX_i by -delta, so Res5..Res7 by
@@ -115,9 +119,10 @@ class SensorMonitor:
         self._start = np.zeros(n, dtype=np.int64)  # tick at which the current run began
         self._moved = np.zeros(n, dtype=bool)  # the run began with a move (not with the enable)
         self._enabled = np.zeros(n, dtype=bool)
+        self._latched = np.zeros(n, dtype=bool)  # convicted, not seen to move since
         #: per channel: ecu_fdi.core.dem.TestResult of the stuck test this tick
         self.result = np.zeros(n, dtype=np.int8)
-        #: per channel: the stuck test fails (the channel is convicted)
+        #: per channel: convicted (the test failed, and the channel has not moved while enabled since)
         self.stuck = np.zeros(n, dtype=bool)
         #: per channel: no change beyond the band for 50 ms while enabled (suspicious, not convicted)
         self.still = np.zeros(n, dtype=bool)
@@ -143,6 +148,7 @@ class SensorMonitor:
             self._start,
             self._moved,
             self._enabled,
+            self._latched,
             self.result,
             self.stuck,
             self.still,
@@ -241,9 +247,9 @@ class BiasMonitor:
 @kernel
 def _stuck_step(
     v, fresh, valid, watched, band, vx, moving_speed, tick, window, still_ticks, lo, hi, start, moved, enabled,
-    result, stuck, still,
+    latched, result, stuck, still,
 ):  # fmt: skip
-    """SensorMonitor.step on arrays: lo, hi, start, moved, enabled in place; result, stuck, still out."""
+    """SensorMonitor.step on arrays: lo, hi, start, moved, enabled, latched in place; result, stuck, still out."""
     moving = valid[vx] and math.isfinite(v[vx]) and abs(v[vx]) >= moving_speed
     for i in range(v.shape[0]):
         x = v[i]
@@ -266,7 +272,13 @@ def _stuck_step(
             moved[i] = moved[i] and en
         enabled[i] = en
         held = en and tick - start[i] >= window
-        stuck[i] = held
+        # a convicted channel stays stuck until it is seen to move while the car moves: a stop
+        # (the test cannot run) or a dropout is no evidence that it works again
+        if held:
+            latched[i] = True
+        elif moved_now:
+            latched[i] = False
+        stuck[i] = held or latched[i]
         result[i] = _FAILED if held else (_PASSED if en and moved[i] else _NC)
         # still for a few samples: a live channel moves every sample or two, so this is the
         # first sign of a stuck sensor (the isolation waits on it), long before the window
@@ -343,6 +355,7 @@ def warm() -> None:
         f.copy(),
         f.copy(),
         i,
+        b.copy(),
         b.copy(),
         b.copy(),
         np.zeros(n, np.int8),

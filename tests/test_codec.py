@@ -117,6 +117,40 @@ def test_protector_fast_path_is_the_cantools_path(name):
             assert fast.encode(phys, strict=False) == bytes(data), phys
 
 
+@pytest.mark.parametrize("name", [m.name for m in DB.messages if e2e_spec(DB, m) is not None])
+def test_protector_packer_is_its_encode(name):
+    """The generated packer of each signal set gives encode(strict=False)'s bytes, counter after counter."""
+    message = DB.get_message_by_name(name)
+    packed, ref = Protector(DB, message), Protector(DB, message)
+    rng = random.Random(88 + (zlib.crc32(name.encode())))
+    for mux, signals in _branches(message):
+        signals = [s for s in signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
+        names = tuple(s.name for s in signals)
+        for _ in range(100):
+            values = []
+            for s in signals:
+                if s.is_multiplexer:
+                    values.append(float(mux))
+                    continue
+                lo = s.minimum if s.minimum is not None else _raw_range(s)[0] * s.scale + s.offset
+                hi = s.maximum if s.maximum is not None else _raw_range(s)[1] * s.scale + s.offset
+                values.append(rng.choice([lo, hi, rng.uniform(lo, hi)]))
+            got = packed.packer(names, tuple(values))(*values)
+            assert got == ref.encode(dict(zip(names, values, strict=True)), strict=False), values
+        assert packed.counter == ref.counter
+
+
+def test_protector_packer_refuses_what_encode_refuses():
+    p = Protector(DB, "CORNER_FL")
+    with pytest.raises(KeyError):
+        p.packer(("SpringForce_FL",), (1.0,))  # WheelSpeedZ_FL missing: cantools' error
+    with pytest.raises(ValueError, match="no signal"):
+        p.packer(("SpringForce_FL", "WheelSpeedZ_FL", "Bogus"), (1.0, 0.0, 1.0))
+    pack = p.packer(("SpringForce_FL", "WheelSpeedZ_FL"), (1.0, 0.0))
+    with pytest.raises(ValueError, match="does not fit"):
+        pack(1e9, 0.0)
+
+
 def test_protector_fast_path_refuses_a_missing_or_unknown_signal():
     p = Protector(DB, "CORNER_FL")
     with pytest.raises(KeyError):

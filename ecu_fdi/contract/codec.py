@@ -70,6 +70,10 @@ class Layout:
         #: (``data`` must have the message's length: the caller checks the DLC first)
         self.unpack: Callable[[bytes], tuple[int, ...]] = namespace["unpack"]  # type: ignore[assignment]
 
+    def field(self, name: str) -> tuple[bool, int, int, int, int, int]:
+        """``(big endian, shift, mask, sign bit, raw min, raw max)`` of signal ``name`` (KeyError if none)."""
+        return self._fields[name]
+
     @classmethod
     def of(cls, message: Message) -> Layout | None:
         """The layout of ``message``, or None if a signal is a float (cantools handles those)."""

@@ -19,6 +19,7 @@ path.
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from cantools.database.can import Database, Message
@@ -132,7 +133,7 @@ def check(spec: E2ESpec, data: bytes | bytearray, last_counter: int | None) -> E
 class Protector:
     """Sender side of one message: encodes, stamps the alive counter and the CRC."""
 
-    __slots__ = ("message", "spec", "counter", "_layout", "_to_raw", "_checked")
+    __slots__ = ("message", "spec", "counter", "_layout", "_to_raw", "_checked", "_packers")
 
     def __init__(self, db: Database, message: Message | str) -> None:
         self.message = db.get_message_by_name(message) if isinstance(message, str) else message
@@ -146,6 +147,7 @@ class Protector:
         self._layout = Layout.of(self.message)
         self._to_raw = {s.name: s.conversion.numeric_scaled_to_raw for s in self.message.signals}
         self._checked: set[tuple[str, ...]] = set()  # signal sets cantools has accepted once
+        self._packers: dict[tuple[str, ...], Callable[..., bytes]] = {}
 
     def encode(self, signals: dict[str, float], strict: bool = True) -> bytes:
         """Encode ``signals`` (physical values, without counter and CRC) into a protected payload.
@@ -180,3 +182,60 @@ class Protector:
         data[0] = self.spec.crc(data)
         self.counter = (self.counter + 1) % COUNTER_MODULO
         return bytes(data)
+
+    def packer(self, names: tuple[str, ...], values: tuple) -> Callable[..., bytes]:
+        """``pack(*values)``: ``encode(dict(zip(names, values)), strict=False)``, generated once per
+        signal set: one function of the values in ``names`` order, without the dicts.
+
+        The same bytes as :meth:`encode` (``tests/test_codec.py``): each value through cantools'
+        own physical-to-raw conversion, the raw range check of :meth:`Layout.pack
+        <ecu_fdi.contract.codec.Layout.pack>`, the message's bit positions, the alive counter
+        and the CRC. The first time a set is seen cantools encodes ``values`` (the first frame's),
+        as :meth:`encode` does: a missing signal raises its error there. Needs a layout (no
+        float signal)."""
+        fn = self._packers.get(names)
+        if fn is not None:
+            return fn
+        layout = self._layout
+        if layout is None:
+            raise ValueError(f"DBC message {self.message.name}: a float signal, no packer (use encode)")
+        if names not in self._checked:  # a missing signal raises here, as cantools raises it
+            payload = {**dict(zip(names, values, strict=True)), CRC_SIGNAL: 0, COUNTER_SIGNAL: 0}
+            self.message.encode(payload, scaling=True, padding=False, strict=False)
+            self._checked.add(names)
+        ns: dict[str, object] = {"table": _J1850_TABLE, "seed": self.spec.crc_seed, "p": self, "M": COUNTER_MODULO}
+        args = [f"v{k}" for k in range(len(names))]
+        body = []
+        w_terms, b_terms = [], []
+        for k, name in enumerate([*names, COUNTER_SIGNAL]):
+            try:
+                big, shift, mask, _sign, lo, hi = layout.field(name)
+            except KeyError:
+                raise ValueError(f"DBC message {self.message.name}: no signal {name!r}") from None
+            if name == COUNTER_SIGNAL:
+                body.append("    r_c = p.counter")
+                var = "r_c"
+            else:
+                ns[f"c{k}"] = self._to_raw[name]
+                var = f"r{k}"
+                body.append(f"    {var} = c{k}(v{k})")
+                body.append(f"    if not {lo} <= {var} <= {hi}:")
+                body.append(
+                    f"        raise ValueError(f'DBC message {self.message.name}: {name} = {{{var}}} does not fit "
+                    f"its bits ({lo}..{hi})')"
+                )
+            (b_terms if big else w_terms).append(f"(({var} & {mask}) << {shift})")
+        n = layout.length
+        body.append(f"    w = {' | '.join(w_terms) or '0'}")
+        if b_terms:
+            body.append(f"    w |= int.from_bytes(({' | '.join(b_terms)}).to_bytes({n}, 'big'), 'little')")
+        body.append(f"    data = w.to_bytes({n}, 'little')")
+        body.append("    crc = seed")
+        body.append(f"    for i in range(1, {n}):")
+        body.append("        crc = table[crc ^ data[i]]")
+        body.append("    p.counter = (r_c + 1) % M")
+        body.append("    return bytes(((crc ^ 0xFF),)) + data[1:]")
+        src = f"def pack({', '.join(args)}):\n" + "\n".join(body)
+        exec(src, ns)  # noqa: S102 - code built above from the DBC's integers and names only
+        fn = self._packers[names] = ns["pack"]  # type: ignore[assignment]
+        return fn

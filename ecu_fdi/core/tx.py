@@ -152,21 +152,40 @@ def real_limits(sig: Signal) -> tuple[float, float]:
 
 
 class _Saturator:
-    """Clips physical values into a message's DBC signal ranges before encoding."""
+    """Clips physical values into a message's DBC signal ranges before encoding (a NaN, not
+    available, becomes 0), and packs them: per signal set one generated function of the values
+    in the set's order, then the protector's packer (:meth:`Protector.packer`)."""
 
     def __init__(self, protector: Protector) -> None:
+        self.protector = protector
         self.limits = {
             s.name: real_limits(s) for s in protector.message.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)
         }
+        self._clippers: dict[tuple[str, ...], object] = {}
 
-    def __call__(self, signals: dict[str, float]) -> dict[str, float]:
-        out = {}
-        for name, value in signals.items():
-            lo, hi = self.limits[name]
-            if value != value:  # NaN: not available -> 0
-                value = 0.0
-            out[name] = min(max(value, lo), hi)
-        return out
+    def clipper(self, names: tuple[str, ...]):
+        """``clip(*values) -> tuple``: what ``__call__`` does to those signals, in ``names`` order
+        (min(max(value, lo), hi), a NaN 0), generated once per signal set."""
+        fn = self._clippers.get(names)
+        if fn is None:
+            ns: dict[str, object] = {}
+            body = []
+            for k, name in enumerate(names):
+                ns[f"lo{k}"], ns[f"hi{k}"] = self.limits[name]
+                body.append(f"    if v{k} != v{k}:\n        v{k} = 0.0")
+                # min(max(v, lo), hi) as Python evaluates it: max keeps v unless lo > v, min keeps it unless hi < it
+                body.append(f"    v{k} = lo{k} if lo{k} > v{k} else v{k}\n    v{k} = hi{k} if hi{k} < v{k} else v{k}")
+            args = ", ".join(f"v{k}" for k in range(len(names)))
+            src = f"def clip({args}):\n" + "\n".join(body) + f"\n    return ({args}{',' if names else ''})"
+            exec(src, ns)  # noqa: S102 - code built above from the DBC's signal names and limits only
+            fn = self._clippers[names] = ns["clip"]
+        return fn
+
+
+_DTC_NAMES = ("DTC", "DTC_Status", "DTC_EstChange", "DTC_Candidates")
+_STATS_NAMES = ("RxUnknown", "RxNotConsumed", "RxRejected", "TxFailed")
+_LOAD_NAMES = ("LoadState", "LoadMass", "LoadCogX", "LoadCogY", "LoadMassSigma")
+_INERTIA_NAMES = ("LoadIxx", "LoadIyy", "LoadIzz")
 
 
 class Transmitter:
@@ -189,6 +208,7 @@ class Transmitter:
         self._clip_load = _Saturator(self._load)
         self._clip_inertia = _Saturator(self._inertia)
         self._evidence = Protector(db, "FDI_Evidence")
+        self._clip_evidence = _Saturator(self._evidence)
         self._ids = {
             p: p.message.frame_id
             for p in (
@@ -225,6 +245,23 @@ class Transmitter:
         self._alarm_names = tuple((f"ResAlarm_{j + 1}", f"ResNotCompleted_{j + 1}") for j in range(len(RESIDUALS)))
         self._comm_names = tuple(f"CommLost_{node}" for node in SENSOR_NODES)
         self._res_names = tuple((f"Res{j + 1}_Value", f"Res{j + 1}_Threshold") for j in range(len(RESIDUALS)))
+        # the signal sets of the cyclic frames, in the order their values are given
+        self._status_names = (
+            "EcuState",
+            "OverrunCount",
+            "ActiveDtcCount",
+            *self._fault_names,
+            *(n for pair in self._alarm_names for n in pair),
+            *self._comm_names,
+        )
+        self._learn_names = ("LS_State", "LS_Baseline", *(f"LS_Progress_{n}" for n in COMPONENTS), "LS_Progress_Body")
+        self._evidence_names = tuple(
+            f"{kind}_{n}" for n in COMPONENTS for kind in ("Win_Named", "Seq_Decided", "Seq_Progress")
+        )
+        self._res_frame_names = tuple(
+            ("ResIndex", value, threshold, "Res_TestStat", "Res_Alarm", "Res_NotCompleted")
+            for value, threshold in self._res_names
+        )
 
     def status_due(self, tick: int) -> bool:
         """True if the FDI_Status frame goes out at ``tick``."""
@@ -246,22 +283,20 @@ class Transmitter:
         period = cycle_time_s(message)
         return max(1, int(round(period / self.dt))) if period else 1
 
-    def _frame(self, protector: Protector, t: float, signals: dict[str, float]) -> Frame:
-        # Values are saturated to the DBC ranges by _Saturator, so cantools' checks are redundant.
-        return Frame(t, self._ids[protector], protector.encode(signals, strict=False))
+    def _packed(self, sat: _Saturator, t: float, names: tuple[str, ...], values: tuple) -> Frame:
+        """The frame of ``values`` (physical, in ``names`` order): saturated, then packed, both
+        through functions generated once per signal set (the bytes of :meth:`_frame`)."""
+        p = sat.protector
+        v = sat.clipper(names)(*values)
+        return Frame(t, self._ids[p], p.packer(names, v)(*v))
 
     def dtc_frame(self, t: float, dtc: int, status: int, est_change: float, candidates: tuple[str, ...]) -> Frame:
-        signals = self._clip_dtc(
-            {
-                "DTC": float(dtc),
-                "DTC_Status": float(status),
-                "DTC_EstChange": est_change,
-                "DTC_Candidates": float(candidate_mask(candidates)),
-            }
-        )
+        sat = self._clip_dtc
+        names = _DTC_NAMES
+        v = sat.clipper(names)(float(dtc), float(status), est_change, float(candidate_mask(candidates)))
         if est_change != est_change:  # NaN: no estimate yet -> the DBC's "not available" value
-            signals["DTC_EstChange"] = self.est_not_available
-        return self._frame(self._dtc, t, signals)
+            v = (v[0], v[1], self.est_not_available, v[3])
+        return Frame(t, self._ids[sat.protector], sat.protector.packer(names, v)(*v))
 
     def step(
         self,
@@ -296,67 +331,48 @@ class Transmitter:
             self._rr_dtc += 1
             frames.append(self.dtc_frame(t, dtc, status, est, cands))
         if tick % self._status_every == 0:
-            sig: dict[str, float] = {
-                "EcuState": float(ecu_state),
-                "OverrunCount": float(min(overrun_count, 255)),
-                "ActiveDtcCount": float(len(active)),
-            }
-            for name, flag in zip(self._fault_names, component_flags, strict=True):
-                sig[name] = float(flag)
-            for j, (alarm, not_completed) in enumerate(self._alarm_names):
-                sig[alarm] = float(bool(alarms[j]))
-                sig[not_completed] = float(not completed[j])
-            for k, name in enumerate(self._comm_names):
-                sig[name] = float(node_status[k] != NodeStatus.OK)
-            frames.append(self._frame(self._status, t, self._clip_status(sig)))
+            values = [float(ecu_state), float(min(overrun_count, 255)), float(len(active))]
+            values += [float(flag) for flag in component_flags]
+            for j in range(len(RESIDUALS)):
+                values.append(float(bool(alarms[j])))
+                values.append(float(not completed[j]))
+            values += [float(node_status[k] != NodeStatus.OK) for k in range(len(self._comm_names))]
+            frames.append(self._packed(self._clip_status, t, self._status_names, values))
         if tick % self._res_every == 0:
             j = self._rr_res
             self._rr_res = (j + 1) % len(RESIDUALS)
-            value, threshold = self._res_names[j]
-            sig = {
-                "ResIndex": float(j + 1),
-                value: float(residuals[j]),
-                threshold: float(thresholds[j]),
-                "Res_TestStat": float(stats[j]) if np.isfinite(stats[j]) else 0.0,
-                "Res_Alarm": float(bool(alarms[j])),
-                "Res_NotCompleted": float(not completed[j]),
-            }
-            frames.append(self._frame(self._res, t, self._clip_res(sig)))
+            st = float(stats[j])
+            values = (
+                float(j + 1),
+                float(residuals[j]),
+                float(thresholds[j]),
+                st if math.isfinite(st) else 0.0,
+                float(bool(alarms[j])),
+                float(not completed[j]),
+            )
+            frames.append(self._packed(self._clip_res, t, self._res_frame_names[j], values))
         if tick % self._stats_every == 0:
             unknown, not_consumed, rejected = rx_counts
-            sig = {
-                "RxUnknown": float(unknown),
-                "RxNotConsumed": float(not_consumed),
-                "RxRejected": float(rejected),
-                "TxFailed": float(tx_failed),
-            }
-            frames.append(self._frame(self._stats, t, self._clip_stats(sig)))
+            values = (float(unknown), float(not_consumed), float(rejected), float(tx_failed))
+            frames.append(self._packed(self._clip_stats, t, _STATS_NAMES, values))
         if learn is not None and tick % self._learn_every == 0:
-            sig = {"LS_State": float(learn.state), "LS_Baseline": float(learn.baseline)}
-            for name, p in zip(COMPONENTS, learn.progress, strict=True):
-                sig[f"LS_Progress_{name}"] = _percent(p)
-            sig["LS_Progress_Body"] = _percent(learn.body_progress)
-            frames.append(self._frame(self._learn, t, self._clip_learn(sig)))
+            values = [float(learn.state), float(learn.baseline)]
+            values += [_percent(p) for p in learn.progress]
+            values.append(_percent(learn.body_progress))
+            frames.append(self._packed(self._clip_learn, t, self._learn_names, values))
         if load is not None and tick % self._load_every == 0:
-            sig = {
-                "LoadState": float(load.state),
-                "LoadMass": load.m,
-                "LoadCogX": load.x_cg,
-                "LoadCogY": load.y_cg,
-                "LoadMassSigma": load.m_sigma,
-            }
-            frames.append(self._frame(self._load, t, self._clip_load(sig)))
+            values = (float(load.state), load.m, load.x_cg, load.y_cg, load.m_sigma)
+            frames.append(self._packed(self._clip_load, t, _LOAD_NAMES, values))
         if load is not None and tick % self._inertia_every == 0:
-            sig = {"LoadIxx": load.Ixx, "LoadIyy": load.Iyy, "LoadIzz": load.Izz}
-            frames.append(self._frame(self._inertia, t, self._clip_inertia(sig)))
+            frames.append(self._packed(self._clip_inertia, t, _INERTIA_NAMES, (load.Ixx, load.Iyy, load.Izz)))
         if evidence is not None and tick % self._evidence_every == 0:
-            sig = {}
-            for name, w, q, p in zip(COMPONENTS, evidence.window, evidence.sequential, evidence.progress, strict=True):
-                sig[f"Win_Named_{name}"] = float(bool(w))
-                sig[f"Seq_Decided_{name}"] = float(bool(q))
+            values = []
+            for w, q, p in zip(evidence.window, evidence.sequential, evidence.progress, strict=True):
+                values.append(float(bool(w)))
+                values.append(float(bool(q)))
                 # 10 % steps, rounded down (never shows "completed" early), saturating at 150 %
-                sig[f"Seq_Progress_{name}"] = 0.0 if p != p else 10.0 * math.floor(min(max(p, 0.0), 1.5) * 10.0 + 1e-9)
-            frames.append(self._frame(self._evidence, t, sig))
+                values.append(0.0 if p != p else 10.0 * math.floor(min(max(p, 0.0), 1.5) * 10.0 + 1e-9))
+            frames.append(self._packed(self._clip_evidence, t, self._evidence_names, values))
         return frames
 
 

@@ -592,13 +592,13 @@ def test_with_vcan_guest_environment_is_the_hosts_without_its_session():
     assert "NO_COLOR" not in with_vcan.guest_env({**host, "FORCE_COLOR": "1"}, vm.PROJECT_ROOT, host_tty=False)
 
 
-def test_the_host_compiles_the_guests_numba_kernels_for_its_generic_cpu(tmp_path):
-    """The guest's numba targets a generic x86-64 and its cache outlives the boot, so the host
+def test_the_host_compiles_the_guests_numba_kernels_for_its_baseline_cpu(tmp_path):
+    """The guest's numba targets the x86-64 baseline and its cache outlives the boot, so the host
     fills it before a boot, the plant's kernels and the ECU's (70 s of the emulated CPU saved
     in a fresh clone for the plant's alone); a second fill
     finds every kernel there (numba's cache key, CPU included, is the same each time)."""
     env = vm.guest_environment({"PATH": "/usr/bin:/bin"}, workdir=tmp_path, vm_dir=tmp_path / "vm")
-    assert env["NUMBA_CPU_NAME"] == vm.GUEST_NUMBA_CPU == "generic"
+    assert env["NUMBA_CPU_NAME"] == vm.GUEST_NUMBA_CPU == "x86-64"
     cache = Path(env["NUMBA_CACHE_DIR"])
     said = vm.warm_numba_cache(env, tmp_path, python=sys.executable)
     assert said.startswith(f"the guest's numba kernels are in {cache} "), said

@@ -54,7 +54,7 @@ file it opens over 9p costs milliseconds, so imports take seconds: keep what run
 short, and in few processes. (Importing the live ECU there takes about 6 s, 10 s for the
 first process after the boot; it took 18 s and 41 s while the commands still imported
 python-can's eager asammdf, ``scipy.stats`` and ``scipy.optimize``.)
-The plant's and the ECU's numba kernels are compiled on the host, for a generic x86-64, into
+The plant's and the ECU's numba kernels are compiled on the host, for the x86-64 baseline, into
 the guest's cache before each boot (:func:`warm_numba_cache`): compiling the plant's on the
 emulated CPU took about 70 s of the first HIL test in every fresh clone.
 """
@@ -728,11 +728,13 @@ def guest_numba_cache(workdir: Path, vm_dir: Path = DEFAULT_DIR) -> str:
     return str(Path(vm_dir).resolve() / "numba-cache")
 
 
-#: numba's CPU model in the guest: generic x86-64, so that the kernels :func:`warm_numba_cache`
-#: compiles on the host run in the emulator, and the guest finds them in its cache (numba keys
-#: its cache by CPU name and features) instead of compiling them on the emulated CPU: about
-#: 70 s for the plant's kernels in a fresh cache, at the start of the first HIL test.
-GUEST_NUMBA_CPU = "generic"
+#: numba's CPU model in the guest: the x86-64 baseline (SSE2), so that the kernels
+#: :func:`warm_numba_cache` compiles on the host run in the emulator, and the guest finds them in
+#: its cache (numba keys its cache by CPU name and features) instead of compiling them on the
+#: emulated CPU: about 70 s for the plant's kernels in a fresh cache, at the start of the first
+#: HIL test. Not LLVM's "generic" model: its code replayed a 60 s drive natively in 6.5 s against
+#: 4.7 s for "x86-64" and 4.5-4.8 s for the host's own CPU (2026-12-25).
+GUEST_NUMBA_CPU = "x86-64"
 
 #: What the host runs to fill the guest's numba cache: a few ticks of a plant session, which
 #: compile every kernel of ``plant_sim``, and an ECU built, which compiles every kernel of

@@ -37,6 +37,19 @@ def _branches(message) -> list[tuple[int | None, list]]:
     return [(v, common + [s for s in message.signals if s.multiplexer_ids and v in s.multiplexer_ids]) for v in values]
 
 
+def _physical_values(signals, mux, rng) -> list[float]:
+    """A random physical value of each signal (its range's ends or inside), the multiplexer's ``mux``."""
+    values = []
+    for s in signals:
+        if s.is_multiplexer:
+            values.append(float(mux))
+            continue
+        lo = s.minimum if s.minimum is not None else _raw_range(s)[0] * s.scale + s.offset
+        hi = s.maximum if s.maximum is not None else _raw_range(s)[1] * s.scale + s.offset
+        values.append(rng.choice([lo, hi, rng.uniform(lo, hi)]))
+    return values
+
+
 def test_every_message_of_the_dbc_has_a_layout():
     # no float signals in our DBC: every message takes the fast path
     assert all(Layout.of(m) is not None for m in DB.messages)
@@ -101,14 +114,7 @@ def test_protector_fast_path_is_the_cantools_path(name):
     for mux, signals in _branches(message):
         signals = [s for s in signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
         for _ in range(100):
-            phys = {}
-            for s in signals:
-                if s.is_multiplexer:
-                    phys[s.name] = float(mux)
-                    continue
-                lo = s.minimum if s.minimum is not None else _raw_range(s)[0] * s.scale + s.offset
-                hi = s.maximum if s.maximum is not None else _raw_range(s)[1] * s.scale + s.offset
-                phys[s.name] = rng.choice([lo, hi, rng.uniform(lo, hi)])
+            phys = dict(zip((s.name for s in signals), _physical_values(signals, mux, rng), strict=True))
             # the reference: cantools' encode of the same values (strict=False), counter and CRC by the protector
             payload = {**phys, CRC_SIGNAL: 0, COUNTER_SIGNAL: ref.counter}
             data = bytearray(message.encode(payload, scaling=True, padding=False, strict=False))
@@ -127,14 +133,7 @@ def test_protector_packer_is_its_encode(name):
         signals = [s for s in signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
         names = tuple(s.name for s in signals)
         for _ in range(100):
-            values = []
-            for s in signals:
-                if s.is_multiplexer:
-                    values.append(float(mux))
-                    continue
-                lo = s.minimum if s.minimum is not None else _raw_range(s)[0] * s.scale + s.offset
-                hi = s.maximum if s.maximum is not None else _raw_range(s)[1] * s.scale + s.offset
-                values.append(rng.choice([lo, hi, rng.uniform(lo, hi)]))
+            values = _physical_values(signals, mux, rng)
             got = packed.packer(names, tuple(values))(*values)
             assert got == ref.encode(dict(zip(names, values, strict=True)), strict=False), values
         assert packed.counter == ref.counter

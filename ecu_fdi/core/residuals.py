@@ -338,6 +338,7 @@ class ResidualGenerator:
         # preallocated work buffers
         self._vals = np.zeros(len(CHANNELS))
         self._ok_in = np.zeros(len(CHANNELS), dtype=bool)
+        self._fresh_ok = np.zeros(len(CHANNELS), dtype=bool)  # new this tick and counts
         self._ok = np.zeros(nc, dtype=bool)
         self._upd = np.zeros(nc, dtype=bool)
         self._new = np.zeros(nc, dtype=bool)
@@ -601,6 +602,7 @@ class ResidualGenerator:
             self._g_coef,
             self._ints,
             self._ok_in,
+            self._fresh_ok,
             self._vals,
             self._u,
             self._pq,
@@ -694,6 +696,15 @@ def _follow(ch, slot, w_ring, F, K, pf, qf, qhist, u_int, x, upd, new, settled, 
 
 
 @kernel
+def _none_missing(mask, row, ok):
+    """True unless some column i with mask[row, i] has ok[i] false (0)."""
+    for i in range(mask.shape[1]):
+        if mask[row, i] and not ok[i]:
+            return False
+    return True
+
+
+@kernel
 def _matvec(M, v, out):
     """out = M v, summed left to right."""
     for i in range(M.shape[0]):
@@ -708,7 +719,7 @@ def _generator_tick(
     values, fresh, valid,
     par, xy, knees, wts, lp, hyp_ch, A, w_ring, F, K, ddep, dep, need, rate_known, Smap, P, Gscale, CP, Zmap,
     g_ch, g_phi, g_out, g_coef, ints,
-    ok_in, vals, u, pq, qhist, u_int, x, upd, ok, new, was_ok, age, settled, absw,
+    ok_in, fresh_ok, vals, u, pq, qhist, u_int, x, upd, ok, new, was_ok, age, settled, absw,
     ub, qhist_b, u_int_b, xb, uh, qhist_h, u_int_h, xh, lp_z, lp_on, lp_y,
     phi, qg, pg, qhist_g, u_int_g, xg,
     r, S, usable, scale, Z, H, G,
@@ -816,23 +827,15 @@ def _generator_tick(
     _matvec(A, u, pq)
     slot = ints[0] = (ints[0] + 1) & 3
     _integrate(slot, w_ring, pq[nc:], qhist, u_int)
+    for i in range(n_in):
+        fresh_ok[i] = fresh[i] and ok_in[i]
     for c in range(nc):
-        up = True
-        for i in range(n_in):
-            if ddep[c, i] and not (fresh[i] and ok_in[i]):
-                up = False
-                break
-        upd[c] = up
-        _kalman_channel(x, c, F, K, u_int[c], pq[c], up)
+        upd[c] = _none_missing(ddep, c, fresh_ok)
+        _kalman_channel(x, c, F, K, u_int[c], pq[c], upd[c])
     # -- channel status: up while every input counts; back up: restart at [p, rate0, 0]
     settle_ticks = ints[1]
-    steady = True
     for c in range(nc):
-        okc = True
-        for i in range(n_in):
-            if dep[c, i] and not ok_in[i]:
-                okc = False
-                break
+        okc = _none_missing(dep, c, ok_in)
         ok[c] = okc
         new[c] = okc and not was_ok[c]
         if new[c]:
@@ -846,14 +849,8 @@ def _generator_tick(
         was_ok[c] = okc
         age[c] = age[c] + 1 if okc else 0
         settled[c] = age[c] > settle_ticks
-        steady = steady and settled[c]
     for j in range(need.shape[0]):
-        uj = True
-        for c in range(nc):
-            if need[j, c] and not settled[c]:
-                uj = False
-                break
-        usable[j] = uj
+        usable[j] = _none_missing(need, j, settled)
     # -- outputs: r, S = Smap rate, scale = Gscale [|rate|, |P F'|]
     for j in range(r.shape[0]):
         r[j] = x[1, j]

@@ -782,7 +782,12 @@ def _generator_tick(
     ub[8] = -h * (m * (wz * vx - wx * vz) - Wy)
     ub[9] = (h - R) * (m * (wy * vz - wz * vy) - Wx)
     ub[10], ub[11], ub[12], ub[13] = 0.0, Ixx * (wx * wz), -Iyy * (wy * wz), 0.0
-    # -- the hypotheses' regressors on the low-passed body channels (ResidualGenerator._hyp_terms)
+    # -- the hypotheses' regressors (docs/method.md#bs1-against-the-body-channels): per hypothesis the
+    # partials of (g1, g2, g3) and (b1, b2, b3) above by its channel, times the channel's value for a
+    # gain, 1 for an offset, all on the low-passed body channels: a sensor fault acts on the true
+    # values, and the raw values' noise, which is in the residuals too, would let a hypothesis fit
+    # the residuals' own noise. The low-passes run on the held values; one restarts in its steady
+    # state at its channel's value on the first tick the channel counts again (valid and finite)
     b0, lb1, lb2, a1, a2 = lp[0], lp[1], lp[2], lp[3], lp[4]
     for i in range(hyp_ch.shape[0]):
         c = hyp_ch[i]

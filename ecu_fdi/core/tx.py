@@ -28,6 +28,7 @@ The EcuState values (INIT, RUN, DEGRADED, OVERRUN) are the DBC's value table of
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -283,9 +284,10 @@ class Transmitter:
         period = cycle_time_s(message)
         return max(1, int(round(period / self.dt))) if period else 1
 
-    def _packed(self, sat: _Saturator, t: float, names: tuple[str, ...], values: tuple) -> Frame:
-        """The frame of ``values`` (physical, in ``names`` order): saturated, then packed, both
-        through functions generated once per signal set (the bytes of :meth:`_frame`)."""
+    def _packed(self, sat: _Saturator, t: float, names: tuple[str, ...], values: Sequence[float]) -> Frame:
+        """The frame of ``values`` (physical, in ``names`` order, one per name): saturated, then
+        packed, both through functions generated once per signal set (the bytes of
+        ``Protector.encode(..., strict=False)`` of the saturated values)."""
         p = sat.protector
         v = sat.clipper(names)(*values)
         return Frame(t, self._ids[p], p.packer(names, v)(*v))
